@@ -1,0 +1,49 @@
+"""The simulator's configuration: one frozen tree, stored in every trial file it writes."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from fusion.sim.camera import CameraConfig
+from fusion.sim.gripper import GripperConfig
+from fusion.sim.tactile import TactileConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class ProtocolConfig:
+    """How the simulated experimenter runs a trial.
+
+    The paper gives approach and perturbation as yaw angles without saying how they tilt the object
+    about the pivot axis; we take the wrist tilt ψ = ``tilt_per_perturb``·perturbation and the grasp
+    angle β = ``tilt_per_approach``·approach, so φ0 = ψ + β spans −45°…+37.5° over the paper's grid.
+    Forces are fractions of F_h, the per-jaw force that just holds the object horizontal.
+    """
+
+    hold_s: float = 0.5
+    settle_s: float = 1.0
+    tilt_per_perturb: float = 0.5
+    tilt_per_approach: float = 0.5
+    grasp_jitter_deg: float = 2.0
+    grip_point_jitter_mm: float = 3.0
+    friction_jitter: float = 0.05
+    hold_margin: float = 1.3  # the hold width grips with this multiple of F_h
+    rts_open_range: tuple[float, float] = (0.25, 0.75)  # Rotate-To-Stop opens to this share of F_h
+    weight_margin: float = 1.5  # Rotate-To-Stop keeps this multiple of the force that carries the weight
+    ag_loosen_margin: float = 1.06  # Angle-Goal loosens to this multiple of the force that holds at φ0
+    rest_frames: int = 15  # consecutive still frames that count as "at rest"
+    rest_omega_deg_s: float = 2.0  # "still": slower than this
+    start_timeout_s: float = 2.0  # Rotate-To-Stop: no rotation by then → invalid trial
+    control_timeout_s: float = 8.0  # Angle-Goal: close anyway after this long
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    physics_hz: float = 1200.0
+    gripper: GripperConfig = GripperConfig()
+    tactile: TactileConfig = TactileConfig()
+    camera: CameraConfig = CameraConfig()
+    protocol: ProtocolConfig = ProtocolConfig()
+
+    def to_json_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)

@@ -1,0 +1,89 @@
+"""A Robotiq 2F-85-like position servo: commands in counts, latency, finite jaw speed, force limit.
+
+Counts run 0 (open, 85 mm) … 255 (closed), 0.33 mm each. A command takes effect after a latency
+(the driver, the bus and the gripper's own controller); the jaws then move with a trapezoidal
+speed profile and stall where the grip force reaches the force limit. The grip force follows
+from how far the jaws press into the object through pad and object compliance.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import deque
+
+import numpy as np
+
+OPEN_WIDTH_MM = 85.0
+MM_PER_COUNT = 0.33
+MAX_COUNT = 255
+
+
+def width_of(counts: float) -> float:
+    """Jaw opening (mm) for a position in counts."""
+    return OPEN_WIDTH_MM - MM_PER_COUNT * counts
+
+
+def counts_of(width_mm: float) -> float:
+    """Position in counts (fractional) of a jaw opening in mm."""
+    return (OPEN_WIDTH_MM - width_mm) / MM_PER_COUNT
+
+
+@dataclasses.dataclass(frozen=True)
+class GripperConfig:
+    """Servo constants. Latency s (mean, and spread per trial), speed mm/s, acceleration mm/s², force N."""
+
+    latency_s: float = 0.66
+    latency_jitter_s: float = 0.06
+    speed_mm_s: float = 20.0
+    accel_mm_s2: float = 40.0
+    force_limit_n: float = 20.0
+
+
+class SimGripper:
+    """The jaws of one trial. ``press_stiffness`` (N/mm) maps squeeze depth into the object to force."""
+
+    def __init__(self, config: GripperConfig, *, object_mm: float, press_stiffness: float,
+                 start_counts: int, rng: np.random.Generator) -> None:
+        self.config = config
+        self._object_mm = object_mm
+        self._stiffness = press_stiffness
+        self.latency_s = max(0.0, config.latency_s + config.latency_jitter_s * rng.standard_normal())
+        self.command_counts = start_counts
+        self._target_mm = width_of(start_counts)
+        self.width_mm = self._target_mm
+        self._speed = 0.0
+        self._pending: deque[tuple[float, int]] = deque()
+
+    @property
+    def force_n(self) -> float:
+        """Grip force of each jaw on the object, N."""
+        return self._stiffness * max(0.0, self._object_mm - self.width_mm)
+
+    @property
+    def position_counts(self) -> int:
+        return int(round(min(max(counts_of(self.width_mm), 0.0), MAX_COUNT)))
+
+    def command(self, counts: int, *, now_s: float) -> None:
+        """Ask for a position; it reaches the servo ``latency_s`` later."""
+        counts = int(min(max(counts, 0), MAX_COUNT))
+        self.command_counts = counts
+        self._pending.append((now_s + self.latency_s, counts))
+
+    def step(self, *, now_s: float, dt: float) -> None:
+        while self._pending and self._pending[0][0] <= now_s:
+            self._target_mm = width_of(self._pending.popleft()[1])
+        gap = self._target_mm - self.width_mm
+        # Trapezoidal profile: the speed that still lets the jaws stop at the target.
+        wanted = math.copysign(min(self.config.speed_mm_s, math.sqrt(2 * self.config.accel_mm_s2 * abs(gap))), gap)
+        closing_blocked = wanted < 0 and self.force_n >= self.config.force_limit_n
+        if closing_blocked:
+            wanted = 0.0
+        dv = self.config.accel_mm_s2 * dt
+        self._speed = min(max(wanted, self._speed - dv), self._speed + dv)
+        if closing_blocked:
+            self._speed = max(self._speed, 0.0)
+        move = self._speed * dt
+        self.width_mm += move if abs(move) < abs(gap) else gap
+        if abs(move) >= abs(gap):
+            self._speed = 0.0

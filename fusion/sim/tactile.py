@@ -1,0 +1,261 @@
+"""A PapillArray-like tactile model: the 142 channels from the contact's physical state.
+
+Per pad, 9 pillars on a 3×3 grid. Normal load: each pillar is a spring (``PILLAR_KZ`` N/mm)
+pressed against the object surface, whose local gap differs per pillar (a box face is flat up to
+small irregularities and a tilt; a cylinder curves away from its middle column, so the side
+pillars only touch under a firm grip). Tangential load: the translational load shared by normal
+force, plus the torsional field the transmitted torque needs — tangential to circles about the
+contact centre, elastic (∝ r) while stuck, saturating at the friction limit (∝ fZ) as slip sets in,
+with stick-slip chatter that grows with ω and a locked-in residue after a slip that relaxes
+slowly. Sensor noise: white per channel, per-trial tare bias, slow drift, repeated frames.
+
+Sensor frames: x, y in the pad plane, z the normal into the object. Sensor 1 faces sensor 0, so its
+x axis is mirrored. Forces N, displacements mm, torques N·mm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy.signal import lfilter
+
+from fusion.channels import (
+    GLOBAL_FIELDS, N_CHANNELS, N_PILLARS, N_SENSORS, PER_SENSOR, PILLAR_FIELDS, global_index, pillar_index,
+)
+from fusion.sim.objects import ObjectSpec, Shape
+from fusion.timing import DT_S
+
+PITCH_MM = 4.5
+_ROW, _COL = np.divmod(np.arange(N_PILLARS), 3)
+PILLAR_XY_MM = np.stack([(_COL - 1) * PITCH_MM, (_ROW - 1) * PITCH_MM], axis=1)  # (9, 2) sensor 0
+PILLAR_R_MM = np.hypot(PILLAR_XY_MM[:, 0], PILLAR_XY_MM[:, 1])
+_TANGENT = np.divide(
+    np.stack([-PILLAR_XY_MM[:, 1], PILLAR_XY_MM[:, 0]], axis=1),
+    PILLAR_R_MM[:, None],
+    out=np.zeros((N_PILLARS, 2)),
+    where=PILLAR_R_MM[:, None] > 0,
+)  # unit vectors of counter-clockwise rotation about the contact centre
+
+
+_PILLARS = [(s, p) for s in range(N_SENSORS) for p in range(N_PILLARS)]
+_CONTACT_COLUMNS = np.array([pillar_index(s, p, "in_contact") for s, p in _PILLARS])
+_FZ_COLUMNS = np.array([pillar_index(s, p, "fZ") for s, p in _PILLARS])
+
+
+@dataclasses.dataclass(frozen=True)
+class TactileConfig:
+    """Pillar mechanics, contact thresholds and noise levels (per-field scales in ``noise_scale``)."""
+
+    pillar_kz_n_per_mm: float = 0.35
+    pillar_kt_n_per_mm: float = 0.25
+    pillar_travel_mm: float = 3.0
+    contact_threshold_n: float = 0.08
+    surface_rough_mm: float = 0.05
+    textured_rough_mm: float = 0.12
+    tilt_mm_per_mm: float = 0.01
+    share_jitter: float = 0.04
+    incipient_from: float = 0.6  # |τ|/capacity where the outer pillars start to saturate
+    chatter_gain: float = 0.3
+    chatter_omega_rad_s: float = 4.0
+    chatter_pole: float = 0.6
+    residue_relax_s: float = 2.0
+    friction_lag_s: float = 0.25
+    friction_noise: float = 0.08
+    grip_safety_factor: float = 1.3
+    white: float = 1.0
+    tare: float = 2.5
+    drift_per_sqrt_s: float = 0.7
+    repeat_prob: float = 0.01
+    noise_scale: tuple[tuple[str, float], ...] = (
+        ("dX", 0.01), ("dY", 0.01), ("dZ", 0.01), ("fX", 0.015), ("fY", 0.015), ("fZ", 0.02),
+        ("gfX", 0.03), ("gfY", 0.03), ("gfZ", 0.04), ("gtX", 0.3), ("gtY", 0.3), ("gtZ", 0.3),
+        ("target_grip_force", 0.1),
+    )
+
+
+class Contact:
+    """One pad's footprint on the object: per-pillar surface gaps (mm) and the load they share."""
+
+    def __init__(self, obj: ObjectSpec, config: TactileConfig, rng: np.random.Generator, *, mirrored: bool) -> None:
+        x = PILLAR_XY_MM[:, 0] * (-1.0 if mirrored else 1.0)
+        rough = config.textured_rough_mm if obj.textured else config.surface_rough_mm
+        gaps = rough * rng.standard_normal(N_PILLARS) + config.tilt_mm_per_mm * (
+            rng.standard_normal() * x + rng.standard_normal() * PILLAR_XY_MM[:, 1]
+        )
+        if obj.shape is Shape.CYLINDER:  # the surface curves away from the middle column
+            gaps += x**2 / (2.0 * obj.radius_mm)
+        self.gaps_mm = gaps - gaps.min()
+        self.kz = config.pillar_kz_n_per_mm
+
+    def pillar_forces(self, normal_n: np.ndarray) -> np.ndarray:
+        """Normal force per pillar (n, 9) for per-jaw loads ``normal_n`` (n,): springs over gaps."""
+        g = np.sort(self.gaps_mm)
+        k = np.arange(1, N_PILLARS + 1)
+        # With the k lowest-gap pillars touching: depth = (N/kz + Σ g_j)/k, valid if it lies in [g_k, g_k+1).
+        depth = (np.asarray(normal_n)[:, None] / self.kz + np.cumsum(g)[None, :]) / k[None, :]
+        upper = np.append(g[1:], np.inf)
+        valid = (depth >= g[None, :]) & (depth < upper[None, :])
+        chosen = np.where(valid.any(axis=1), np.argmax(valid, axis=1), 0)
+        d = depth[np.arange(len(depth)), chosen]
+        forces = self.kz * np.clip(d[:, None] - self.gaps_mm[None, :], 0.0, None)
+        return np.where(np.asarray(normal_n)[:, None] > 0, forces, 0.0)
+
+    def friction_radius_mm(self, normal_n: float) -> float:
+        """Effective friction radius Σ fZ·r / Σ fZ at a load (mm)."""
+        f = self.pillar_forces(np.array([normal_n]))[0]
+        return float(f @ PILLAR_R_MM / f.sum())
+
+    def stiffness_n_per_mm(self, normal_n: float) -> float:
+        """Pad compliance at a load: kz times the number of touching pillars (N/mm)."""
+        return self.kz * float(np.count_nonzero(self.pillar_forces(np.array([normal_n]))[0]))
+
+
+@dataclasses.dataclass(frozen=True)
+class ContactRecord:
+    """The physical contact state per 60 Hz frame (all arrays (n,) unless noted).
+
+    normal_n: per-jaw grip force, N; torque_nm: friction torque the pads carry together (N·m,
+    positive resisting the fall); load_n (n, 2): force the object puts on the pads together, in
+    sensor-0 coordinates, N; omega_rad_s; slipping; capacity_ratio: |τ| over static capacity.
+    """
+
+    normal_n: np.ndarray
+    torque_nm: np.ndarray
+    load_n: np.ndarray
+    omega_rad_s: np.ndarray
+    slipping: np.ndarray
+    capacity_ratio: np.ndarray
+
+
+class TactileSensorModel:
+    """Both pads of one trial, with that trial's tare, drift and chatter realisations."""
+
+    def __init__(self, obj: ObjectSpec, config: TactileConfig, rng: np.random.Generator) -> None:
+        self.obj = obj
+        self.config = config
+        self.rng = rng
+        self.contacts = [Contact(obj, config, rng, mirrored=s == 1) for s in range(N_SENSORS)]
+        share = 0.5 + config.share_jitter * rng.standard_normal()
+        self.shares = (share, 1.0 - share)
+        lookup = dict(config.noise_scale)
+        scale = np.zeros(N_CHANNELS)
+        for s in range(N_SENSORS):
+            for f in GLOBAL_FIELDS:
+                scale[global_index(s, f)] = lookup.get(f, 0.0)
+            for p in range(N_PILLARS):
+                for f in PILLAR_FIELDS:
+                    scale[pillar_index(s, p, f)] = lookup.get(f, 0.0)
+        self._noise_scale = scale
+        self._tare = config.tare * scale * rng.standard_normal(N_CHANNELS)
+
+    def friction_radius_m(self, normal_n: float) -> float:
+        """Mean friction radius of the two pads at a grip force, m (what the physics uses)."""
+        return float(np.mean([c.friction_radius_mm(normal_n) for c in self.contacts])) / 1000.0
+
+    def press_stiffness_n_per_mm(self, normal_n: float) -> float:
+        """Grip force per mm of jaw travel into the object: two pads and the object in series."""
+        pads = [c.stiffness_n_per_mm(normal_n) for c in self.contacts]
+        return 1.0 / (sum(1.0 / k for k in pads) + 1.0 / self.obj.stiffness)
+
+    def frames(self, rec: ContactRecord) -> np.ndarray:
+        """The (n, 142) tactile frames for a trial's contact record, noise included."""
+        n = len(rec.normal_n)
+        out = np.zeros((n, N_CHANNELS))
+        chatter_amp = self.config.chatter_gain * np.minimum(np.abs(rec.omega_rad_s) / self.config.chatter_omega_rad_s, 1.5)
+        chatter_amp = np.where(rec.slipping, chatter_amp, 0.0)
+        blend = np.where(
+            rec.slipping, 1.0,
+            np.clip((rec.capacity_ratio - self.config.incipient_from) / (1.0 - self.config.incipient_from), 0.0, 1.0),
+        )
+        for s, (contact, share) in enumerate(zip(self.contacts, self.shares)):
+            out[:, s * PER_SENSOR:(s + 1) * PER_SENSOR] = self._pad(contact, share, rec, blend, chatter_amp, mirrored=s == 1)
+        out += self._noise(n)
+        self._contact_flags(out)
+        return self._repeat_frames(out)
+
+    def _pad(self, contact: Contact, share: float, rec: ContactRecord, blend: np.ndarray,
+             chatter_amp: np.ndarray, *, mirrored: bool) -> np.ndarray:
+        cfg = self.config
+        n = len(rec.normal_n)
+        fz = contact.pillar_forces(rec.normal_n)  # (n, 9)
+        total = fz.sum(axis=1, keepdims=True)
+        w = np.divide(fz, total, out=np.zeros_like(fz), where=total > 0)
+        r = PILLAR_R_MM
+        elastic = w * r / np.maximum((w * r**2).sum(axis=1, keepdims=True), 1e-12)
+        saturated = w / np.maximum((w * r).sum(axis=1, keepdims=True), 1e-12)
+        weight = (1.0 - blend[:, None]) * elastic + blend[:, None] * saturated  # (n, 9), 1/mm
+        chatter = lfilter([1.0], [1.0, -cfg.chatter_pole], self.rng.standard_normal((n, N_PILLARS)), axis=0)
+        chatter *= np.sqrt(1.0 - cfg.chatter_pole**2) * chatter_amp[:, None]
+        torsion = share * rec.torque_nm * 1000.0  # N·mm carried by this pad
+        magnitude = torsion[:, None] * weight * (1.0 + chatter)
+        magnitude += self._residue(magnitude, rec.slipping)
+        tangential = magnitude[:, :, None] * _TANGENT[None, :, :]  # (n, 9, 2), sensor-0 frame
+        tangential += share * rec.load_n[:, None, :] * w[:, :, None]
+        if mirrored:  # sensor 1 faces the other way: its x axis (and so its torque sign) flips
+            tangential[:, :, 0] *= -1.0
+        xy = PILLAR_XY_MM * np.array([-1.0 if mirrored else 1.0, 1.0])
+        travel = cfg.pillar_travel_mm
+        pillar = np.zeros((n, N_PILLARS, len(PILLAR_FIELDS)))
+        pillar[:, :, 0:2] = np.clip(tangential / cfg.pillar_kt_n_per_mm, -travel, travel)
+        pillar[:, :, 2] = fz / cfg.pillar_kz_n_per_mm
+        pillar[:, :, 3:5] = tangential
+        pillar[:, :, 5] = fz
+        pad = np.zeros((n, PER_SENSOR))
+        pad[:, len(GLOBAL_FIELDS):] = pillar.reshape(n, -1)
+        fx, fy = tangential[:, :, 0], tangential[:, :, 1]
+        pad[:, 0] = fx.sum(axis=1)
+        pad[:, 1] = fy.sum(axis=1)
+        pad[:, 2] = fz.sum(axis=1)
+        pad[:, 3] = fz @ xy[:, 1]
+        pad[:, 4] = -(fz @ xy[:, 0])
+        pad[:, 5] = (xy[None, :, 0] * fy - xy[None, :, 1] * fx).sum(axis=1)
+        mu_est = self._friction_estimate(blend)
+        pad[:, 6] = mu_est
+        load = np.hypot(pad[:, 0], pad[:, 1]) + np.abs(pad[:, 5]) / PITCH_MM  # torque as an edge force
+        pad[:, 7] = np.where(mu_est > 0, cfg.grip_safety_factor * load / np.maximum(mu_est, 1e-3), pad[:, 2])
+        return pad
+
+    def _residue(self, magnitude: np.ndarray, slipping: np.ndarray) -> np.ndarray:
+        """Shear locked into the pillars when a slip ends, relaxing with ``residue_relax_s``."""
+        residue = np.zeros_like(magnitude)
+        decay = np.exp(-DT_S / self.config.residue_relax_s)
+        locked = np.zeros(magnitude.shape[1])
+        for k in range(1, len(magnitude)):
+            if slipping[k - 1] and not slipping[k]:
+                locked = magnitude[k - 1] - magnitude[k]
+            elif slipping[k]:
+                locked = np.zeros_like(locked)
+            else:
+                locked = locked * decay
+            residue[k] = locked
+        return residue
+
+    def _friction_estimate(self, blend: np.ndarray) -> np.ndarray:
+        """The sensor's friction coefficient estimate: 0 until incipient slip shows, then lagged and noisy."""
+        cfg = self.config
+        gain = 1.0 - np.exp(-DT_S / cfg.friction_lag_s)
+        est = np.zeros(len(blend))
+        current = 0.0
+        for k, b in enumerate(blend):
+            if b > 0.5:
+                observed = self.obj.mu_static * (1.0 + cfg.friction_noise * self.rng.standard_normal())
+                current = observed if current == 0.0 else current + gain * (observed - current)
+            est[k] = current
+        return est
+
+    def _noise(self, n: int) -> np.ndarray:
+        cfg = self.config
+        white = cfg.white * self.rng.standard_normal((n, N_CHANNELS))
+        drift = np.cumsum(self.rng.standard_normal((n, N_CHANNELS)), axis=0) * cfg.drift_per_sqrt_s * np.sqrt(DT_S)
+        return (white + drift) * self._noise_scale + self._tare
+
+    def _contact_flags(self, out: np.ndarray) -> None:
+        out[:, _CONTACT_COLUMNS] = out[:, _FZ_COLUMNS] > self.config.contact_threshold_n
+
+    def _repeat_frames(self, out: np.ndarray) -> np.ndarray:
+        """The driver now and then publishes the previous frame again."""
+        repeat = self.rng.random(len(out)) < self.config.repeat_prob
+        repeat[0] = False
+        source = np.maximum.accumulate(np.where(repeat, 0, np.arange(len(out))))
+        return out[source]

@@ -1,0 +1,196 @@
+"""One Parquet file per trial: write it atomically and deterministically, read it back with checks.
+
+Layout (DESIGN.md, "Data sets and files"): one row per 60 Hz sample; columns ``t_s``, the 142
+tactile channels by name in :data:`fusion.channels.CHANNELS` order, then the series the trial has
+(:meth:`fusion.trial.Trial.series`, ``extra_<name>`` for extra columns), all float64. The
+:class:`~fusion.trial.TrialMeta` is JSON under the schema-metadata key :data:`META_KEY`, so the
+file alone says where the trial came from.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from fusion.channels import CHANNELS, N_CHANNELS
+from fusion.trial import REQUIRED_SERIES, SCHEMA_VERSION, SERIES_COLUMNS, Trial, TrialMeta
+
+META_KEY = b"pivot_fusion"
+SUPPORTED_SCHEMA_VERSIONS = (SCHEMA_VERSION,)
+EXTRA_PREFIX = "extra_"
+TIME_COLUMN = "t_s"
+_CHANNEL_SET = frozenset(CHANNELS)
+_SERIES_SET = frozenset(SERIES_COLUMNS)
+_REASON_CHARS = 200
+
+
+class TrialFileError(ValueError):
+    """A trial file that cannot be written or read; the message names the file and the problem."""
+
+
+def write_trial(trial: Trial, path: Path) -> None:
+    """Write ``trial`` to the Parquet file ``path`` (parent folders are created).
+
+    The file appears complete or not at all (temporary file in the same folder, then rename), and
+    the same trial always gives the same bytes. Refuses what :func:`read_trial` would refuse.
+    """
+    path = Path(path)
+    if trial.meta.schema_version not in SUPPORTED_SCHEMA_VERSIONS:
+        raise TrialFileError(
+            f"{path}: trial metadata has schema_version {trial.meta.schema_version}, but this writer "
+            f"writes version {SCHEMA_VERSION}; build the TrialMeta with the default schema_version"
+        )
+    columns = {TIME_COLUMN: trial.t_s}
+    columns.update({name: trial.tactile[:, i] for i, name in enumerate(CHANNELS)})
+    columns.update({name: col for name, col in trial.series().items() if name != TIME_COLUMN})
+    arrays = {name: np.asarray(col, dtype=np.float64) for name, col in columns.items()}
+    _check_values(path, arrays)
+    try:
+        meta_json = json.dumps(trial.meta.to_json_dict(), sort_keys=True, allow_nan=False)
+    except (TypeError, ValueError) as err:
+        raise TrialFileError(
+            f"{path}: trial metadata cannot be stored as JSON ({err}); use plain Python numbers, "
+            "strings, lists and dicts, and no NaN or infinity"
+        ) from None
+    table = pa.table(
+        {name: pa.array(col, type=pa.float64()) for name, col in arrays.items()},
+        metadata={META_KEY: meta_json.encode()},
+    )
+    sink = pa.BufferOutputStream()
+    # Plain encoding: sensor noise defeats dictionaries, and trying them only costs time.
+    pq.write_table(table, sink, compression="snappy", use_dictionary=False)
+    atomic_write_bytes(path, sink.getvalue().to_pybytes())
+
+
+def read_trial(path: Path) -> Trial:
+    """Read and check a trial file written by :func:`write_trial`; raise :class:`TrialFileError` if it is bad."""
+    path = Path(path)
+    if not path.exists():
+        raise TrialFileError(f"{path}: no such trial file; check the path (trial files end in .parquet)")
+    if not path.is_file():
+        raise TrialFileError(f"{path}: is not a file; pass one .parquet trial file (use fusion.dataset for folders)")
+    try:
+        with pq.ParquetFile(path) as parquet:
+            table = parquet.read()
+    except (pa.ArrowException, OSError) as err:
+        reason = str(err).splitlines()[0][:_REASON_CHARS]  # arrow may append a whole schema dump
+        raise TrialFileError(
+            f"{path}: not a readable Parquet file, it may be truncated or of another format ({reason}); "
+            "write it again with write_trial"
+        ) from None
+    meta = _read_meta(path, table.schema.metadata or {})
+    names = _check_columns(path, table.column_names)
+    arrays = {name: _column_values(path, table, name) for name in names}
+    _check_values(path, arrays)
+    return Trial(
+        meta=meta,
+        t_s=arrays[TIME_COLUMN],
+        tactile=np.column_stack([arrays[name] for name in CHANNELS]),
+        **{name: arrays.get(name) for name in SERIES_COLUMNS if name != TIME_COLUMN},
+        extra={name.removeprefix(EXTRA_PREFIX): col for name, col in arrays.items() if name.startswith(EXTRA_PREFIX)},
+    )
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that a crash leaves the old file or the new one, never a part."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    tmp = Path(tmp_name)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _read_meta(path: Path, metadata: dict[bytes, bytes]) -> TrialMeta:
+    raw = metadata.get(META_KEY)
+    if raw is None:
+        raise TrialFileError(
+            f"{path}: has no {META_KEY.decode()!r} metadata, so it was not written by write_trial; "
+            "published-dataset CSVs are imported with fusion.dataset.import_csv"
+        )
+    try:
+        d = json.loads(raw)
+    except ValueError as err:
+        raise TrialFileError(f"{path}: its {META_KEY.decode()!r} metadata is not valid JSON ({err})") from None
+    if not isinstance(d, dict):
+        raise TrialFileError(f"{path}: its {META_KEY.decode()!r} metadata must be a JSON object, got {type(d).__name__}")
+    version = d.get("schema_version")
+    if version not in SUPPORTED_SCHEMA_VERSIONS:
+        supported = ", ".join(str(v) for v in SUPPORTED_SCHEMA_VERSIONS)
+        raise TrialFileError(
+            f"{path}: unknown schema_version {version!r}; this reader supports {supported}; "
+            "read it with the fusion version that wrote it, or write it again"
+        )
+    try:
+        return TrialMeta.from_json_dict(d)
+    except (KeyError, TypeError, ValueError) as err:
+        raise TrialFileError(f"{path}: its {META_KEY.decode()!r} metadata does not describe a TrialMeta ({err!r})") from None
+
+
+def _check_columns(path: Path, names: list[str]) -> list[str]:
+    """The file's column names, once the set is known to be complete and free of strangers."""
+    duplicates = sorted(name for name, count in Counter(names).items() if count > 1)
+    if duplicates:
+        raise TrialFileError(f"{path}: duplicate columns {duplicates}; each column name must appear once")
+    present = set(names)
+    unknown = [n for n in names if n not in _CHANNEL_SET and n not in _SERIES_SET and not n.startswith(EXTRA_PREFIX)]
+    missing = [c for c in CHANNELS if c not in present]
+    if missing:
+        found = N_CHANNELS - len(missing)
+        hint = f"; unrecognised columns: {unknown[:5]}" if unknown else ""
+        raise TrialFileError(
+            f"{path}: found {found} of the {N_CHANNELS} tactile channels, first missing {missing[0]!r}{hint}; "
+            "channel names and order are in fusion.channels.CHANNELS"
+        )
+    if unknown:
+        raise TrialFileError(
+            f"{path}: unknown columns {unknown[:5]}; allowed are t_s, the tactile channels, {list(SERIES_COLUMNS[1:])} "
+            f"and extra columns named '{EXTRA_PREFIX}<name>'"
+        )
+    absent = [s for s in REQUIRED_SERIES if s not in present]
+    if absent:
+        raise TrialFileError(f"{path}: missing required columns {absent}; every trial file needs {list(REQUIRED_SERIES)}")
+    return names
+
+
+def _column_values(path: Path, table: pa.Table, name: str) -> np.ndarray:
+    column = table.column(name)
+    if not (pa.types.is_floating(column.type) or pa.types.is_integer(column.type)):
+        raise TrialFileError(f"{path}: column {name!r} has type {column.type}, expected float64")
+    if column.null_count:
+        row = int(np.argmax(column.is_null().to_numpy(zero_copy_only=False)))
+        raise TrialFileError(f"{path}: column {name!r} has a missing (null) value at row {row}")
+    return column.to_numpy().astype(np.float64, copy=False)
+
+
+def _check_values(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Refuse an empty trial, non-finite values and time that does not strictly increase."""
+    t = arrays[TIME_COLUMN]
+    if len(t) == 0:
+        raise TrialFileError(f"{path}: the trial has no samples; a trial file needs at least one row")
+    for name, col in arrays.items():
+        finite = np.isfinite(col)
+        if not finite.all():
+            row = int(np.argmin(finite))
+            raise TrialFileError(f"{path}: column {name!r} has a non-finite value ({col[row]}) at row {row}")
+    steps = np.diff(t)
+    if (steps <= 0).any():
+        row = int(np.argmax(steps <= 0)) + 1
+        raise TrialFileError(
+            f"{path}: t_s is not strictly increasing at row {row} ({t[row - 1]} s then {t[row]} s); "
+            "samples must be in time order without repeats"
+        )

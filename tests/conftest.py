@@ -1,0 +1,81 @@
+"""Shared test helpers: ``make_trial`` builds a valid random Trial, ``assert_trials_equal`` compares two.
+
+Import them in a test module with ``from conftest import make_trial``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from fusion.channels import N_CHANNELS
+from fusion.timing import DT_S
+from fusion.trial import Protocol, Trial, TrialMeta
+
+_TRIAL_FIELDS = {f.name for f in dataclasses.fields(Trial)}
+_META_FIELDS = {f.name for f in dataclasses.fields(TrialMeta)}
+_COUNTS_TO_MM = 0.33
+_OPEN_WIDTH_MM = 85.0
+
+
+def make_trial(n: int = 150, seed: int = 0, **overrides) -> Trial:
+    """A valid simulated-looking trial of ``n`` samples with random finite data and every optional series.
+
+    ``overrides`` replace Trial fields (``alpha_deg=...``, ``meta=...``, ``extra=...``) or, by name,
+    TrialMeta fields (``object_name="pill"``, ``protocol=Protocol.ROTATE_TO_STOP``, ``goal_deg=None``).
+    The same ``n`` and ``seed`` give the same trial; ``seed`` is also the trial's ``meta.seed``.
+    """
+    unknown = set(overrides) - _TRIAL_FIELDS - _META_FIELDS
+    if unknown:
+        raise TypeError(f"make_trial: unknown overrides {sorted(unknown)}; use Trial or TrialMeta field names")
+    rng = np.random.default_rng(seed)
+    alpha = np.cumsum(rng.uniform(0.0, 0.5, n))
+    alpha_true = alpha + rng.normal(0.0, 0.1, n)
+    gripper_cmd = rng.integers(0, 256, n).astype(np.float64)
+    gripper_pos = np.clip(gripper_cmd + rng.integers(-3, 4, n), 0, 255).astype(np.float64)
+    meta = TrialMeta(
+        object_name="toothpaste",
+        protocol=Protocol.ANGLE_GOAL,
+        source="sim",
+        goal_deg=30.0,
+        approach_deg=-15.0,
+        perturb_deg=0.0,
+        phi0_deg=12.5,
+        taped=False,
+        seed=seed,
+        object={"name": "toothpaste", "shape": "box", "length_mm": 190.0, "mass_g": 120.0, "deformable": False},
+        config={"sensor": {"noise_n": 0.01}, "objects": ["toothpaste"]},
+        events={"loosen_s": 0.5, "close_cmd_s": 1.2, "rest_s": 2.0},
+    )
+    meta = dataclasses.replace(meta, **{k: v for k, v in overrides.items() if k in _META_FIELDS})
+    fields = dict(
+        meta=meta,
+        t_s=np.arange(n) * DT_S,
+        tactile=rng.normal(0.0, 1.0, (n, N_CHANNELS)),
+        alpha_deg=alpha,
+        omega_deg_s=np.gradient(alpha, DT_S),
+        gripper_pos=gripper_pos,
+        gripper_cmd=gripper_cmd,
+        width_mm=_OPEN_WIDTH_MM - _COUNTS_TO_MM * gripper_pos,
+        alpha_cam_deg=alpha_true + rng.normal(0.0, 0.5, n),
+        alpha_true_deg=alpha_true,
+        omega_true_deg_s=np.gradient(alpha_true, DT_S),
+    )
+    fields.update({k: v for k, v in overrides.items() if k in _TRIAL_FIELDS})
+    return Trial(**fields)
+
+
+def assert_trials_equal(a: Trial, b: Trial) -> None:
+    """Equal metadata and bit-equal arrays (None where either lacks a series)."""
+    assert a.meta == b.meta
+    for field in dataclasses.fields(Trial):
+        if field.name in ("meta", "extra"):
+            continue
+        x, y = getattr(a, field.name), getattr(b, field.name)
+        assert (x is None) == (y is None), f"{field.name}: {x is None=} {y is None=}"
+        if x is not None:
+            np.testing.assert_array_equal(x, y, err_msg=field.name)
+    assert a.extra.keys() == b.extra.keys()
+    for name in a.extra:
+        np.testing.assert_array_equal(a.extra[name], b.extra[name], err_msg=f"extra {name}")
