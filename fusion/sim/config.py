@@ -7,6 +7,7 @@ from typing import Any
 
 from fusion.sim.camera import CameraConfig
 from fusion.sim.gripper import GripperConfig
+from fusion.sim.physics import FrictionConfig
 from fusion.sim.tactile import TactileConfig
 
 
@@ -28,8 +29,8 @@ class ProtocolConfig:
     grip_point_jitter_mm: float = 3.0
     friction_jitter: float = 0.05
     hold_margin: float = 1.3  # the hold width grips with this multiple of F_h
-    rts_open_range: tuple[float, float] = (0.25, 0.75)  # Rotate-To-Stop opens to this share of F_h
-    weight_margin: float = 1.5  # Rotate-To-Stop keeps this multiple of the force that carries the weight
+    rts_open_range: tuple[float, float] = (0.1, 0.5)  # Rotate-To-Stop opens to this share of F_h
+    weight_margin: float = 1.15  # Rotate-To-Stop keeps this multiple of the force that carries the weight
     ag_loosen_margin: float = 1.06  # Angle-Goal loosens to this multiple of the force that holds at φ0
     rest_frames: int = 15  # consecutive still frames that count as "at rest"
     rest_omega_deg_s: float = 2.0  # "still": slower than this
@@ -40,6 +41,7 @@ class ProtocolConfig:
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
     physics_hz: float = 1200.0
+    friction: FrictionConfig = FrictionConfig()
     gripper: GripperConfig = GripperConfig()
     tactile: TactileConfig = TactileConfig()
     camera: CameraConfig = CameraConfig()

@@ -14,7 +14,7 @@ import numpy as np
 
 from fusion.control import GripAction, PaperController
 from fusion.labels import LabelKalman, label_angles
-from fusion.sim import camera
+from fusion.sim.camera import SideCamera
 from fusion.sim.config import SimConfig
 from fusion.sim.gripper import MAX_COUNT, SimGripper, counts_of
 from fusion.sim.objects import G_M_S2, ObjectSpec
@@ -63,113 +63,136 @@ def _jittered(obj: ObjectSpec, spec: TrialSpec, config: SimConfig, rng: np.rando
 
 def simulate_trial(spec: TrialSpec, config: SimConfig = SimConfig()) -> SimOutcome:
     """Run one trial of ``spec`` under ``config``; deterministic in ``spec.seed``."""
-    rng = np.random.default_rng(spec.seed)
-    p = config.protocol
-    obj = _jittered(spec.obj, spec, config, rng)
-    wrist = math.radians(p.tilt_per_perturb * spec.perturb_deg)
-    phi0 = wrist + math.radians(p.tilt_per_approach * spec.approach_deg + p.grasp_jitter_deg * rng.standard_normal())
-    sensor = TactileSensorModel(obj, config.tactile, rng)
+    episode = _Episode(spec, config)
+    reason = episode.run()
+    return _finish(episode, reason)
 
-    f_horizontal = obj.gravity_torque_max_nm / (2.0 * obj.mu_static * sensor.friction_radius_m(obj.gravity_torque_max_nm * 100))
-    f_hold = min(p.hold_margin * f_horizontal, config.gripper.force_limit_n)
-    params = PivotParams.for_object(obj, friction_radius_m=sensor.friction_radius_m(f_hold))
-    stiffness = sensor.press_stiffness_n_per_mm(f_hold)
 
-    def counts_for(force_n: float, *, round_up: bool) -> int:
-        c = counts_of(obj.thickness_mm - force_n / stiffness)
-        return int(min(max(math.ceil(c) if round_up else math.floor(c), 0), MAX_COUNT))
+class _Episode:
+    """One trial's world (object, jaws, sensor, camera) and the protocol driving it."""
 
-    hold_counts = counts_for(f_hold, round_up=True)
-    f_weight = obj.mass_kg * G_M_S2 / (2.0 * obj.mu_static)  # below this the object slides out
-    gripper = SimGripper(config.gripper, object_mm=obj.thickness_mm, press_stiffness=stiffness,
-                         start_counts=hold_counts, rng=rng)
-    state = PivotState(phi=phi0, phi0=phi0)
-    cam_filter = LabelKalman()
-    controller: PaperController | None = None
-    substeps = max(1, round(config.physics_hz / SAMPLE_RATE_HZ))
-    dt = DT_S / substeps
-    rec = _Recorder()
-    rest_omega = math.radians(p.rest_omega_deg_s)
-    events: dict[str, float] = {}
-    phase, moved_frame, still_run, reason = "hold", None, 0, ""
-    frame = 0
-    max_frames = int((p.hold_s + p.start_timeout_s + p.control_timeout_s + 4.0 + p.settle_s) * SAMPLE_RATE_HZ)
+    def __init__(self, spec: TrialSpec, config: SimConfig) -> None:
+        self.spec, self.config = spec, config
+        self.rng = rng = np.random.default_rng(spec.seed)
+        p = config.protocol
+        self.obj = obj = _jittered(spec.obj, spec, config, rng)
+        self.wrist = math.radians(p.tilt_per_perturb * spec.perturb_deg)
+        grasp = math.radians(p.tilt_per_approach * spec.approach_deg + p.grasp_jitter_deg * rng.standard_normal())
+        self.phi0 = self.wrist + grasp
+        self.sensor = TactileSensorModel(obj, config.tactile, rng)
+        # F_h: the per-jaw force that just holds the object horizontal; the hold width grips above it.
+        rho_nominal = self.sensor.friction_radius_m(config.gripper.force_limit_n)
+        self.f_horizontal = obj.gravity_torque_max_nm / (2.0 * obj.mu_static * rho_nominal)
+        self.f_hold = min(p.hold_margin * self.f_horizontal, config.gripper.force_limit_n)
+        self.f_weight = obj.mass_kg * G_M_S2 / (2.0 * obj.mu_static)  # below this it slides out
+        self.params = PivotParams.for_object(obj, friction_radius_m=self.sensor.friction_radius_m(self.f_hold),
+                                             friction=config.friction)
+        self.stiffness = self.sensor.press_stiffness_n_per_mm(self.f_hold)
+        self.gripper = SimGripper(config.gripper, object_mm=obj.thickness_mm, press_stiffness=self.stiffness,
+                                  start_counts=self._counts_for(self.f_hold), rng=rng)
+        self.state = PivotState(phi=self.phi0, phi0=self.phi0)
+        self.camera = SideCamera(config.camera, rng)
+        self.camera_filter = LabelKalman()
+        self.controller: PaperController | None = None
+        self.rec = _Recorder()
+        self.cam_deg: list[float] = []
+        self.events: dict[str, float] = {}
 
-    while frame < max_frames:
-        t = frame * DT_S
-        # -- protocol decisions at the frame rate, on what the rig would know --------------------
-        if phase == "hold" and t >= p.hold_s:
-            events["loosen_s"] = t
-            if spec.protocol is Protocol.ROTATE_TO_STOP:
-                share = rng.uniform(*p.rts_open_range)
-                keep = p.weight_margin * f_weight  # the experimenter never opens so far the object drops
-                gripper.command(counts_for(max(share * f_horizontal, keep), round_up=False), now_s=t)
-                phase = "rotate"
-            else:
-                loosen = p.ag_loosen_margin * params.holding_force(phi0)
-                gripper.command(counts_for(min(loosen, f_hold), round_up=True), now_s=t)
-                controller = PaperController(goal_deg=spec.goal_deg, start_s=t)
-                phase = "control"
-        elif phase == "control":
-            alpha_cam = cam_filter_state[0]
-            action = controller.decide(t_s=t, alpha_deg=alpha_cam, omega_deg_s=cam_filter_state[1])
-            timed_out = t - events["loosen_s"] > p.control_timeout_s
-            if action is GripAction.CLOSE or timed_out:
-                gripper.command(MAX_COUNT, now_s=t)
-                events["close_cmd_s"] = t
-                still_run = 0
-                if timed_out:
-                    events["timeout_s"] = t
-                phase = "closing"
-            elif action is GripAction.OPEN_ONE:
-                gripper.command(gripper.command_counts - 1, now_s=t)
-        # -- physics between frames ----------------------------------------------------------------
-        slipped, accel_sum = False, 0.0
+    def _counts_for(self, force_n: float) -> int:
+        """The widest jaw position (counts) that still grips with at least ``force_n``."""
+        c = counts_of(self.obj.thickness_mm - force_n / self.stiffness)
+        return int(min(max(math.ceil(c), 0), MAX_COUNT))
+
+    def run(self) -> str:
+        """Simulate to the end of the protocol; returns why the trial is invalid, or ''."""
+        p = self.config.protocol
+        substeps = max(1, round(self.config.physics_hz / SAMPLE_RATE_HZ))
+        rest_omega = math.radians(p.rest_omega_deg_s)
+        phase, moved, still, end_frame = "hold", False, 0, None
+        max_frames = int((p.hold_s + p.start_timeout_s + p.control_timeout_s + 4.0 + p.settle_s) * SAMPLE_RATE_HZ)
+        for frame in range(max_frames):
+            t = frame * DT_S
+            self._record()
+            alpha_cam, omega_cam = self._observe()
+            if phase == "hold" and t >= p.hold_s:
+                phase = self._loosen(t)
+            elif phase == "control":
+                phase = self._control(t, alpha_cam, omega_cam)
+            if self.gripper.force_n < self.f_weight:
+                return f"dropped at t={t:.2f} s: grip force {self.gripper.force_n:.2f} N cannot carry the weight"
+            # The experimenter waits for rest: `still` counts frames slower than rest_omega, once the
+            # object has moved (and, after a close command, once the jaws can have acted).
+            moved |= self.state.alpha > math.radians(0.5)
+            acting = phase != "closing" or t >= self.events["close_cmd_s"] + self.gripper.close_delay_s
+            still = still + 1 if abs(self.state.omega) <= rest_omega and acting else 0
+            if phase == "rotate" and not moved and t - self.events["loosen_s"] > p.start_timeout_s:
+                return "did not rotate after loosening"
+            if phase in ("rotate", "closing") and moved and still >= p.rest_frames:
+                rest_frame = frame + 1 - still
+                self.events["rest_s"] = rest_frame * DT_S
+                end_frame = rest_frame + int(round(p.settle_s * SAMPLE_RATE_HZ))
+                phase = "settle"
+            if phase == "settle" and frame + 1 >= end_frame:
+                return ""
+            self._advance(t, substeps)
+        return "did not come to rest in time"
+
+    def _record(self) -> None:
+        s, g = self.state, self.gripper
+        n = g.force_n
+        capacity = 2.0 * self.params.mu_static * n * self.params.friction_radius
+        tau_g = self.params.gravity_torque * math.cos(s.phi)
+        ratio = abs(tau_g) / capacity if capacity > 0 else 10.0
+        self.rec.add(s.phi, s.omega, s.accel, n, s.torque, not s.stuck, ratio, g.width_mm, g.position_counts,
+                     g.command_counts)
+
+    def _observe(self) -> tuple[float, float]:
+        """The camera frame, and the causally filtered (α deg, ω deg/s) a collection script would see."""
+        self.cam_deg.append(self.camera.measure(math.degrees(self.state.alpha)))
+        angle, rate = self.camera_filter.update(math.radians(self.cam_deg[-1] - self.cam_deg[0]))
+        return math.degrees(angle), math.degrees(rate)
+
+    def _loosen(self, t: float) -> str:
+        p = self.config.protocol
+        self.events["loosen_s"] = t
+        if self.spec.protocol is Protocol.ROTATE_TO_STOP:
+            share = self.rng.uniform(*p.rts_open_range)
+            keep = p.weight_margin * self.f_weight  # the experimenter never opens so far it drops
+            self.gripper.command(self._counts_for(max(share * self.f_horizontal, keep)), now_s=t)
+            return "rotate"
+        loosen = p.ag_loosen_margin * self.params.holding_force(self.phi0)
+        self.gripper.command(self._counts_for(min(loosen, self.f_hold)), now_s=t)
+        self.controller = PaperController(goal_deg=self.spec.goal_deg, start_s=t)
+        return "control"
+
+    def _control(self, t: float, alpha_deg: float, omega_deg_s: float) -> str:
+        action = self.controller.decide(t_s=t, alpha_deg=alpha_deg, omega_deg_s=omega_deg_s)
+        timed_out = t - self.events["loosen_s"] > self.config.protocol.control_timeout_s
+        if action is GripAction.CLOSE or timed_out:
+            self.gripper.command(MAX_COUNT, now_s=t)
+            self.events["close_cmd_s"] = t
+            if timed_out:
+                self.events["timeout_s"] = t
+            return "closing"
+        if action is GripAction.OPEN_ONE:
+            self.gripper.command(self.gripper.command_counts - 1, now_s=t)
+        return "control"
+
+    def _advance(self, t: float, substeps: int) -> None:
+        """Physics and jaws from t to t + one frame; the recorded acceleration is the frame's mean."""
+        dt = DT_S / substeps
+        accel = 0.0
         for i in range(substeps):
-            gripper.step(now_s=t + i * dt, dt=dt)
-            step(state, params, normal_force=gripper.force_n, dt=dt)
-            slipped |= not state.stuck
-            accel_sum += state.accel
-        n_force = gripper.force_n
-        if n_force < f_weight:
-            reason = f"dropped at t={t:.2f} s: grip force {n_force:.2f} N cannot carry the weight"
-            break
-        capacity = 2.0 * params.mu_static * n_force * params.friction_radius
-        tau_g = params.gravity_torque * math.cos(state.phi)
-        rec.add(state.phi, state.omega, accel_sum / substeps, n_force, state.torque, slipped,
-                abs(tau_g) / capacity if capacity > 0 else 10.0, gripper.width_mm,
-                gripper.position_counts, gripper.command_counts)
-        frame += 1
-        # -- what the camera (for the controller) and the experimenter see ------------------------
-        z = math.degrees(state.alpha) + config.camera.noise_deg * rng.standard_normal()
-        a, w = cam_filter.update(math.radians(z))
-        cam_filter_state = (math.degrees(a), math.degrees(w))
-        if moved_frame is None and state.alpha > math.radians(0.5):
-            moved_frame = frame
-        moving = abs(state.omega) > rest_omega
-        still_run = 0 if moving or phase == "closing" and t < events["close_cmd_s"] + gripper.latency_s else still_run + 1
-        if phase == "rotate" and moved_frame is None and t - events["loosen_s"] > p.start_timeout_s:
-            reason = "did not rotate after loosening"
-            break
-        if phase in ("rotate", "closing") and moved_frame is not None and still_run >= p.rest_frames:
-            rest_frame = frame - still_run
-            events["rest_s"] = rest_frame * DT_S
-            settle_end = rest_frame + int(round(p.settle_s * SAMPLE_RATE_HZ))
-            phase = "settle"
-            end_frame = settle_end
-        if phase == "settle" and frame >= end_frame:
-            break
-    else:
-        reason = "did not come to rest in time"
-
-    if phase != "settle" and not reason:
-        reason = "did not come to rest in time"
-    return _finish(spec, config, obj, rec, events, phi0, wrist, sensor, rng, reason)
+            self.gripper.step(now_s=t + i * dt, dt=dt)
+            step(self.state, self.params, normal_force=self.gripper.force_n, dt=dt)
+            accel += self.state.accel
+        self.state.accel = accel / substeps
 
 
-def _finish(spec: TrialSpec, config: SimConfig, obj: ObjectSpec, rec: _Recorder, events: dict[str, float],
-            phi0: float, wrist: float, sensor: TactileSensorModel, rng: np.random.Generator, reason: str) -> SimOutcome:
-    c = rec.columns()
+def _finish(ep: _Episode, reason: str) -> SimOutcome:
+    """Turn the recorded physics into a Trial: tactile frames, camera angles, labels, metadata."""
+    spec, config, obj, rng = ep.spec, ep.config, ep.obj, ep.rng
+    c = ep.rec.columns()
     n = len(c["phi"])
     phi, omega, accel = c["phi"], c["omega"], c["accel"]
     r = obj.grip_to_com_m
@@ -177,22 +200,22 @@ def _finish(spec: TrialSpec, config: SimConfig, obj: ObjectSpec, rec: _Recorder,
     p_ddot = r * accel[:, None] * np.stack([-np.sin(phi), -np.cos(phi)], 1) + r * omega[:, None] ** 2 * np.stack(
         [-np.cos(phi), np.sin(phi)], 1)
     load_world = obj.mass_kg * (np.array([0.0, -G_M_S2]) - p_ddot)
-    cw, sw = math.cos(wrist), math.sin(wrist)
+    cw, sw = math.cos(ep.wrist), math.sin(ep.wrist)
     load_sensor = load_world @ np.array([[cw, -sw], [sw, cw]])  # rotate world → sensor by −ψ
-    frames = sensor.frames(ContactRecord(
+    frames = ep.sensor.frames(ContactRecord(
         normal_n=c["normal"], torque_nm=c["torque"], load_n=load_sensor, omega_rad_s=omega,
         slipping=c["slipping"].astype(bool), capacity_ratio=c["capacity"],
     ))
-    alpha_true = np.degrees(phi - phi0)
-    alpha_cam = camera.observe(alpha_true, config.camera, rng)
+    alpha_true = np.degrees(phi - ep.phi0)
+    alpha_cam = np.array(ep.cam_deg) - ep.cam_deg[0]
     alpha_lbl, omega_lbl = label_angles(alpha_cam)
     t_s = np.arange(n) * DT_S + rng.uniform(-TIME_JITTER_S, TIME_JITTER_S, n)
     t_s[0] = 0.0
     meta = TrialMeta(
         object_name=obj.name, protocol=spec.protocol, source="sim", goal_deg=spec.goal_deg,
-        approach_deg=spec.approach_deg, perturb_deg=spec.perturb_deg, phi0_deg=math.degrees(phi0),
+        approach_deg=spec.approach_deg, perturb_deg=spec.perturb_deg, phi0_deg=math.degrees(ep.phi0),
         taped=spec.taped, seed=spec.seed, object=obj.to_json_dict(), config=config.to_json_dict(),
-        events={k: round(v, 6) for k, v in events.items()},
+        events={k: round(v, 6) for k, v in ep.events.items()},
     )
     trial = Trial(
         meta=meta, t_s=t_s, tactile=frames, alpha_deg=alpha_lbl, omega_deg_s=omega_lbl,

@@ -3,7 +3,13 @@
 Counts run 0 (open, 85 mm) … 255 (closed), 0.33 mm each. A command takes effect after a latency
 (the driver, the bus and the gripper's own controller); the jaws then move with a trapezoidal
 speed profile and stall where the grip force reaches the force limit. The grip force follows
-from how far the jaws press into the object through pad and object compliance.
+from how far the jaws press into the object through pad and object compliance. Pressing into an
+object is slower than free travel: the servo's force regulation lets the grip force rise by at
+most ``force_rate_n_s``; releasing is immediate. A command that closes the jaws waits a further
+``close_dead_time_s`` before the servo acts (re-gripping a held object). The paper gives only the
+whole close pipeline, ≈ 0.83 s from close command to object at rest; the dead time and force rate
+are chosen to reproduce it (``pivot sim check`` measures it), the opening latency is kept short
+so that Rotate-To-Stop motion starts promptly, as in the paper's sections figure.
 """
 
 from __future__ import annotations
@@ -33,11 +39,14 @@ def counts_of(width_mm: float) -> float:
 class GripperConfig:
     """Servo constants. Latency s (mean, and spread per trial), speed mm/s, acceleration mm/s², force N."""
 
-    latency_s: float = 0.66
-    latency_jitter_s: float = 0.06
+    latency_s: float = 0.08
+    latency_jitter_s: float = 0.02
+    close_dead_time_s: float = 0.55
+    close_dead_time_jitter_s: float = 0.06
     speed_mm_s: float = 20.0
-    accel_mm_s2: float = 40.0
+    accel_mm_s2: float = 200.0
     force_limit_n: float = 20.0
+    force_rate_n_s: float = 4.0
 
 
 class SimGripper:
@@ -49,6 +58,7 @@ class SimGripper:
         self._object_mm = object_mm
         self._stiffness = press_stiffness
         self.latency_s = max(0.0, config.latency_s + config.latency_jitter_s * rng.standard_normal())
+        self.close_dead_time_s = max(0.0, config.close_dead_time_s + config.close_dead_time_jitter_s * rng.standard_normal())
         self.command_counts = start_counts
         self._target_mm = width_of(start_counts)
         self.width_mm = self._target_mm
@@ -61,21 +71,30 @@ class SimGripper:
         return self._stiffness * max(0.0, self._object_mm - self.width_mm)
 
     @property
+    def close_delay_s(self) -> float:
+        """How long a closing command takes to reach the servo, s."""
+        return self.latency_s + self.close_dead_time_s
+
+    @property
     def position_counts(self) -> int:
         return int(round(min(max(counts_of(self.width_mm), 0.0), MAX_COUNT)))
 
     def command(self, counts: int, *, now_s: float) -> None:
-        """Ask for a position; it reaches the servo ``latency_s`` later."""
+        """Ask for a position; it reaches the servo ``latency_s`` later (closing: plus the dead time)."""
         counts = int(min(max(counts, 0), MAX_COUNT))
+        delay = self.close_delay_s if counts > self.command_counts else self.latency_s
         self.command_counts = counts
-        self._pending.append((now_s + self.latency_s, counts))
+        self._pending.append((now_s + delay, counts))
 
     def step(self, *, now_s: float, dt: float) -> None:
         while self._pending and self._pending[0][0] <= now_s:
             self._target_mm = width_of(self._pending.popleft()[1])
         gap = self._target_mm - self.width_mm
         # Trapezoidal profile: the speed that still lets the jaws stop at the target.
-        wanted = math.copysign(min(self.config.speed_mm_s, math.sqrt(2 * self.config.accel_mm_s2 * abs(gap))), gap)
+        top = self.config.speed_mm_s
+        if gap < 0 and self.force_n > 0:
+            top = min(top, self.config.force_rate_n_s / self._stiffness)
+        wanted = math.copysign(min(top, math.sqrt(2 * self.config.accel_mm_s2 * abs(gap))), gap)
         closing_blocked = wanted < 0 and self.force_n >= self.config.force_limit_n
         if closing_blocked:
             wanted = 0.0

@@ -5,10 +5,10 @@
 φ is the long axis' angle below horizontal (rad), α = φ − φ0 the relative angle. The two pads hold
 the object by friction: it sticks while |m·g·r_c·cos φ| ≤ 2·μ_s·N·ρ and slips with
 τ_f = 2·μ(ω)·N·ρ·sign ω + c·ω otherwise (ρ the footprint's effective friction radius, m; N the
-normal force of each jaw, N). Silicone pads are velocity-strengthening: μ(ω) rises from μ_k at
-slip onset toward μ_fast = ``strengthening``·μ_s with speed (rate ``omega_c``). That is what lets
-a slightly loosened grip creep the object round slowly (the paper's Angle-Goal collection), while
-a wide opening still lets it swing at hundreds of °/s. Relative angles stay in [0, π]: past that the object would strike the
+normal force of each jaw, N). Silicone pads are velocity-strengthening, as rubber is at low
+sliding rates: from μ_k at slip onset μ(ω) rises toward ``strengthening``·μ_s (rate ``omega_c``).
+That lets a slightly loosened grip creep the object round at a controllable speed (the paper's
+Angle-Goal collection), while a wide opening still swings it at hundreds of °/s (Rotate-To-Stop). Relative angles stay in [0, π]: past that the object would strike the
 gripper body, which we model as an inelastic stop.
 """
 
@@ -19,7 +19,16 @@ import math
 
 from fusion.sim.objects import G_M_S2, ObjectSpec
 
-VISCOUS_NMS_PER_RAD = 2e-5  # small rate-proportional loss in the contact, N·m·s/rad
+
+
+@dataclasses.dataclass(frozen=True)
+class FrictionConfig:
+    """Slip friction's rate dependence, shared by every object (rates rad/s), and a small
+    rate-proportional loss in the contact (N·m·s/rad)."""
+
+    strengthening: float = 1.7
+    omega_c: float = 0.5
+    viscous: float = 2e-5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,23 +40,23 @@ class PivotParams:
     friction_radius: float
     mu_static: float
     mu_kinetic: float
-    viscous: float = VISCOUS_NMS_PER_RAD
-    strengthening: float = 1.3
-    omega_c: float = 0.5  # rad/s
+    friction: FrictionConfig = FrictionConfig()
 
     def mu_slip(self, omega: float) -> float:
         """Sliding friction coefficient at rate ω (rad/s)."""
-        fast = self.strengthening * self.mu_static
-        return self.mu_kinetic + (fast - self.mu_kinetic) * (1.0 - math.exp(-abs(omega) / self.omega_c))
+        f = self.friction
+        rise = 1.0 - math.exp(-abs(omega) / f.omega_c)
+        return self.mu_kinetic + (f.strengthening * self.mu_static - self.mu_kinetic) * rise
 
     @classmethod
-    def for_object(cls, obj: ObjectSpec, *, friction_radius_m: float) -> PivotParams:
+    def for_object(cls, obj: ObjectSpec, *, friction_radius_m: float, friction: FrictionConfig) -> PivotParams:
         return cls(
             inertia=obj.inertia_kg_m2,
             gravity_torque=obj.mass_kg * G_M_S2 * obj.grip_to_com_m,
             friction_radius=friction_radius_m,
             mu_static=obj.mu_static,
             mu_kinetic=obj.mu_kinetic,
+            friction=friction,
         )
 
     def holding_force(self, phi: float) -> float:
@@ -89,7 +98,7 @@ def step(state: PivotState, params: PivotParams, *, normal_force: float, dt: flo
         return
     kinetic = 2.0 * params.mu_slip(state.omega) * normal_force * params.friction_radius
     direction = math.copysign(1.0, state.omega) if state.omega != 0.0 else math.copysign(1.0, tau_g)
-    tau_f = direction * kinetic + params.viscous * state.omega
+    tau_f = direction * kinetic + params.friction.viscous * state.omega
     omega = state.omega + (tau_g - tau_f) / params.inertia * dt
     if omega * direction <= 0.0 and abs(tau_g) <= capacity:
         state.omega, state.accel, state.stuck, state.torque = 0.0, -state.omega / dt, True, tau_g

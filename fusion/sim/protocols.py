@@ -58,6 +58,15 @@ def paper_grid(objects: list[ObjectSpec], protocols: list[Protocol], *, seed: in
     ]
 
 
+def experiment_grid(objects: list[ObjectSpec], *, seed: int) -> list[TrialSpec]:
+    """The paper's controller experiments: approach × perturbation × goal per object, bare surface."""
+    cells = list(itertools.product(objects, EXPERIMENT_APPROACH_DEG, EXPERIMENT_PERTURB_DEG, EXPERIMENT_GOALS_DEG))
+    return [
+        TrialSpec(obj=o, protocol=Protocol.ANGLE_GOAL, approach_deg=a, perturb_deg=q, goal_deg=g, taped=False, seed=s)
+        for (o, a, q, g), s in zip(cells, _trial_seeds(seed, len(cells)))
+    ]
+
+
 def sampled_trials(objects: list[ObjectSpec], protocols: list[Protocol], *, n_trials: int, seed: int) -> list[TrialSpec]:
     """``n_trials`` in all, spread round-robin over objects × protocols, each a random grid cell and tape."""
     rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(2)[1])

@@ -1,0 +1,92 @@
+"""Simulate many trials into a data set folder: trial files plus a manifest, in parallel.
+
+Each trial's randomness comes from its own seed (drawn from the run's seed), so the files are the
+same whatever the number of workers. Files are written as trials finish, each atomically; the
+manifest, written last, also lists the invalid trials (the paper filtered those) and why.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from fusion.dataset import MANIFEST_NAME, ManifestEntry, trial_paths, write_manifest
+from fusion.sim.config import SimConfig
+from fusion.sim.episode import SimOutcome, simulate_trial
+from fusion.sim.protocols import TrialSpec
+from fusion.trialfile import write_trial
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectionReport:
+    """What a run produced: the manifest entries of valid trials and the invalid ones' reasons."""
+
+    entries: list[ManifestEntry]
+    invalid: list[dict[str, Any]]
+
+    def rows(self) -> list[dict[str, Any]]:
+        """Counts per (object, protocol) for the results table."""
+        counts: dict[tuple[str, str], list[int]] = {}
+        for e in self.entries:
+            counts.setdefault((e.object_name, e.protocol), [0, 0])[0] += 1
+        for bad in self.invalid:
+            counts.setdefault((bad["object"], bad["protocol"]), [0, 0])[1] += 1
+        return [{"object": o, "protocol": p, "n_valid": v, "n_invalid": i} for (o, p), (v, i) in sorted(counts.items())]
+
+
+def trial_file_name(index: int, spec: TrialSpec) -> str:
+    return f"{index:05d}_{spec.obj.name}_{spec.protocol.value}.parquet"
+
+
+def simulate_many(specs: Sequence[TrialSpec], *, config: SimConfig, workers: int = 1,
+                  progress: bool = True, desc: str = "simulating") -> Iterator[tuple[int, SimOutcome]]:
+    """(index, outcome) per spec, in spec order, using ``workers`` processes."""
+    bar = tqdm(total=len(specs), desc=desc, unit="trial", disable=not progress, leave=False)
+    try:
+        if workers <= 1:
+            for i, spec in enumerate(specs):
+                yield i, simulate_trial(spec, config)
+                bar.update()
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                chunk = max(1, len(specs) // (workers * 8))
+                for i, outcome in enumerate(pool.map(simulate_trial, specs, [config] * len(specs), chunksize=chunk)):
+                    yield i, outcome
+                    bar.update()
+    finally:
+        bar.close()
+
+
+def collect(specs: Sequence[TrialSpec], out_dir: Path, *, config: SimConfig, workers: int = 1,
+            progress: bool = True, run_config: dict[str, Any], overwrite: bool = False) -> CollectionReport:
+    """Simulate ``specs`` and write the valid trials and a manifest into ``out_dir``."""
+    out_dir = Path(out_dir)
+    _prepare(out_dir, overwrite=overwrite)
+    entries, invalid = [], []
+    for i, outcome in simulate_many(specs, config=config, workers=workers, progress=progress):
+        spec = specs[i]
+        if outcome.valid:
+            name = trial_file_name(i, spec)
+            write_trial(outcome.trial, out_dir / name)
+            entries.append(ManifestEntry.from_trial(outcome.trial, name))
+        else:
+            invalid.append({"index": i, "object": spec.obj.name, "protocol": spec.protocol.value,
+                            "seed": spec.seed, "reason": outcome.reason})
+    write_manifest(out_dir, entries, config={**run_config, "sim": config.to_json_dict(), "invalid": invalid},
+                   created_by="pivot simulate")
+    return CollectionReport(entries=entries, invalid=invalid)
+
+
+def _prepare(out_dir: Path, *, overwrite: bool) -> None:
+    if (out_dir / MANIFEST_NAME).exists() or any(out_dir.glob("*.parquet")):
+        if not overwrite:
+            raise FileExistsError(f"{out_dir} already holds a data set; choose another --out or pass --overwrite")
+        for path in trial_paths(out_dir):
+            path.unlink()
+        (out_dir / MANIFEST_NAME).unlink(missing_ok=True)
+    out_dir.mkdir(parents=True, exist_ok=True)
