@@ -90,7 +90,8 @@ class _Episode:
         self.stiffness = self.sensor.press_stiffness_n_per_mm(self.f_hold)
         self.gripper = SimGripper(config.gripper, object_mm=obj.thickness_mm, press_stiffness=self.stiffness,
                                   start_counts=self._counts_for(self.f_hold), rng=rng)
-        self.state = PivotState(phi=self.phi0, phi0=self.phi0)
+        self.state = PivotState(phi=self.phi0, phi0=self.phi0,
+                                torque=self.params.gravity_torque * math.cos(self.phi0))  # held still
         self.camera = SideCamera(config.camera, rng)
         self.camera_filter = LabelKalman()
         self.controller: PaperController | None = None

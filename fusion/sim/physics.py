@@ -27,7 +27,7 @@ class FrictionConfig:
     rate-proportional loss in the contact (N·m·s/rad)."""
 
     strengthening: float = 1.7
-    omega_c: float = 0.5
+    omega_c: float = 1.0
     viscous: float = 2e-5
 
 

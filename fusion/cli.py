@@ -1,0 +1,182 @@
+"""The ``pivot`` command line. Each subcommand is a thin shell over the package's functions."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from fusion.results import format_table, write_results
+from fusion.trial import Protocol
+
+PROTOCOL_CHOICES = {"rotate-to-stop": [Protocol.ROTATE_TO_STOP], "angle-goal": [Protocol.ANGLE_GOAL],
+                    "both": [Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL]}
+
+
+def _column(text: str) -> int | str:
+    """A CSV column by 0-based position (negative counts from the end) or by header name."""
+    try:
+        return int(text)
+    except ValueError:
+        return text
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _add_objects(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--objects", default="all", help="'all' or comma-separated names (default: all)")
+    p.add_argument("--object-file", type=Path, help="TOML file of [[object]] tables (see fusion/sim/objects.py)")
+
+
+def _add_run(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seed", type=int, default=0, help="same seed, same result (default: 0)")
+    p.add_argument("--workers", type=_positive, default=1, help="processes to simulate with (default: 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _objects(args: argparse.Namespace):
+    from fusion.sim.objects import load_objects, select_objects
+
+    extra = load_objects(args.object_file) if args.object_file else []
+    return select_objects(args.objects, extra=extra)
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from fusion.sim import SimConfig, collect, paper_grid, sampled_trials
+    from fusion.sim.objects import describe
+
+    objects = _objects(args)
+    if args.list_objects:
+        print(format_table([describe(o) for o in objects]))
+        return 0
+    if args.out is None:
+        raise ValueError("--out DIR is required (where the trial files and manifest go)")
+    protocols = PROTOCOL_CHOICES[args.protocol]
+    if args.paper_grid:
+        specs = paper_grid(objects, protocols, seed=args.seed)
+    else:
+        specs = sampled_trials(objects, protocols, n_trials=args.trials, seed=args.seed)
+    run_config = {"seed": args.seed, "objects": [o.name for o in objects], "protocols": [p.value for p in protocols],
+                  "paper_grid": args.paper_grid, "n_requested": len(specs)}
+    start = time.perf_counter()
+    report = collect(specs, args.out, config=SimConfig(), workers=args.workers, progress=not args.no_progress,
+                     run_config=run_config, overwrite=args.overwrite)
+    elapsed = time.perf_counter() - start
+    rows = report.rows()
+    print(format_table(rows))
+    print(f"\n{len(report.entries)} valid, {len(report.invalid)} invalid trials in {elapsed:.1f} s "
+          f"({len(specs) / elapsed:.1f} trials/s) -> {args.out}")
+    if args.json:
+        write_results(args.json, "simulate", {**run_config, "elapsed_s": elapsed, "out": str(args.out)}, rows)
+    return 0
+
+
+def cmd_sim_check(args: argparse.Namespace) -> int:
+    from fusion.sim.check import run_check
+
+    rows = run_check(_objects(args), n_trials=args.trials, seed=args.seed, workers=args.workers,
+                     progress=not args.no_progress)
+    print(format_table(rows, ["metric", "object", "value", "target"]))
+    if args.json:
+        write_results(args.json, "sim-check", {"trials": args.trials, "seed": args.seed, "objects": args.objects}, rows)
+    return 0
+
+
+def cmd_dataset_import(args: argparse.Namespace) -> int:
+    from fusion.dataset import import_csv
+
+    written = import_csv(args.src, args.out, angle_column=args.angle_column, omega_column=args.omega_column,
+                         object_name=args.object)
+    print(f"imported {len(written)} trial(s) into {args.out}")
+    return 0
+
+
+def cmd_dataset_info(args: argparse.Namespace) -> int:
+    from fusion.dataset import summarize
+
+    rows = summarize(args.dir)
+    print(format_table(rows))
+    if args.json:
+        write_results(args.json, "dataset-info", {"dir": str(args.dir)}, rows)
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from fusion.plotting import plot_trial
+    from fusion.trialfile import read_trial
+
+    out = args.out or Path(args.trial).with_suffix(".png")
+    print(f"plot written to {plot_trial(read_trial(args.trial), out)}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="pivot", description="In-hand gravitational pivoting with tactile sensing.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("simulate", help="simulate trials into a data set folder",
+                       description="Simulate pivoting trials (Parquet files plus manifest.json) with the paper's protocols.")
+    p.add_argument("--out", type=Path, help="output folder")
+    _add_objects(p)
+    p.add_argument("--protocol", choices=sorted(PROTOCOL_CHOICES), default="both", help="(default: both)")
+    how_many = p.add_mutually_exclusive_group()
+    how_many.add_argument("--trials", type=_positive, default=40, help="total trials, spread over objects and protocols (default: 40)")
+    how_many.add_argument("--paper-grid", action="store_true", help="the paper's whole collection grid instead")
+    p.add_argument("--list-objects", action="store_true", help="print the object library and exit")
+    p.add_argument("--overwrite", action="store_true", help="replace a data set already in --out")
+    p.add_argument("--json", type=Path, help="write the counts as results JSON ('-' for stdout)")
+    _add_run(p)
+    p.set_defaults(func=cmd_simulate)
+
+    sim = sub.add_parser("sim", help="simulator tools").add_subparsers(dest="sim_command", required=True, metavar="COMMAND")
+    p = sim.add_parser("check", help="measure the simulator against the paper's magnitudes",
+                       description="Simulate a fresh set of trials and compare peak speeds, the close delay, section "
+                                   "lengths, the Oracle controller and single-frame observability with the paper.")
+    _add_objects(p)
+    p.add_argument("--trials", type=_positive, default=300, help="trials to measure on (default: 300)")
+    p.add_argument("--json", type=Path, help="write the rows as results JSON ('-' for stdout)")
+    _add_run(p)
+    p.set_defaults(func=cmd_sim_check)
+
+    ds = sub.add_parser("dataset", help="data set tools").add_subparsers(dest="dataset_command", required=True, metavar="COMMAND")
+    p = ds.add_parser("import-csv", help="import the published data set's CSV files",
+                      description="One CSV per trial: the 142 tactile channels, then 7 label columns "
+                                  "(angle 5th from the end, angular velocity last).")
+    p.add_argument("src", type=Path, help="a CSV file or a folder of them")
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--angle-column", type=_column, default=-5, help="angle column: index or header name (default: -5)")
+    p.add_argument("--omega-column", type=_column, default=-1, help="angular velocity column (default: -1)")
+    p.add_argument("--object", help="object name for every file (default: the file name up to its first '_')")
+    p.set_defaults(func=cmd_dataset_import)
+    p = ds.add_parser("info", help="counts, durations and label ranges of a data set")
+    p.add_argument("dir", type=Path)
+    p.add_argument("--json", type=Path, help="write the rows as results JSON ('-' for stdout)")
+    p.set_defaults(func=cmd_dataset_info)
+
+    p = sub.add_parser("plot", help="plot one trial file (α, ω, gripper, tactile; sections shaded)")
+    p.add_argument("trial", type=Path)
+    p.add_argument("--out", type=Path, help="PNG to write (default: beside the trial)")
+    p.set_defaults(func=cmd_plot)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, OSError) as err:  # TrialFileError and DatasetError are ValueErrors
+        print(f"pivot: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("pivot: interrupted; files already written are complete", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,67 @@
+"""Plots people would rather look at than read: one trial's angle, rate, gripper and tactile signals."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first)
+
+from fusion import channels  # noqa: E402
+from fusion.timing import Section, section_slices  # noqa: E402
+from fusion.trial import Trial  # noqa: E402
+
+SECTION_COLOURS = {Section.IS: "tab:red", Section.DR: "tab:green", Section.SS: "tab:blue"}
+TACTILE_SHOWN = ("s0_gfZ", "s1_gfZ", "s0_gtZ", "s0_p0_dX", "s0_p4_fY")
+
+
+def plot_trial(trial: Trial, out: Path) -> Path:
+    """α/ω (truth, labels, camera), gripper position and a few tactile channels, IS/DR/SS shaded."""
+    t = trial.t_s
+    fig, axes = plt.subplots(4, 1, figsize=(10, 10), sharex=True, constrained_layout=True)
+    alpha, omega = trial.relative_labels()
+    ax = axes[0]
+    if trial.alpha_cam_deg is not None:
+        ax.plot(t, trial.alpha_cam_deg, ".", ms=2, color="0.6", label="camera (raw)")
+    if trial.alpha_true_deg is not None:
+        ax.plot(t, trial.alpha_true_deg, color="k", lw=1.2, label="truth")
+    ax.plot(t, alpha, color="tab:orange", lw=1, label="label (paper's filter)")
+    if trial.meta.goal_deg is not None:
+        ax.axhline(trial.meta.goal_deg, color="tab:purple", ls="--", lw=1, label=f"goal {trial.meta.goal_deg:g}°")
+    ax.set_ylabel("α (deg)")
+    ax.legend(loc="upper left", fontsize=8)
+    ax = axes[1]
+    if trial.omega_true_deg_s is not None:
+        ax.plot(t, trial.omega_true_deg_s, color="k", lw=1.2, label="truth")
+    ax.plot(t, omega, color="tab:orange", lw=1, label="label")
+    ax.set_ylabel("ω (deg/s)")
+    ax.legend(loc="upper left", fontsize=8)
+    ax = axes[2]
+    if trial.gripper_pos is not None:
+        ax.step(t, trial.gripper_cmd, where="post", color="tab:purple", lw=1, label="command")
+        ax.plot(t, trial.gripper_pos, color="tab:brown", lw=1, label="position")
+        ax.legend(loc="upper left", fontsize=8)
+    ax.set_ylabel("gripper (counts)")
+    ax = axes[3]
+    for name in TACTILE_SHOWN:
+        ax.plot(t, trial.tactile[:, channels.index(name)], lw=0.8, label=name)
+    ax.set_ylabel("tactile (N, N·mm, mm)")
+    ax.set_xlabel("time (s)")
+    ax.legend(loc="upper left", fontsize=8, ncol=len(TACTILE_SHOWN))
+    if trial.n_samples > 90:
+        for section, sl in section_slices(trial.n_samples).items():
+            for a in axes:
+                a.axvspan(t[sl.start], t[sl.stop - 1], color=SECTION_COLOURS[section], alpha=0.08, lw=0)
+            axes[0].text((t[sl.start] + t[sl.stop - 1]) / 2, 1.01, section.value, ha="center",
+                         transform=axes[0].get_xaxis_transform(), fontsize=9)
+    m = trial.meta
+    title = f"{m.object_name} · {m.protocol.value}" + (f" · goal {m.goal_deg:g}°" if m.goal_deg is not None else "")
+    title += f" · {m.source}" + (f" · seed {m.seed}" if m.seed is not None else "")
+    fig.suptitle(title)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
