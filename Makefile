@@ -19,10 +19,9 @@ $(STAMP): $(BIN)/python pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/pivot simulate --objects toothpaste --protocol angle-goal --trials 1 --seed 7 --out $(DEMO)/trials
+	$(BIN)/pivot simulate --objects toothpaste --protocol angle-goal --trials 1 --seed 7 --out $(DEMO)/trials --overwrite
 	$(BIN)/pivot dataset info $(DEMO)/trials
-	$(BIN)/pivot plot $(DEMO)/trials/$$(ls $(DEMO)/trials | grep parquet | head -n 1) --out $(DEMO)/trial.png
-	@echo "plot written to $(DEMO)/trial.png"
+	$(BIN)/pivot plot $(DEMO)/trials/00000_toothpaste_angle-goal.parquet --out $(DEMO)/trial.png
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

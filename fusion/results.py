@@ -35,10 +35,12 @@ def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[str] | None =
         return "(no rows)"
     columns = list(columns or rows[0].keys())
     cells = [[_cell(row.get(c)) for c in columns] for row in rows]
+    numeric = [[isinstance(row.get(c), (int, float)) and not isinstance(row.get(c), bool) for c in columns] for row in rows]
     widths = [max(len(c), *(len(r[i]) for r in cells)) for i, c in enumerate(columns)]
     line = "  ".join(c.ljust(w) for c, w in zip(columns, widths))
     rule = "  ".join("-" * w for w in widths)
-    body = ["  ".join(v.rjust(w) if _numeric(v) else v.ljust(w) for v, w in zip(r, widths)) for r in cells]
+    body = ["  ".join(v.rjust(w) if num else v.ljust(w) for v, num, w in zip(r, nums, widths))
+            for r, nums in zip(cells, numeric)]
     return "\n".join([line, rule, *body])
 
 
@@ -52,14 +54,6 @@ def _cell(value: Any) -> str:
             return "nan"
         return f"{value:.3g}" if abs(value) < 1e-2 and value != 0 else f"{value:.3f}".rstrip("0").rstrip(".")
     return str(value)
-
-
-def _numeric(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 def _jsonable(value: Any) -> Any:

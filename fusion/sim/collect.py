@@ -2,7 +2,8 @@
 
 Each trial's randomness comes from its own seed (drawn from the run's seed), so the files are the
 same whatever the number of workers. Files are written as trials finish, each atomically; the
-manifest, written last, also lists the invalid trials (the paper filtered those) and why.
+manifest, written last (also when the run is interrupted, then with ``"complete": false``), lists
+the invalid trials too (the paper filtered those) and why.
 """
 
 from __future__ import annotations
@@ -67,18 +68,21 @@ def collect(specs: Sequence[TrialSpec], out_dir: Path, *, config: SimConfig, wor
     """Simulate ``specs`` and write the valid trials and a manifest into ``out_dir``."""
     out_dir = Path(out_dir)
     _prepare(out_dir, overwrite=overwrite)
-    entries, invalid = [], []
-    for i, outcome in simulate_many(specs, config=config, workers=workers, progress=progress):
-        spec = specs[i]
-        if outcome.valid:
-            name = trial_file_name(i, spec)
-            write_trial(outcome.trial, out_dir / name)
-            entries.append(ManifestEntry.from_trial(outcome.trial, name))
-        else:
-            invalid.append({"index": i, "object": spec.obj.name, "protocol": spec.protocol.value,
-                            "seed": spec.seed, "reason": outcome.reason})
-    write_manifest(out_dir, entries, config={**run_config, "sim": config.to_json_dict(), "invalid": invalid},
-                   created_by="pivot simulate")
+    entries, invalid, complete = [], [], False
+    try:
+        for i, outcome in simulate_many(specs, config=config, workers=workers, progress=progress):
+            spec = specs[i]
+            if outcome.valid:
+                name = trial_file_name(i, spec)
+                write_trial(outcome.trial, out_dir / name)
+                entries.append(ManifestEntry.from_trial(outcome.trial, name))
+            else:
+                invalid.append({"index": i, "object": spec.obj.name, "protocol": spec.protocol.value,
+                                "seed": spec.seed, "reason": outcome.reason})
+        complete = True
+    finally:  # an interrupted run still lists what it wrote
+        write_manifest(out_dir, entries, created_by="pivot simulate", config={
+            **run_config, "complete": complete, "sim": config.to_json_dict(), "invalid": invalid})
     return CollectionReport(entries=entries, invalid=invalid)
 
 

@@ -41,7 +41,7 @@ class GripperConfig:
 
     latency_s: float = 0.08
     latency_jitter_s: float = 0.02
-    close_dead_time_s: float = 0.55
+    close_dead_time_s: float = 0.60
     close_dead_time_jitter_s: float = 0.06
     speed_mm_s: float = 20.0
     accel_mm_s2: float = 200.0

@@ -16,6 +16,7 @@ x axis is mirrored. Forces N, displacements mm, torques N·mm.
 from __future__ import annotations
 
 import dataclasses
+import zlib
 
 import numpy as np
 from scipy.signal import lfilter
@@ -51,8 +52,9 @@ class TactileConfig:
     pillar_kt_n_per_mm: float = 0.25
     pillar_travel_mm: float = 3.0
     contact_threshold_n: float = 0.08
-    surface_rough_mm: float = 0.05
-    textured_rough_mm: float = 0.12
+    surface_rough_mm: float = 0.10
+    textured_rough_mm: float = 0.20
+    regrasp_rough_mm: float = 0.03
     tilt_mm_per_mm: float = 0.01
     share_jitter: float = 0.04
     incipient_from: float = 0.6  # |τ|/capacity where the outer pillars start to saturate
@@ -75,14 +77,18 @@ class TactileConfig:
 
 
 class Contact:
-    """One pad's footprint on the object: per-pillar surface gaps (mm) and the load they share."""
+    """One pad's footprint on the object: per-pillar surface gaps (mm) and the load they share.
+
+    The gaps are the object's own surface (fixed per object and face: a warped carton, a moulding
+    seam), a little regrasp variation, and a per-trial tilt of the face against the pad.
+    """
 
     def __init__(self, obj: ObjectSpec, config: TactileConfig, rng: np.random.Generator, *, mirrored: bool) -> None:
         x = PILLAR_XY_MM[:, 0] * (-1.0 if mirrored else 1.0)
         rough = config.textured_rough_mm if obj.textured else config.surface_rough_mm
-        gaps = rough * rng.standard_normal(N_PILLARS) + config.tilt_mm_per_mm * (
-            rng.standard_normal() * x + rng.standard_normal() * PILLAR_XY_MM[:, 1]
-        )
+        face = np.random.default_rng([zlib.crc32(obj.name.encode()), int(mirrored)])
+        gaps = rough * face.standard_normal(N_PILLARS) + config.regrasp_rough_mm * rng.standard_normal(N_PILLARS)
+        gaps += config.tilt_mm_per_mm * (rng.standard_normal() * x + rng.standard_normal() * PILLAR_XY_MM[:, 1])
         if obj.shape is Shape.CYLINDER:  # the surface curves away from the middle column
             gaps += x**2 / (2.0 * obj.radius_mm)
         self.gaps_mm = gaps - gaps.min()
