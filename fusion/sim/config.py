@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 from typing import Any
 
 from fusion.sim.camera import CameraConfig
@@ -48,4 +49,5 @@ class SimConfig:
     protocol: ProtocolConfig = ProtocolConfig()
 
     def to_json_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """Plain JSON types (tuples become lists), so a trial's metadata survives its file unchanged."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))

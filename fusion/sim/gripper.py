@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections import deque
+import heapq
 
 import numpy as np
 
@@ -63,7 +63,8 @@ class SimGripper:
         self._target_mm = width_of(start_counts)
         self.width_mm = self._target_mm
         self._speed = 0.0
-        self._pending: deque[tuple[float, int]] = deque()
+        self._sent = 0
+        self._pending: list[tuple[float, int, int]] = []  # (arrival s, order, counts), a heap
 
     @property
     def force_n(self) -> float:
@@ -84,25 +85,28 @@ class SimGripper:
         counts = int(min(max(counts, 0), MAX_COUNT))
         delay = self.close_delay_s if counts > self.command_counts else self.latency_s
         self.command_counts = counts
-        self._pending.append((now_s + delay, counts))
+        heapq.heappush(self._pending, (now_s + delay, self._sent, counts))
+        self._sent += 1
 
     def step(self, *, now_s: float, dt: float) -> None:
-        while self._pending and self._pending[0][0] <= now_s:
-            self._target_mm = width_of(self._pending.popleft()[1])
+        while self._pending and self._pending[0][0] <= now_s:  # in order of arrival at the servo
+            self._target_mm = width_of(heapq.heappop(self._pending)[2])
         gap = self._target_mm - self.width_mm
-        # Trapezoidal profile: the speed that still lets the jaws stop at the target.
+        pressing = gap < 0 and self.force_n > 0
+        if pressing and self.force_n >= self.config.force_limit_n:  # stalled on the object
+            self._speed = 0.0
+            return
         top = self.config.speed_mm_s
-        if gap < 0 and self.force_n > 0:
+        if pressing:
             top = min(top, self.config.force_rate_n_s / self._stiffness)
+        # Trapezoidal profile: the speed that still lets the jaws stop at the target.
         wanted = math.copysign(min(top, math.sqrt(2 * self.config.accel_mm_s2 * abs(gap))), gap)
-        closing_blocked = wanted < 0 and self.force_n >= self.config.force_limit_n
-        if closing_blocked:
-            wanted = 0.0
         dv = self.config.accel_mm_s2 * dt
         self._speed = min(max(wanted, self._speed - dv), self._speed + dv)
-        if closing_blocked:
-            self._speed = max(self._speed, 0.0)
+        if pressing:  # force regulation overrides the ramp: the force never rises faster than the rate
+            self._speed = max(self._speed, -top)
         move = self._speed * dt
-        self.width_mm += move if abs(move) < abs(gap) else gap
         if abs(move) >= abs(gap):
-            self._speed = 0.0
+            self.width_mm, self._speed = self._target_mm, 0.0
+        else:
+            self.width_mm += move

@@ -36,6 +36,10 @@ TAPE_MU_STATIC = 0.80
 TAPE_MU_KINETIC = 0.62
 
 
+_POSITIVE_FIELDS = ("length_mm", "mass_g", "grip_to_com_mm", "mu_static", "mu_kinetic", "width_mm", "depth_mm",
+                    "radius_mm", "stiffness_n_per_mm")
+
+
 class Shape(enum.Enum):
     BOX = "box"
     CYLINDER = "cylinder"
@@ -66,9 +70,14 @@ class ObjectSpec:
             raise ValueError(f"{where}: a box needs width_mm and depth_mm")
         if self.shape is Shape.CYLINDER and self.radius_mm is None:
             raise ValueError(f"{where}: a cylinder needs radius_mm")
-        for field in ("length_mm", "mass_g", "grip_to_com_mm", "mu_static", "mu_kinetic"):
-            if not getattr(self, field) > 0:
-                raise ValueError(f"{where}: {field} must be positive, got {getattr(self, field)}")
+        for field in _POSITIVE_FIELDS:
+            value = getattr(self, field)
+            if value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"{where}: {field} must be a number, got {value!r}")
+            if not value > 0:
+                raise ValueError(f"{where}: {field} must be positive, got {value}")
         if self.mu_kinetic > self.mu_static:
             raise ValueError(f"{where}: mu_kinetic ({self.mu_kinetic}) must not exceed mu_static ({self.mu_static})")
         if self.grip_to_com_mm >= self.length_mm / 2:
@@ -134,7 +143,10 @@ class ObjectSpec:
         missing = [f for f in ("name", "length_mm", "mass_g", "grip_to_com_mm", "mu_static", "mu_kinetic") if f not in d]
         if missing:
             raise ValueError(f"{source}object {name!r}: missing field(s) {missing}")
-        return cls(**{**d, "shape": shape})
+        try:
+            return cls(**{**d, "shape": shape})
+        except ValueError as err:
+            raise ValueError(f"{source}{err}") from None
 
 
 def load_objects(path: Path) -> list[ObjectSpec]:

@@ -1,0 +1,157 @@
+"""The ``pivot`` command line, run in-process through ``fusion.cli.main`` in a temporary folder."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from fusion.cli import main
+from fusion.dataset import MANIFEST_NAME, read_manifest
+
+PAPER_NAMES = ["toothpaste", "earbud", "breadboard", "magnet", "deodorant", "spray2", "shampoo", "spray1",
+               "pill", "toothbrush"]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _results(path: Path, kind: str) -> list[dict]:
+    doc = json.loads(path.read_text())
+    assert doc["kind"] == kind
+    assert doc["version"] == 1
+    assert isinstance(doc["config"], dict)
+    assert isinstance(doc["rows"], list) and doc["rows"]
+    return doc["rows"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """``pivot simulate --trials 4`` into a fresh folder: (folder, results JSON path)."""
+    root = tmp_path_factory.mktemp("cli")
+    out, js = root / "D", root / "J.json"
+    assert main(["simulate", "--trials", "4", "--out", str(out), "--seed", "1", "--no-progress", "--json", str(js)]) == 0
+    return out, js
+
+
+def test_list_objects_prints_the_ten(capsys):
+    assert main(["simulate", "--list-objects"]) == 0
+    out = capsys.readouterr().out
+    listed = [line.split()[0] for line in out.splitlines()[2:] if line.strip()]
+    assert listed == PAPER_NAMES
+
+
+def test_simulate_writes_trials_a_manifest_and_results(dataset):
+    out, js = dataset
+    files = sorted(out.glob("*.parquet"))
+    assert 1 <= len(files) <= 4
+    assert (out / MANIFEST_NAME).exists()
+    _, entries = read_manifest(out)
+    assert sorted(e.file for e in entries) == [f.name for f in files]
+    rows = _results(js, "simulate")
+    assert sum(r["n_valid"] for r in rows) == len(files)
+    assert sum(r["n_valid"] + r["n_invalid"] for r in rows) == 4
+    assert {r["protocol"] for r in rows} <= {"rotate-to-stop", "angle-goal"}
+
+
+def test_simulate_is_reproducible_from_its_seed(tmp_path, dataset):
+    out, _ = dataset
+    again = tmp_path / "again"
+    assert main(["simulate", "--trials", "4", "--out", str(again), "--seed", "1", "--no-progress"]) == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted(p.name for p in again.iterdir())
+    for name in names:
+        assert (out / name).read_bytes() == (again / name).read_bytes(), name
+
+
+def test_simulate_refuses_to_overwrite_without_the_flag(tmp_path, capsys):
+    out = tmp_path / "D"
+    args = ["simulate", "--trials", "1", "--objects", "pill", "--out", str(out), "--no-progress"]
+    assert main(args) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    capsys.readouterr()
+    assert main(args + ["--seed", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "--overwrite" in err and str(out) in err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # nothing was touched
+    assert main(args + ["--seed", "2", "--overwrite"]) == 0
+
+
+def test_dataset_info_counts_every_file(tmp_path, dataset):
+    out, _ = dataset
+    js = tmp_path / "J2.json"
+    assert main(["dataset", "info", str(out), "--json", str(js)]) == 0
+    rows = _results(js, "dataset-info")
+    every = [r for r in rows if r["object"] == "all"]
+    assert len(every) == 1
+    n_files = len(list(out.glob("*.parquet")))
+    assert every[0]["n_trials"] == n_files
+    assert sum(r["n_trials"] for r in rows if r["object"] != "all") == n_files
+
+
+def test_plot_writes_a_png(tmp_path, dataset, capsys):
+    out, _ = dataset
+    trial = sorted(out.glob("*.parquet"))[0]
+    png = tmp_path / "P.png"
+    assert main(["plot", str(trial), "--out", str(png)]) == 0
+    assert png.read_bytes()[:8] == PNG_MAGIC
+    assert str(png) in capsys.readouterr().out
+
+
+def test_plot_of_a_missing_file_fails_naming_it(tmp_path, capsys):
+    missing = tmp_path / "nowhere" / "trial.parquet"
+    assert main(["plot", str(missing), "--out", str(tmp_path / "x.png")]) == 2
+    assert str(missing) in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists()
+
+
+@pytest.mark.parametrize("command", [["simulate", "--list-objects"], ["simulate", "--trials", "1"],
+                                     ["sim", "check", "--trials", "2"]])
+def test_unknown_object_fails_and_lists_the_known_ones(tmp_path, capsys, command):
+    args = command + ["--objects", "toothpaste,banana"]
+    if command[:2] == ["simulate", "--trials"]:
+        args += ["--out", str(tmp_path / "D")]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "banana" in err
+    assert all(name in err for name in PAPER_NAMES)
+    assert not (tmp_path / "D").exists()
+
+
+def test_simulate_without_out_fails_with_a_message(capsys):
+    assert main(["simulate", "--trials", "1"]) == 2
+    assert "--out" in capsys.readouterr().err
+
+
+def test_bad_object_file_fails_with_a_message(tmp_path, capsys):
+    bad = tmp_path / "objects.toml"
+    bad.write_text('[[object]]\nname = "blob"\nshape = "sphere"\n')
+    assert main(["simulate", "--object-file", str(bad), "--list-objects"]) == 2
+    err = capsys.readouterr().err
+    assert "blob" in err and "shape" in err
+
+
+def test_sim_check_reports_the_named_metrics(tmp_path):
+    js = tmp_path / "J3.json"
+    assert main(["sim", "check", "--trials", "20", "--objects", "toothpaste,pill", "--no-progress",
+                 "--json", str(js)]) == 0
+    rows = _results(js, "sim-check")
+    assert all({"metric", "value", "target"} <= set(r) for r in rows)
+    metrics = {r["metric"] for r in rows}
+    for name in ("valid_share", "rts_peak_omega_deg_s_median", "rts_peak_omega_deg_s_max", "close_to_rest_s_mean",
+                 "close_to_rest_s_object_spread", "dr_under_1s_share", "oracle_te_deg_mean", "oracle_te_deg_std",
+                 "oracle_fr", "ridge_alpha_mae_deg_seen_objects", "ridge_alpha_mae_deg_unseen_objects",
+                 "ridge_unseen_over_seen", "constant_alpha_mae_deg"):
+        assert name in metrics, name
+    per_object = {r["object"] for r in rows if r["metric"] == "close_to_rest_s"}
+    assert per_object <= {"toothpaste", "pill"} and per_object
+    value = {r["metric"]: r["value"] for r in rows if "object" not in r}
+    assert 0.0 <= value["valid_share"] <= 1.0 and 0.0 <= value["oracle_fr"] <= 1.0
+    assert value["rts_peak_omega_deg_s_median"] <= value["rts_peak_omega_deg_s_max"]
+
+
+def test_results_json_to_stdout(tmp_path, capsys, dataset):
+    out, _ = dataset
+    assert main(["dataset", "info", str(out), "--json", "-"]) == 0
+    text = capsys.readouterr().out
+    doc = json.loads(text[text.index("{"):])
+    assert doc["kind"] == "dataset-info" and doc["version"] == 1
