@@ -34,6 +34,10 @@ def _add_objects(p: argparse.ArgumentParser) -> None:
     p.add_argument("--object-file", type=Path, help="TOML file of [[object]] tables (see fusion/sim/objects.py)")
 
 
+def _add_json(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--json", type=Path, help=f"write the {what} as results JSON ('-' for stdout)")
+
+
 def _add_run(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="same seed, same result (default: 0)")
     p.add_argument("--workers", type=_positive, default=1, help="processes to simulate with (default: 1)")
@@ -130,7 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
     how_many.add_argument("--paper-grid", action="store_true", help="the paper's whole collection grid instead")
     p.add_argument("--list-objects", action="store_true", help="print the object library and exit")
     p.add_argument("--overwrite", action="store_true", help="replace a data set already in --out")
-    p.add_argument("--json", type=Path, help="write the counts as results JSON ('-' for stdout)")
+    _add_json(p, "counts")
     _add_run(p)
     p.set_defaults(func=cmd_simulate)
 
@@ -140,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "lengths, the Oracle controller and single-frame observability with the paper.")
     _add_objects(p)
     p.add_argument("--trials", type=_positive, default=300, help="trials to measure on (default: 300)")
-    p.add_argument("--json", type=Path, help="write the rows as results JSON ('-' for stdout)")
+    _add_json(p, "rows")
     _add_run(p)
     p.set_defaults(func=cmd_sim_check)
 
@@ -156,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_dataset_import)
     p = ds.add_parser("info", help="counts, durations and label ranges of a data set")
     p.add_argument("dir", type=Path)
-    p.add_argument("--json", type=Path, help="write the rows as results JSON ('-' for stdout)")
+    _add_json(p, "rows")
     p.set_defaults(func=cmd_dataset_info)
 
     p = sub.add_parser("plot", help="plot one trial file (α, ω, gripper, tactile; sections shaded)")
