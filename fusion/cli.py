@@ -44,6 +44,12 @@ def _add_run(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def _model_kinds():
+    from fusion.learned.config import ModelKind
+
+    return list(ModelKind)
+
+
 def _objects(args: argparse.Namespace):
     from fusion.sim.objects import load_objects, select_objects
 
@@ -120,6 +126,99 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _training_record(args: argparse.Namespace, *, data_hash: str, n_train: int, n_test: int, history: list,
+                     train_config) -> dict:
+    from fusion.learned.checkpoint import git_commit
+
+    return {"data_dir": str(args.data), "data_hash": data_hash, "split": args.split, "seed": args.seed,
+            "preset": args.preset, "n_train": n_train, "n_test": n_test, "git_commit": git_commit(),
+            "command": "pivot " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("pivot") else "",
+            "train": train_config.to_json_dict(), "final_losses": history[-1] if history else {}}
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from fusion.learned import ModelKind, Outputs, Preset, Split, TrainConfig, VarianceLoss, load_sequences, preset, save, train
+    from fusion.learned.data import data_hash
+
+    split = Split(args.split)
+    seqs = load_sequences(args.data)
+    train_seqs, test_seqs = split.parts(seqs, seed=args.seed)
+    which = Preset(args.preset)
+    model_config = preset(ModelKind(args.model), which, outputs=Outputs(args.outputs), window=args.window)
+    epochs = args.epochs or (100 if which is Preset.PAPER else 60)
+    config = TrainConfig(epochs=epochs, batch_size=args.batch_size, seed=args.seed,
+                         variance_loss=VarianceLoss(args.variance_loss))
+    print(f"training {args.model} ({args.preset}) on {len(train_seqs)} trials, holding out {len(test_seqs)} ({args.split})")
+    model, history = train(model_config, train_seqs, config=config, progress=not args.no_progress)
+    record = _training_record(args, data_hash=data_hash(args.data), n_train=len(train_seqs), n_test=len(test_seqs),
+                              history=history, train_config=config)
+    print(f"model written to {save(model, args.out, training=record)}")
+    return _report_evaluation(model, test_seqs, estimator=args.model, split=args.split, json_out=args.json,
+                              config={"model": str(args.out), "data": str(args.data), "split": args.split})
+
+
+def _report_evaluation(model, seqs, *, estimator: str, split: str, json_out, config: dict) -> int:
+    from fusion.learned import evaluate
+    from fusion.learned.evaluate import SECTION_COLUMNS
+
+    rows = evaluate(model, seqs, estimator=estimator, split=split)
+    print(format_table(rows, ["object", "n_trials", *SECTION_COLUMNS, "alpha_cov1", "alpha_cov2", "omega_cov1",
+                              "omega_cov2", "nll"]))
+    if json_out:
+        write_results(json_out, "evaluate", config, rows)
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from fusion.learned import Split, default_model_path, load, load_sequences
+    from fusion.learned.checkpoint import check_layout
+    from fusion.learned.data import data_hash
+
+    path = args.model or default_model_path()
+    model, info = load(path)
+    check_layout(info, path)
+    seqs = load_sequences(args.data)
+    split, seed = args.split, info.training.get("seed", 0)
+    if split is None and info.training.get("data_hash") == data_hash(args.data):
+        split = info.training.get("split")
+        print(f"this is the model's training data: evaluating its held-out part ({split}, seed {seed})")
+    if split is None:
+        test, split = seqs, "all"
+    else:
+        test = Split(split).parts(seqs, seed=seed)[1]
+    estimator = model.config.kind.value
+    return _report_evaluation(model, test, estimator=estimator, split=split, json_out=args.json,
+                              config={"model": str(path), "data": str(args.data), "split": split})
+
+
+def cmd_model_info(args: argparse.Namespace) -> int:
+    import json
+
+    from fusion.learned.checkpoint import read_info
+
+    info = read_info(args.model)
+    print(json.dumps({"model": info.config.to_json_dict(), "n_channels": len(info.channels), "training": info.training},
+                     indent=2))
+    return 0
+
+
+def cmd_model_import(args: argparse.Namespace) -> int:
+    from fusion.learned import import_paper
+
+    print(f"model written to {import_paper(args.state_dict, args.out)}")
+    return 0
+
+
+def cmd_bench_infer(args: argparse.Namespace) -> int:
+    from fusion.bench import bench_infer
+
+    rows = bench_infer(n_frames=args.frames, seed=args.seed)
+    print(format_table(rows))
+    if args.json:
+        write_results(args.json, "bench-infer", {"frames": args.frames, "threads": 1}, rows)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pivot", description="In-hand gravitational pivoting with tactile sensing.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -162,6 +261,49 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", type=Path)
     _add_json(p, "rows")
     p.set_defaults(func=cmd_dataset_info)
+
+    p = sub.add_parser("train", help="train a tactile estimator", description="Train as the paper did (Adam, L1 + L2 on "
+                       "the scaled means, crop-to-shortest batches) plus a Gaussian NLL for the variance head; then "
+                       "evaluate on the held-out part of the split.")
+    p.add_argument("--data", type=Path, required=True, help="data set folder")
+    p.add_argument("--model", choices=[k.value for k in _model_kinds()], default="rse-lstm")
+    p.add_argument("--split", default="random", help="held-out part: random | object:NAME | class:box | class:cylinder")
+    p.add_argument("--preset", choices=["small", "paper"], default="small")
+    p.add_argument("--outputs", choices=["both", "alpha", "omega"], default="both",
+                   help="which means are trained (the other is derived); default both")
+    p.add_argument("--window", type=_positive, default=15, help="window MLP: frames per input (default 15)")
+    p.add_argument("--epochs", type=_positive, help="default: 100 for the paper preset, 60 for small")
+    p.add_argument("--batch-size", type=_positive, default=16)
+    p.add_argument("--variance-loss", choices=["nll", "beta-nll"], default="nll")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint to write (.safetensors)")
+    _add_json(p, "held-out evaluation")
+    p.add_argument("--seed", type=int, default=0, help="weights, batches and the random split (default: 0)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("evaluate", help="section MAE, coverage and NLL of a model on a data set")
+    p.add_argument("--model", type=Path, help="checkpoint (default: the bundled model)")
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--split", help="evaluate this split's held-out part (default: the model's own split on its "
+                                   "training data, else every trial)")
+    _add_json(p, "rows")
+    p.set_defaults(func=cmd_evaluate)
+
+    model = sub.add_parser("model", help="checkpoint tools").add_subparsers(dest="model_command", required=True, metavar="COMMAND")
+    p = model.add_parser("info", help="print a checkpoint's configuration and training record")
+    p.add_argument("model", type=Path)
+    p.set_defaults(func=cmd_model_info)
+    p = model.add_parser("import-paper", help="convert the paper's RegressionLSTM state_dict into a checkpoint")
+    p.add_argument("state_dict", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.set_defaults(func=cmd_model_import)
+
+    bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_command", required=True, metavar="COMMAND")
+    p = bench.add_parser("infer", help="streaming network latency per frame, small vs paper preset, one thread")
+    p.add_argument("--frames", type=_positive, default=600, help="frames timed per preset (default 600)")
+    p.add_argument("--seed", type=int, default=0)
+    _add_json(p, "rows")
+    p.set_defaults(func=cmd_bench_infer)
 
     p = sub.add_parser("plot", help="plot one trial file (α, ω, gripper, tactile; sections shaded)")
     p.add_argument("trial", type=Path)

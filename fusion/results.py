@@ -33,7 +33,7 @@ def format_table(rows: Sequence[dict[str, Any]], columns: Sequence[str] | None =
     """Rows as an aligned text table; floats to 3 significant decimals."""
     if not rows:
         return "(no rows)"
-    columns = list(columns or rows[0].keys())
+    columns = list(columns or dict.fromkeys(k for row in rows for k in row))
     cells = [[_cell(row.get(c)) for c in columns] for row in rows]
     numeric = [[isinstance(row.get(c), (int, float)) and not isinstance(row.get(c), bool) for c in columns] for row in rows]
     widths = [max(len(c), *(len(r[i]) for r in cells)) for i, c in enumerate(columns)]

@@ -1,0 +1,146 @@
+"""Checkpoints: one ``.safetensors`` file, weights plus a JSON header that rebuilds the model.
+
+The header (safetensors metadata key ``pivot_fusion``) holds the architecture, the input channel
+layout, the label scales and how the model was trained (data hash, split, seed, git commit,
+losses). Loading never unpickles anything. ``import_paper`` turns a state_dict saved by the
+paper's code (``RegressionLSTM``) into such a checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from safetensors import safe_open
+
+from fusion.channels import CHANNELS
+from fusion.learned.config import ModelConfig, ModelKind
+from fusion.learned.models import Estimator, build
+
+FORMAT = "pivot-fusion-model"
+VERSION = 1
+META_KEY = "pivot_fusion"
+DEFAULT_MODEL_NAME = "default_model.safetensors"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message names the file and the problem."""
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckpointInfo:
+    config: ModelConfig
+    channels: tuple[str, ...]
+    training: dict[str, Any]
+
+
+def default_model_path() -> Path:
+    """The bundled model (a ``small`` RSE-LSTM trained on simulated trials of the paper's objects)."""
+    return Path(str(resources.files("fusion.learned") / DEFAULT_MODEL_NAME))
+
+
+def git_commit() -> str:
+    """The commit of the working tree the package runs from, or "unknown"."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).parent)
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() or "unknown"
+
+
+def save(model: Estimator, path: Path, *, training: dict[str, Any]) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = {"format": FORMAT, "version": VERSION, "model": model.config.to_json_dict(),
+              "channels": list(CHANNELS), "training": training}
+    tensors = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(tensors, str(tmp), metadata={META_KEY: json.dumps(header)})
+    tmp.replace(path)
+    return path
+
+
+def read_info(path: Path) -> CheckpointInfo:
+    """The header alone (``pivot model info``)."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such model file; train one with `pivot train` or omit --model for the bundled one")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+    except (SafetensorError, OSError) as err:
+        raise CheckpointError(f"{path}: not a safetensors checkpoint ({err})") from None
+    try:
+        header = json.loads(meta[META_KEY])
+    except (KeyError, ValueError):
+        raise CheckpointError(f"{path}: no pivot-fusion header; was it written by `pivot train`?") from None
+    if header.get("format") != FORMAT or header.get("version") != VERSION:
+        raise CheckpointError(f"{path}: format {header.get('format')!r} version {header.get('version')!r} is not "
+                              f"{FORMAT!r} version {VERSION}")
+    return CheckpointInfo(config=ModelConfig.from_json_dict(header["model"]), channels=tuple(header["channels"]),
+                          training=header.get("training", {}))
+
+
+def load(path: Path) -> tuple[Estimator, CheckpointInfo]:
+    """The model (eval mode) and its header."""
+    info = read_info(path)
+    model = build(info.config)
+    try:
+        model.load_state_dict(load_file(str(path)))
+    except RuntimeError as err:
+        raise CheckpointError(f"{path}: weights do not fit the stored architecture ({err})") from None
+    return model.eval(), info
+
+
+def check_layout(info: CheckpointInfo, path: Path, *, channels: tuple[str, ...] = CHANNELS) -> None:
+    """Refuse a model whose input channels are not the data's."""
+    if info.channels != tuple(channels):
+        first = next((i for i, (a, b) in enumerate(zip(info.channels, channels)) if a != b), min(len(info.channels), len(channels)))
+        raise CheckpointError(
+            f"{path}: the model expects {len(info.channels)} input channels, the data has {len(channels)}; they first "
+            f"differ at column {first} ({info.channels[first] if first < len(info.channels) else 'none'} vs "
+            f"{channels[first] if first < len(channels) else 'none'}). Retrain on this data's layout.")
+
+
+def import_paper(state_dict_path: Path, out: Path) -> Path:
+    """Convert the paper's ``RegressionLSTM`` state_dict (outputs [ω/400, α/90], raw inputs).
+
+    Layout: ``lstm.*`` (batch-first nn.LSTM, 142 inputs), ``output_linear`` then
+    ``output_linear_final`` with no nonlinearity between them. Sizes are read from the tensors.
+    """
+    try:
+        sd = torch.load(str(state_dict_path), map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f"{state_dict_path}: no such file") from None
+    except Exception as err:  # weights_only refuses arbitrary pickles with various errors
+        raise CheckpointError(f"{state_dict_path}: not a plain state_dict ({err})") from None
+    if isinstance(sd, dict) and "state_dict" in sd:
+        sd = sd["state_dict"]
+    needed = ["lstm.weight_ih_l0", "output_linear.weight", "output_linear_final.weight"]
+    missing = [k for k in needed if k not in sd]
+    if missing:
+        raise CheckpointError(f"{state_dict_path}: not the paper's RegressionLSTM layout (missing {missing})")
+    hidden = sd["lstm.weight_hh_l0"].shape[1]
+    layers = len([k for k in sd if k.startswith("lstm.weight_ih_l")])
+    head = sd["output_linear.weight"].shape[0]
+    if sd["lstm.weight_ih_l0"].shape[1] != len(CHANNELS) or sd["output_linear_final.weight"].shape[0] != 2:
+        raise CheckpointError(f"{state_dict_path}: expected 142 inputs and 2 outputs")
+    config = ModelConfig(kind=ModelKind.RSE_LSTM, hidden=hidden, layers=layers, dropout=0.0, head=(head,),
+                         head_activation="identity", variance_head=False)
+    model = build(config)
+    ours = {f"rnn.{k[len('lstm.'):]}": v for k, v in sd.items() if k.startswith("lstm.")}
+    ours["head.0.weight"], ours["head.0.bias"] = sd["output_linear.weight"], sd["output_linear.bias"]
+    swap = torch.tensor([1, 0])  # the paper orders outputs [velocity, angle]; ours are [angle, velocity]
+    ours["out.weight"], ours["out.bias"] = sd["output_linear_final.weight"][swap], sd["output_linear_final.bias"][swap]
+    ours["input_mean"], ours["input_std"] = model.input_mean, model.input_std  # the paper fed raw frames
+    model.load_state_dict(ours)
+    return save(model, out, training={"source": f"imported from {Path(state_dict_path).name}",
+                                      "note": "no variance head: σ is one label-scale unit (90°, 400 °/s)"})

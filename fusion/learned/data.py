@@ -1,0 +1,112 @@
+"""Trials as training sequences, the paper's splits, and its crop-to-shortest batching.
+
+Labels are taken relative to each trial's first sample (as the paper's loader did) and scaled
+by the model config's label scales. A split names what is held out: ``random`` (20 % of trials),
+``object:NAME`` (train on the other objects), ``class:box`` / ``class:cylinder`` (test on that
+class, train on the other).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fusion.dataset import iter_trials, trial_paths
+from fusion.trial import Trial
+
+RANDOM_TEST_SHARE = 0.2
+
+
+@dataclasses.dataclass(frozen=True)
+class TrialSequence:
+    """One trial as arrays: frames (T, 142) float32, α (deg, relative), ω (deg/s), its object and class."""
+
+    name: str
+    object_name: str
+    shape: str
+    frames: np.ndarray
+    alpha_deg: np.ndarray
+    omega_deg_s: np.ndarray
+
+    @classmethod
+    def from_trial(cls, trial: Trial, name: str) -> TrialSequence:
+        alpha, omega = trial.relative_labels()
+        return cls(name=name, object_name=trial.meta.object_name, shape=str(trial.meta.object.get("shape", "")),
+                   frames=trial.tactile.astype(np.float32), alpha_deg=alpha, omega_deg_s=omega)
+
+
+def load_sequences(directory: Path) -> list[TrialSequence]:
+    """Every trial of a data set folder, in file-name order."""
+    names = [p.name for p in trial_paths(directory)]
+    return [TrialSequence.from_trial(t, n) for t, n in zip(iter_trials(directory), names)]
+
+
+def data_hash(directory: Path) -> str:
+    """A short hash of the data set's file names and sizes: which data a model was trained on."""
+    h = hashlib.sha256()
+    for p in trial_paths(directory):
+        h.update(f"{p.name}:{p.stat().st_size};".encode())
+    return h.hexdigest()[:16]
+
+
+@dataclasses.dataclass(frozen=True)
+class Split:
+    """Which part of a data set is held out for testing."""
+
+    spec: str
+
+    def __post_init__(self) -> None:
+        kind, _, value = self.spec.partition(":")
+        if kind == "random" and not value:
+            return
+        if kind == "object" and value:
+            return
+        if kind == "class" and value in ("box", "cylinder"):
+            return
+        raise ValueError(f"unknown split {self.spec!r}; use random, object:NAME, class:box or class:cylinder")
+
+    def is_test(self, seqs: Sequence[TrialSequence], *, seed: int) -> np.ndarray:
+        """Boolean mask over ``seqs``: True for the held-out trials."""
+        kind, _, value = self.spec.partition(":")
+        if kind == "random":
+            rng = np.random.default_rng(seed)
+            mask = np.zeros(len(seqs), dtype=bool)
+            mask[rng.permutation(len(seqs))[: max(1, round(RANDOM_TEST_SHARE * len(seqs)))]] = True
+            return mask
+        field = "object_name" if kind == "object" else "shape"
+        mask = np.array([getattr(s, field) == value for s in seqs])
+        if not mask.any():
+            known = sorted({getattr(s, field) for s in seqs})
+            raise ValueError(f"split {self.spec!r} holds out no trial; the data has {field} values {known}")
+        if mask.all():
+            raise ValueError(f"split {self.spec!r} leaves nothing to train on")
+        return mask
+
+    def parts(self, seqs: Sequence[TrialSequence], *, seed: int) -> tuple[list[TrialSequence], list[TrialSequence]]:
+        """(train, test)."""
+        mask = self.is_test(seqs, seed=seed)
+        return [s for s, m in zip(seqs, mask) if not m], [s for s, m in zip(seqs, mask) if m]
+
+
+def targets(seq: TrialSequence, *, alpha_scale: float, omega_scale: float) -> np.ndarray:
+    """(T, 2) scaled targets [α/scale, ω/scale]."""
+    return np.stack([seq.alpha_deg / alpha_scale, seq.omega_deg_s / omega_scale], axis=1).astype(np.float32)
+
+
+def crop_collate(batch: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stack (frames, targets) pairs, each cropped to the batch's shortest sequence (its first samples)."""
+    n = min(len(f) for f, _ in batch)
+    frames = torch.from_numpy(np.stack([f[:n] for f, _ in batch]))
+    tgt = torch.from_numpy(np.stack([t[:n] for _, t in batch]))
+    return frames, tgt
+
+
+def input_statistics(seqs: Sequence[TrialSequence]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-channel mean and std over every frame of ``seqs`` (the training split only)."""
+    frames = np.concatenate([s.frames for s in seqs]).astype(np.float64)
+    return torch.from_numpy(frames.mean(axis=0)).float(), torch.from_numpy(frames.std(axis=0)).float()

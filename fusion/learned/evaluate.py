@@ -1,0 +1,99 @@
+"""The paper's evaluation: per trial (batch size 1), MAE per section, averaged over trials; plus
+how honest the predicted variance is (1σ/2σ coverage, Gaussian NLL, σ–|error| rank correlation).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.stats import spearmanr
+
+from fusion.learned.config import Outputs
+from fusion.learned.data import TrialSequence
+from fusion.learned.models import Estimator
+from fusion.timing import DT_S, Section, section_slices
+
+ALL = "all"
+
+
+@dataclasses.dataclass(frozen=True)
+class Prediction:
+    """Per-step estimates of one trial: means (deg, deg/s) and standard deviations."""
+
+    alpha_deg: np.ndarray
+    omega_deg_s: np.ndarray
+    alpha_std_deg: np.ndarray
+    omega_std_deg_s: np.ndarray
+
+
+def decode(out: np.ndarray, model: Estimator) -> Prediction:
+    """Model outputs (T, 4) in scaled units → degrees; a derived output (output ablation) has no σ."""
+    cfg = model.config
+    alpha = out[:, 0] * cfg.alpha_scale_deg
+    omega = out[:, 1] * cfg.omega_scale_deg_s
+    a_std = np.exp(0.5 * out[:, 2]) * cfg.alpha_scale_deg
+    w_std = np.exp(0.5 * out[:, 3]) * cfg.omega_scale_deg_s
+    if cfg.outputs is Outputs.ALPHA:
+        omega, w_std = np.diff(alpha, prepend=alpha[:1]) / DT_S, np.full_like(alpha, np.nan)
+    elif cfg.outputs is Outputs.OMEGA:
+        alpha, a_std = np.concatenate([[0.0], np.cumsum(omega[1:]) * DT_S]), np.full_like(alpha, np.nan)
+    return Prediction(alpha_deg=alpha, omega_deg_s=omega, alpha_std_deg=a_std, omega_std_deg_s=w_std)
+
+
+def predict(model: Estimator, seq: TrialSequence) -> Prediction:
+    """Run the model over a whole trial (batch of one), as the paper evaluated."""
+    with torch.inference_mode():
+        out = model(torch.from_numpy(seq.frames)[None])[0].double().numpy()
+    return decode(out, model)
+
+
+def section_errors(pred: Prediction, seq: TrialSequence) -> dict[str, float]:
+    """MAE of α (deg) and ω (deg/s) in each section of one trial."""
+    errors = {}
+    for section, sl in section_slices(len(seq.alpha_deg)).items():
+        errors[f"alpha_mae_deg_{section.value}"] = float(np.mean(np.abs(pred.alpha_deg[sl] - seq.alpha_deg[sl])))
+        errors[f"omega_mae_deg_s_{section.value}"] = float(np.mean(np.abs(pred.omega_deg_s[sl] - seq.omega_deg_s[sl])))
+    return errors
+
+
+def _uncertainty(preds: Sequence[Prediction], seqs: Sequence[TrialSequence]) -> dict[str, float]:
+    row: dict[str, float] = {}
+    nll = []
+    for name, mean_key, std_key, label_key in (("alpha", "alpha_deg", "alpha_std_deg", "alpha_deg"),
+                                               ("omega", "omega_deg_s", "omega_std_deg_s", "omega_deg_s")):
+        err = np.concatenate([getattr(p, mean_key) - getattr(s, label_key) for p, s in zip(preds, seqs)])
+        std = np.concatenate([getattr(p, std_key) for p in preds])
+        if np.isnan(std).all():
+            row.update({f"{name}_cov1": float("nan"), f"{name}_cov2": float("nan"), f"{name}_sigma_err_spearman": float("nan")})
+            continue
+        z = np.abs(err) / std
+        row[f"{name}_cov1"] = float(np.mean(z <= 1.0))
+        row[f"{name}_cov2"] = float(np.mean(z <= 2.0))
+        row[f"{name}_sigma_err_spearman"] = float(spearmanr(std, np.abs(err)).statistic)
+        nll.append(np.mean(0.5 * np.log(2 * np.pi * std**2) + 0.5 * z**2))
+    row["nll"] = float(np.sum(nll)) if nll else float("nan")
+    return row
+
+
+def evaluate(model: Estimator, seqs: Sequence[TrialSequence], *, estimator: str, split: str) -> list[dict[str, Any]]:
+    """Rows per object and an ``all`` row, with the DESIGN's results keys."""
+    preds = [predict(model, s) for s in seqs]
+    groups = {ALL: list(range(len(seqs)))}
+    for i, s in enumerate(seqs):
+        groups.setdefault(s.object_name, []).append(i)
+    rows = []
+    for name in [ALL, *sorted(k for k in groups if k != ALL)]:
+        idx = groups[name]
+        errs = [section_errors(preds[i], seqs[i]) for i in idx]
+        row: dict[str, Any] = {"estimator": estimator, "object": name, "split": split, "n_trials": len(idx)}
+        row.update({k: float(np.mean([e[k] for e in errs])) for k in errs[0]})
+        row.update(_uncertainty([preds[i] for i in idx], [seqs[i] for i in idx]))
+        rows.append(row)
+    return rows
+
+
+SECTION_COLUMNS = [f"{q}_{s.value}" for q in ("alpha_mae_deg", "omega_mae_deg_s") for s in Section]
