@@ -145,7 +145,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     train_seqs, test_seqs = split.parts(seqs, seed=args.seed)
     which = Preset(args.preset)
     model_config = preset(ModelKind(args.model), which, outputs=Outputs(args.outputs), window=args.window)
-    epochs = args.epochs or (100 if which is Preset.PAPER else 60)
+    epochs = args.epochs or which.default_epochs
     config = TrainConfig(epochs=epochs, batch_size=args.batch_size, seed=args.seed,
                          variance_loss=VarianceLoss(args.variance_loss))
     print(f"training {args.model} ({args.preset}) on {len(train_seqs)} trials, holding out {len(test_seqs)} ({args.split})")
@@ -189,6 +189,29 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     estimator = model.config.kind.value
     return _report_evaluation(model, test, estimator=estimator, split=split, json_out=args.json,
                               config={"model": str(path), "data": str(args.data), "split": split})
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from fusion.learned import Preset, load_sequences
+    from fusion.learned.data import data_hash
+    from fusion.learned.experiments import Experiment, jobs, markdown, run, table
+    from tqdm import tqdm
+
+    experiment, which = Experiment(args.name), Preset(args.preset)
+    seqs = load_sequences(args.data)
+    todo = jobs(experiment, objects=sorted({s.object_name for s in seqs}), repeats=args.repeats)
+    bar = tqdm(total=len(todo), desc=experiment.value, unit="job", disable=args.no_progress)
+    results = run(experiment, seqs, args.out, which=which, repeats=args.repeats, epochs=args.epochs,
+                  data_hash=data_hash(args.data), on_job=lambda job, cached: bar.update())
+    bar.close()
+    rows = table(experiment, results)
+    text = markdown(experiment, rows)
+    (args.out / f"{experiment.value}.md").write_text(text + "\n")
+    print(text)
+    config = {"experiment": experiment.value, "preset": which.value, "repeats": args.repeats, "data": str(args.data),
+              "epochs": args.epochs or which.default_epochs}
+    write_results(args.json or args.out / f"{experiment.value}.json", f"experiment-{experiment.value}", config, rows)
+    return 0
 
 
 def cmd_model_info(args: argparse.Namespace) -> int:
@@ -288,6 +311,19 @@ def build_parser() -> argparse.ArgumentParser:
                                    "training data, else every trial)")
     _add_json(p, "rows")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("experiment", help="one of the paper's estimation experiments, as its table",
+                       description="Train and evaluate every job of a paper experiment (resumable: finished jobs in "
+                                   "--out are kept), then print the paper's table with its figures beside ours.")
+    p.add_argument("name", choices=["random", "unseen-objects", "unseen-class", "window", "recurrent"])
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True, help="results folder (one JSON per job, the table as .md/.json)")
+    p.add_argument("--preset", choices=["small", "paper"], default="small")
+    p.add_argument("--repeats", type=_positive, default=1, help="seeds per job (the paper used 5 on the random split)")
+    p.add_argument("--epochs", type=_positive, help="default: 100 for the paper preset, 60 for small")
+    _add_json(p, "table (default: OUT/NAME.json)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_experiment)
 
     model = sub.add_parser("model", help="checkpoint tools").add_subparsers(dest="model_command", required=True, metavar="COMMAND")
     p = model.add_parser("info", help="print a checkpoint's configuration and training record")

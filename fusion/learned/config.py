@@ -39,6 +39,11 @@ class Preset(enum.Enum):
     SMALL = "small"
     PAPER = "paper"
 
+    @property
+    def default_epochs(self) -> int:
+        """The paper trained for 100 epochs; the small preset converges in fewer."""
+        return 100 if self is Preset.PAPER else 60
+
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:

@@ -1,0 +1,54 @@
+"""`pivot train`, `evaluate`, `model info` and `bench infer` end to end on a handful of simulated trials."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from fusion.cli import main
+
+DESIGN_KEYS = {"estimator", "object", "split", "n_trials", "alpha_mae_deg_IS", "alpha_mae_deg_DR", "alpha_mae_deg_SS",
+               "omega_mae_deg_s_IS", "omega_mae_deg_s_DR", "omega_mae_deg_s_SS", "alpha_cov1", "alpha_cov2",
+               "omega_cov1", "omega_cov2", "nll"}
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli-learned") / "data"
+    assert main(["simulate", "--objects", "pill,earbud", "--trials", "10", "--seed", "3", "--out", str(d),
+                 "--no-progress"]) == 0
+    return d
+
+
+def test_train_then_evaluate_its_held_out_part(data, tmp_path, capsys):
+    model = tmp_path / "m.safetensors"
+    assert main(["train", "--data", str(data), "--model", "rse-lstm", "--split", "object:pill", "--epochs", "2",
+                 "--out", str(model), "--json", str(tmp_path / "train.json"), "--no-progress"]) == 0
+    trained = json.loads((tmp_path / "train.json").read_text())
+    assert trained["kind"] == "evaluate" and DESIGN_KEYS <= set(trained["rows"][0])
+    assert {r["object"] for r in trained["rows"]} == {"all", "pill"}
+    capsys.readouterr()
+    assert main(["evaluate", "--model", str(model), "--data", str(data), "--json", str(tmp_path / "ev.json")]) == 0
+    assert "held-out part (object:pill" in capsys.readouterr().out
+    again = json.loads((tmp_path / "ev.json").read_text())
+    assert again["rows"][0]["alpha_mae_deg_DR"] == pytest.approx(trained["rows"][0]["alpha_mae_deg_DR"], rel=1e-6)
+    assert main(["model", "info", str(model)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["model"]["kind"] == "rse-lstm" and info["training"]["split"] == "object:pill"
+    assert info["n_channels"] == 142 and len(info["training"]["data_hash"]) == 16
+
+
+def test_missing_model_and_bad_split_are_clear_errors(data, tmp_path, capsys):
+    assert main(["evaluate", "--model", str(tmp_path / "none.safetensors"), "--data", str(data)]) == 2
+    assert "no such model file" in capsys.readouterr().err
+    assert main(["train", "--data", str(data), "--split", "object:magnet", "--epochs", "1",
+                 "--out", str(tmp_path / "x.safetensors"), "--no-progress"]) == 2
+    assert "holds out no trial" in capsys.readouterr().err
+
+
+def test_bench_infer_reports_both_presets(tmp_path):
+    assert main(["bench", "infer", "--frames", "30", "--json", str(tmp_path / "b.json")]) == 0
+    rows = json.loads((tmp_path / "b.json").read_text())["rows"]
+    assert [r["preset"] for r in rows] == ["small", "paper"]
+    assert all(r["stage"] == "network" and r["n"] == 30 and 0 < r["p50_ms"] <= r["p99_ms"] for r in rows)
