@@ -132,7 +132,7 @@ def _training_record(args: argparse.Namespace, *, data_hash: str, n_train: int, 
 
     return {"data_dir": str(args.data), "data_hash": data_hash, "split": args.split, "seed": args.seed,
             "preset": args.preset, "n_train": n_train, "n_test": n_test, "git_commit": git_commit(),
-            "command": "pivot " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("pivot") else "",
+            "command": "pivot " + " ".join(args.argv),
             "train": train_config.to_json_dict(), "final_losses": history[-1] if history else {}}
 
 
@@ -349,7 +349,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
     args = build_parser().parse_args(argv)
+    args.argv = argv
     try:
         return args.func(args)
     except (ValueError, OSError) as err:  # TrialFileError and DatasetError are ValueErrors

@@ -36,9 +36,13 @@ class CheckpointError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class CheckpointInfo:
+    """The header: architecture, input layout, training record, and (once fitted) the fusion
+    parameters (dynamics prior and filter settings) that go with this network."""
+
     config: ModelConfig
     channels: tuple[str, ...]
     training: dict[str, Any]
+    fusion: dict[str, Any] | None = None
 
 
 def default_model_path() -> Path:
@@ -56,11 +60,11 @@ def git_commit() -> str:
     return out.stdout.strip() or "unknown"
 
 
-def save(model: Estimator, path: Path, *, training: dict[str, Any]) -> Path:
+def save(model: Estimator, path: Path, *, training: dict[str, Any], fusion: dict[str, Any] | None = None) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     header = {"format": FORMAT, "version": VERSION, "model": model.config.to_json_dict(),
-              "channels": list(CHANNELS), "training": training}
+              "channels": list(CHANNELS), "training": training, "fusion": fusion}
     tensors = {k: v.detach().contiguous().clone() for k, v in model.state_dict().items()}
     tmp = path.with_name(path.name + ".tmp")
     save_file(tensors, str(tmp), metadata={META_KEY: json.dumps(header)})
@@ -86,7 +90,7 @@ def read_info(path: Path) -> CheckpointInfo:
         raise CheckpointError(f"{path}: format {header.get('format')!r} version {header.get('version')!r} is not "
                               f"{FORMAT!r} version {VERSION}")
     return CheckpointInfo(config=ModelConfig.from_json_dict(header["model"]), channels=tuple(header["channels"]),
-                          training=header.get("training", {}))
+                          training=header.get("training", {}), fusion=header.get("fusion"))
 
 
 def load(path: Path) -> tuple[Estimator, CheckpointInfo]:

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from fusion.dataset import iter_trials, trial_paths
+from fusion.dynamics import PivotRecord, grip_force
 from fusion.trial import Trial
 
 RANDOM_TEST_SHARE = 0.2
@@ -24,7 +25,9 @@ RANDOM_TEST_SHARE = 0.2
 
 @dataclasses.dataclass(frozen=True)
 class TrialSequence:
-    """One trial as arrays: frames (T, 142) float32, α (deg, relative), ω (deg/s), its object and class."""
+    """One trial as arrays: frames (T, 142) float32, α (deg, relative), ω (deg/s), its object and
+    class; and, where recorded, the gripper command (counts) and the initial tilt φ0 (rad) that
+    the dynamics prior needs."""
 
     name: str
     object_name: str
@@ -32,12 +35,23 @@ class TrialSequence:
     frames: np.ndarray
     alpha_deg: np.ndarray
     omega_deg_s: np.ndarray
+    gripper_cmd: np.ndarray | None = None
+    phi0_rad: float | None = None
 
     @classmethod
     def from_trial(cls, trial: Trial, name: str) -> TrialSequence:
         alpha, omega = trial.relative_labels()
+        phi0 = None if trial.meta.phi0_deg is None else float(np.radians(trial.meta.phi0_deg))
         return cls(name=name, object_name=trial.meta.object_name, shape=str(trial.meta.object.get("shape", "")),
-                   frames=trial.tactile.astype(np.float32), alpha_deg=alpha, omega_deg_s=omega)
+                   frames=trial.tactile.astype(np.float32), alpha_deg=alpha, omega_deg_s=omega,
+                   gripper_cmd=trial.gripper_cmd, phi0_rad=phi0)
+
+    def pivot_record(self) -> PivotRecord:
+        """The trial as the dynamics prior's identification sees it."""
+        if self.phi0_rad is None:
+            raise ValueError(f"trial {self.name} has no initial tilt φ0; the dynamics prior cannot use it")
+        return PivotRecord(alpha_rad=np.radians(self.alpha_deg), omega_rad_s=np.radians(self.omega_deg_s),
+                           normal_n=grip_force(self.frames.astype(np.float64)), phi0_rad=self.phi0_rad)
 
 
 def load_sequences(directory: Path) -> list[TrialSequence]:

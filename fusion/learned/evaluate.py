@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from scipy.stats import spearmanr
+from scipy.stats import chi2, spearmanr
 
 from fusion.learned.config import Outputs
 from fusion.learned.data import TrialSequence
@@ -18,6 +18,7 @@ from fusion.learned.models import Estimator
 from fusion.timing import DT_S, Section, section_slices
 
 ALL = "all"
+NEES_BOUND_95 = float(chi2.ppf(0.95, 2))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,6 +29,7 @@ class Prediction:
     omega_deg_s: np.ndarray
     alpha_std_deg: np.ndarray
     omega_std_deg_s: np.ndarray
+    alpha_omega_cov: np.ndarray | None = None  # deg·deg/s, for a filter's joint covariance (NEES)
 
 
 def decode(out: np.ndarray, model: Estimator) -> Prediction:
@@ -79,9 +81,27 @@ def _uncertainty(preds: Sequence[Prediction], seqs: Sequence[TrialSequence]) -> 
     return row
 
 
+def _nees_in_bounds(preds: Sequence[Prediction], seqs: Sequence[TrialSequence]) -> float:
+    """Share of steps whose NEES e'P⁻¹e (e = estimate − label in α, ω) is inside the 95 % χ²(2) bound."""
+    inside, total = 0, 0
+    for p, s in zip(preds, seqs):
+        ea, ew = p.alpha_deg - s.alpha_deg, p.omega_deg_s - s.omega_deg_s
+        va, vw, c = p.alpha_std_deg**2, p.omega_std_deg_s**2, p.alpha_omega_cov
+        det = va * vw - c**2
+        nees = (vw * ea**2 - 2 * c * ea * ew + va * ew**2) / det
+        inside += int(np.sum(nees <= NEES_BOUND_95))
+        total += len(nees)
+    return inside / total
+
+
 def evaluate(model: Estimator, seqs: Sequence[TrialSequence], *, estimator: str, split: str) -> list[dict[str, Any]]:
     """Rows per object and an ``all`` row, with the DESIGN's results keys."""
-    preds = [predict(model, s) for s in seqs]
+    return score([predict(model, s) for s in seqs], seqs, estimator=estimator, split=split)
+
+
+def score(preds: Sequence[Prediction], seqs: Sequence[TrialSequence], *, estimator: str,
+          split: str) -> list[dict[str, Any]]:
+    """The results rows for any estimator's predictions of ``seqs``."""
     groups = {ALL: list(range(len(seqs)))}
     for i, s in enumerate(seqs):
         groups.setdefault(s.object_name, []).append(i)
@@ -92,6 +112,8 @@ def evaluate(model: Estimator, seqs: Sequence[TrialSequence], *, estimator: str,
         row: dict[str, Any] = {"estimator": estimator, "object": name, "split": split, "n_trials": len(idx)}
         row.update({k: float(np.mean([e[k] for e in errs])) for k in errs[0]})
         row.update(_uncertainty([preds[i] for i in idx], [seqs[i] for i in idx]))
+        if preds[0].alpha_omega_cov is not None:
+            row["nees_in_bounds"] = _nees_in_bounds([preds[i] for i in idx], [seqs[i] for i in idx])
         rows.append(row)
     return rows
 

@@ -1,0 +1,201 @@
+"""The pivot dynamics prior: one casadi definition of the falling object, giving the discrete
+60 Hz step, its Jacobian (for the EKF and the factors) and forward simulation (for the controller).
+
+State x = [α, ω] (rad, rad/s), optionally augmented with the object's unknown gains
+[κ, β]: gravity gain κ ≈ m·g·r_c/I (rad/s²) and friction gain β (rad/s² per newton of grip).
+Inputs u = [N, φ0]: the measured grip force (the tactile gfZ of both pads, averaged, N) and the
+initial tilt of the long axis below horizontal, known from the arm (rad).
+
+    α̇ = ω,   ω̇ = κ·cos(φ0 + α) − β·N − c·ω        (κ, β constant: random walks when augmented)
+
+A constant friction deceleration β·N rather than the true stick-slip law: with ω ≥ 0 enforced by
+the estimator (the object only falls) it holds the object still while κ·cos φ < β·N, which is
+stiction, and brakes it while sliding. One sample is integrated by casadi's fixed-step RK4.
+The constants come from :func:`identify` on labelled training trials, not from code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from functools import lru_cache
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from fusion.channels import global_index
+from fusion.timing import DT_S
+from fusion.trial import Trial
+
+RK_STEPS = 2  # RK4 sub-steps per 60 Hz sample
+MOVING_RAD_S = math.radians(5.0)  # identification fits samples faster than this
+_GFZ = [global_index(0, "gfZ"), global_index(1, "gfZ")]
+
+
+def grip_force(tactile: np.ndarray) -> np.ndarray:
+    """Measured per-jaw grip force (N) from tactile frames (..., 142): the two pads' gfZ, averaged."""
+    return np.asarray(tactile)[..., _GFZ].mean(axis=-1)
+
+
+@dataclasses.dataclass(frozen=True)
+class PriorParams:
+    """The prior's constants. Gains: mean and spread over training trials; process noise: the
+    one-step prediction residual's standard deviation per sample (rad, rad/s), and the
+    random-walk step of each gain when the state is augmented."""
+
+    kappa: float
+    beta: float
+    damping: float
+    kappa_std: float
+    beta_std: float
+    sigma_alpha: float
+    sigma_omega: float
+    sigma_kappa_step: float
+    sigma_beta_step: float
+    n_trials: int = 0
+
+    def to_json_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json_dict(cls, d: dict[str, Any]) -> PriorParams:
+        return cls(**d)
+
+
+@lru_cache(maxsize=8)
+def _functions(augmented: bool, kappa: float, beta: float, damping: float) -> tuple[ca.Function, ca.Function]:
+    n = 4 if augmented else 2
+    x, u = ca.SX.sym("x", n), ca.SX.sym("u", 2)
+    k, b = (x[2], x[3]) if augmented else (kappa, beta)
+    accel = k * ca.cos(u[1] + x[0]) - b * u[0] - damping * x[1]
+    ode = ca.vertcat(x[1], accel, *([0, 0] if augmented else []))
+    integ = ca.integrator("pivot", "rk", {"x": x, "p": u, "ode": ode}, 0.0, DT_S,
+                          {"number_of_finite_elements": RK_STEPS})
+    xs, us = ca.MX.sym("x", n), ca.MX.sym("u", 2)
+    x_next = integ(x0=xs, p=us)["xf"]
+    step = ca.Function("pivot_step", [xs, us], [x_next], ["x", "u"], ["x_next"])
+    jac = ca.Function("pivot_step_jac", [xs, us], [x_next, ca.jacobian(x_next, xs)], ["x", "u"], ["x_next", "F"])
+    return step, jac
+
+
+class PivotModel:
+    """The discrete prior for one set of constants. Build once; every call is one casadi evaluation."""
+
+    def __init__(self, params: PriorParams, *, augmented: bool = False) -> None:
+        self.params = params
+        self.augmented = augmented
+        self.n = 4 if augmented else 2
+        self._step, self._jac = _functions(augmented, params.kappa, params.beta, params.damping)
+
+    def initial_state(self) -> np.ndarray:
+        """At rest at α = 0 (the trial's start), with the prior gains when augmented."""
+        x = np.zeros(self.n)
+        if self.augmented:
+            x[2:] = self.params.kappa, self.params.beta
+        return x
+
+    def initial_covariance(self, *, alpha_var: float = 1e-6, omega_var: float = 1e-6) -> np.ndarray:
+        p = [alpha_var, omega_var]
+        if self.augmented:
+            p += [self.params.kappa_std**2, self.params.beta_std**2]
+        return np.diag(p)
+
+    def process_noise(self) -> np.ndarray:
+        """Q per sample."""
+        p = self.params
+        q = [p.sigma_alpha**2, p.sigma_omega**2]
+        if self.augmented:
+            q += [p.sigma_kappa_step**2, p.sigma_beta_step**2]
+        return np.diag(q)
+
+    def step(self, x: np.ndarray, u: Sequence[float]) -> np.ndarray:
+        """x_{k+1} from x_k and u_k = [N, φ0]."""
+        return np.asarray(self._step(x, u)).ravel()
+
+    def step_jacobian(self, x: np.ndarray, u: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """(x_{k+1}, ∂x_{k+1}/∂x_k)."""
+        x_next, f = self._jac(x, u)
+        return np.asarray(x_next).ravel(), np.asarray(f)
+
+    def simulate_each(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """One step from each of many states (T, n) with its input (T, 2), in one casadi call."""
+        out = self._step.map(len(states))(np.asarray(states, float).T, np.asarray(inputs, float).T)
+        return np.asarray(out).T
+
+    def simulate(self, x0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """States (T, n) after each of T steps driven by ``inputs`` (T, 2), in one casadi call.
+
+        No constraint is applied: this is the open prior, as the controller's prediction uses it.
+        """
+        inputs = np.asarray(inputs, dtype=float)
+        out = self._step.mapaccum("pivot_sim", len(inputs))(x0, inputs.T)
+        return np.asarray(out).T
+
+
+@dataclasses.dataclass(frozen=True)
+class PivotRecord:
+    """What identification needs of one labelled trial: labels (rad, rad/s, relative to the
+    start), the measured grip force (N) and the initial tilt (rad)."""
+
+    alpha_rad: np.ndarray
+    omega_rad_s: np.ndarray
+    normal_n: np.ndarray
+    phi0_rad: float
+
+    @classmethod
+    def from_trial(cls, trial: Trial) -> PivotRecord:
+        if trial.meta.phi0_deg is None:
+            raise ValueError(f"trial of {trial.meta.object_name!r} has no phi0_deg in its metadata; "
+                             "the prior needs the initial tilt (from the arm, or the simulator)")
+        alpha, omega = trial.relative_labels()
+        return cls(alpha_rad=np.radians(alpha), omega_rad_s=np.radians(omega), normal_n=grip_force(trial.tactile),
+                   phi0_rad=math.radians(trial.meta.phi0_deg))
+
+    @property
+    def inputs(self) -> np.ndarray:
+        """(T, 2) prior inputs [N, φ0]."""
+        return np.stack([self.normal_n, np.full(len(self.normal_n), self.phi0_rad)], axis=1)
+
+
+def identify(records: Sequence[PivotRecord]) -> PriorParams:
+    """Fit the prior's constants to labelled trials by least squares.
+
+    Per trial, while the object slides, (ω_{k+1} − ω_k)/dt ≈ κ·cos(φ0 + α) − β·N − c·ω at the
+    step's midpoint gives κ, β, c; the prior takes their medians and the gains' spread. Process noise: the spread of
+    the discrete model's one-step residuals against the labels; the gains' random walk: their
+    spread over a typical trial's length.
+    """
+    fits, lengths = [], []
+    for rec in records:
+        # Forward differences against midpoint values, while the object slides (ω > 0 at both ends).
+        w, a = rec.omega_rad_s, rec.alpha_rad
+        moving = (w[:-1] > MOVING_RAD_S) & (w[1:] > MOVING_RAD_S)
+        if moving.sum() < 10:
+            continue
+        accel = np.diff(w)[moving] / DT_S
+        a_mid, w_mid = (0.5 * (v[:-1] + v[1:])[moving] for v in (a, w))
+        design = np.stack([np.cos(rec.phi0_rad + a_mid), -rec.normal_n[:-1][moving], -w_mid], axis=1)
+        fits.append(np.linalg.lstsq(design, accel, rcond=None)[0])
+        lengths.append(len(a))
+    if len(fits) < 3:
+        raise ValueError(f"identification needs at least 3 trials in which the object moves, got {len(fits)}")
+    fits = np.array(fits)
+    kappa, beta, damping = np.median(fits, axis=0)
+    draft = PriorParams(kappa=float(kappa), beta=float(beta), damping=float(max(damping, 0.0)),
+                        kappa_std=float(fits[:, 0].std()), beta_std=float(fits[:, 1].std()),
+                        sigma_alpha=0.0, sigma_omega=0.0, sigma_kappa_step=0.0, sigma_beta_step=0.0,
+                        n_trials=len(fits))
+    model = PivotModel(draft)
+    residuals = []
+    for rec in records:
+        x = np.stack([rec.alpha_rad, rec.omega_rad_s], axis=1)
+        predicted = model.simulate_each(x[:-1], rec.inputs[:-1])
+        predicted[:, 1] = np.maximum(predicted[:, 1], 0.0)  # the estimator's ω ≥ 0
+        residuals.append(x[1:] - predicted)
+    res = np.concatenate(residuals)
+    steps = math.sqrt(float(np.median(lengths)))
+    return dataclasses.replace(
+        draft, sigma_alpha=float(res[:, 0].std()), sigma_omega=float(res[:, 1].std()),
+        sigma_kappa_step=draft.kappa_std / steps, sigma_beta_step=draft.beta_std / steps)

@@ -1,0 +1,84 @@
+"""The network fused with the dynamics prior: fitting the fusion's constants for a network, and
+running network + EKF, streaming (one frame at a time, for the controller) or over a logged trial.
+
+The constants live in the network's checkpoint (header key ``fusion``): the prior identified on
+the network's training trials, and the filter's R inflation measured from the network's own
+residuals there — so a network and its fusion travel together.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from fusion.dynamics import PivotModel, PriorParams, grip_force, identify
+from fusion.ekf import EkfConfig, FusedEstimate, PivotEkf, measure_inflation
+from fusion.learned.data import TrialSequence
+from fusion.learned.evaluate import Prediction, predict
+from fusion.learned.models import Estimator
+from fusion.learned.streaming import NetworkEstimate, StreamingEstimator
+
+
+@dataclasses.dataclass(frozen=True)
+class FusionParams:
+    prior: PriorParams
+    ekf: EkfConfig
+    augmented: bool = True
+
+    def to_json_dict(self) -> dict[str, Any]:
+        ekf = dataclasses.asdict(self.ekf)
+        ekf["r_inflation"] = list(self.ekf.r_inflation)
+        return {"prior": self.prior.to_json_dict(), "ekf": ekf, "augmented": self.augmented}
+
+    @classmethod
+    def from_json_dict(cls, d: dict[str, Any]) -> FusionParams:
+        ekf = {**d["ekf"], "r_inflation": tuple(d["ekf"]["r_inflation"])}
+        return cls(prior=PriorParams.from_json_dict(d["prior"]), ekf=EkfConfig(**ekf), augmented=d["augmented"])
+
+
+def fit(network: Estimator, seqs: Sequence[TrialSequence]) -> FusionParams:
+    """Identify the prior and measure the network's error correlation on (training) trials."""
+    prior = identify([s.pivot_record() for s in seqs])
+    preds = [predict(network, s) for s in seqs]
+    inflation = tuple(
+        max(1.0, measure_inflation([getattr(p, mean) - getattr(s, label) for p, s in zip(preds, seqs)],
+                                   [getattr(p, std) for p in preds]))
+        for mean, std, label in (("alpha_deg", "alpha_std_deg", "alpha_deg"), ("omega_deg_s", "omega_std_deg_s", "omega_deg_s")))
+    return FusionParams(prior=prior, ekf=EkfConfig(r_inflation=inflation))
+
+
+def _filter(params: FusionParams, phi0_rad: float) -> PivotEkf:
+    return PivotEkf(PivotModel(params.prior, augmented=params.augmented), params.ekf, phi0_rad=phi0_rad)
+
+
+def run_fused(network: Estimator, params: FusionParams, seq: TrialSequence) -> Prediction:
+    """Network + EKF over a logged trial (the network's batch pass equals its streaming one)."""
+    if seq.phi0_rad is None or seq.gripper_cmd is None:
+        raise ValueError(f"trial {seq.name} lacks φ0 or the gripper command; the EKF needs both")
+    net = predict(network, seq)
+    ekf = _filter(params, seq.phi0_rad)
+    force = grip_force(seq.frames.astype(np.float64))
+    out = [ekf.step(alpha_deg=a, omega_deg_s=w, alpha_var=sa**2, omega_var=sw**2, normal_n=n, gripper_cmd=c)
+           for a, w, sa, sw, n, c in zip(net.alpha_deg, net.omega_deg_s, net.alpha_std_deg, net.omega_std_deg_s,
+                                         force, seq.gripper_cmd)]
+    cov = np.array([e.cov for e in out])
+    return Prediction(alpha_deg=np.array([e.alpha_deg for e in out]), omega_deg_s=np.array([e.omega_deg_s for e in out]),
+                      alpha_std_deg=np.sqrt(cov[:, 0, 0]), omega_std_deg_s=np.sqrt(cov[:, 1, 1]),
+                      alpha_omega_cov=cov[:, 0, 1])
+
+
+class FusedEstimator:
+    """The online loop's estimator: ``step(frame, gripper_cmd=...)`` at the sensor rate."""
+
+    def __init__(self, network: Estimator, params: FusionParams, *, phi0_rad: float) -> None:
+        self.network = StreamingEstimator(network)
+        self.ekf = _filter(params, phi0_rad)
+
+    def step(self, frame: np.ndarray, *, gripper_cmd: float) -> tuple[FusedEstimate, NetworkEstimate]:
+        net = self.network.step(frame)
+        fused = self.ekf.step(alpha_deg=net.alpha_deg, omega_deg_s=net.omega_deg_s, alpha_var=net.alpha_var,
+                              omega_var=net.omega_var, normal_n=float(grip_force(frame)), gripper_cmd=gripper_cmd)
+        return fused, net

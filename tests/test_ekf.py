@@ -1,0 +1,120 @@
+"""The EKF against filterpy's linear KalmanFilter, its constraints, gating, the grip monitor, the
+measured R inflation, and the streaming fused estimator against the logged-trial run."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from filterpy.kalman import KalmanFilter
+
+from fusion.channels import N_CHANNELS
+from fusion.dynamics import PivotModel, PriorParams
+from fusion.ekf import EkfConfig, GripMonitor, PivotEkf, measure_inflation
+from fusion.fused import FusedEstimator, FusionParams, run_fused
+from fusion.learned import ModelConfig, ModelKind, TrialSequence, build
+
+LINEAR = PriorParams(kappa=0.0, beta=0.0, damping=0.8, kappa_std=0, beta_std=0, sigma_alpha=2e-3, sigma_omega=0.05,
+                     sigma_kappa_step=0, sigma_beta_step=0)
+NO_GATE = EkfConfig(gate_nis=1e12)
+
+
+def _measurements(n: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / 60
+    alpha = 0.2 + 0.5 * t + rng.normal(0, 0.01, n)  # rad, inside [0, π], rising
+    omega = 0.5 + rng.normal(0, 0.05, n)  # rad/s, positive
+    var = np.column_stack([rng.uniform(0.5, 2, n) * 1e-4, rng.uniform(0.5, 2, n) * 2.5e-3])
+    return alpha, omega, var
+
+
+def test_ekf_equals_filterpy_kalman_filter_on_a_linear_model():
+    """No gravity and no friction: the prior is linear, so our EKF must be filterpy's KF exactly."""
+    model = PivotModel(LINEAR)
+    alpha, omega, var = _measurements(200)
+    ekf = PivotEkf(model, NO_GATE, phi0_rad=0.0)
+    _, a = model.step_jacobian(np.zeros(2), [0.0, 0.0])
+    kf = KalmanFilter(dim_x=2, dim_z=2)
+    kf.F, kf.H, kf.Q = a, np.eye(2), model.process_noise()
+    kf.x, kf.P = np.zeros((2, 1)), model.initial_covariance()
+    for k in range(len(alpha)):
+        got = ekf.step(alpha_deg=math.degrees(alpha[k]), omega_deg_s=math.degrees(omega[k]),
+                       alpha_var=math.degrees(math.sqrt(var[k, 0])) ** 2, omega_var=math.degrees(math.sqrt(var[k, 1])) ** 2,
+                       normal_n=1.0, gripper_cmd=100.0 - k)  # the grip only opens: no zero-velocity updates
+        if k:
+            kf.predict()
+        kf.update(np.array([[alpha[k]], [omega[k]]]), R=np.diag(var[k]))
+        np.testing.assert_allclose(math.radians(got.alpha_deg), kf.x[0, 0], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(math.radians(got.omega_deg_s), kf.x[1, 0], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.radians(np.radians(got.cov)), kf.P, rtol=1e-6, atol=1e-12)
+
+
+def test_gating_rejects_an_outlier_and_a_dropped_frame_only_predicts():
+    model = PivotModel(LINEAR)
+    ekf = PivotEkf(model, EkfConfig(), phi0_rad=0.0)
+    for k in range(30):
+        est = ekf.step(alpha_deg=0.0, omega_deg_s=0.0, alpha_var=0.01, omega_var=1.0, normal_n=1, gripper_cmd=50 - k)
+    outlier = ekf.step(alpha_deg=90.0, omega_deg_s=0.0, alpha_var=0.01, omega_var=1.0, normal_n=1, gripper_cmd=10)
+    assert outlier.gated and abs(outlier.alpha_deg) < 1.0
+    dropped = ekf.step(alpha_deg=float("nan"), omega_deg_s=0.0, alpha_var=0.01, omega_var=1.0, normal_n=1, gripper_cmd=9)
+    assert math.isnan(dropped.nis) and not dropped.gated
+    assert dropped.cov[0, 0] > est.cov[0, 0]  # predict-only: the covariance grows
+
+
+def test_constraints_keep_the_object_falling_and_in_range():
+    model = PivotModel(LINEAR)
+    ekf = PivotEkf(model, NO_GATE, phi0_rad=0.0)
+    for k in range(60):
+        est = ekf.step(alpha_deg=-5.0, omega_deg_s=-30.0, alpha_var=1.0, omega_var=25.0, normal_n=1, gripper_cmd=-k)
+    assert est.omega_deg_s > -2.0 and est.alpha_deg > -0.5
+
+
+def test_zero_velocity_update_while_the_grip_holds():
+    model = PivotModel(LINEAR)
+    held, loose = (PivotEkf(model, NO_GATE, phi0_rad=0.0) for _ in range(2))
+    for k in range(40):
+        a = held.step(alpha_deg=0, omega_deg_s=10.0, alpha_var=1, omega_var=400, normal_n=5, gripper_cmd=200)
+        b = loose.step(alpha_deg=0, omega_deg_s=10.0, alpha_var=1, omega_var=400, normal_n=5, gripper_cmd=200 - k)
+    assert abs(a.omega_deg_s) < 1.0 < abs(b.omega_deg_s)
+
+
+def test_grip_monitor_needs_the_starting_grip_for_long_enough():
+    mon = GripMonitor(hold_samples=3)
+    assert [mon.update(gripper_cmd=100, normal_n=5.0) for _ in range(4)] == [False, False, True, True]
+    assert not mon.update(gripper_cmd=99, normal_n=5.0)  # opened
+    assert [mon.update(gripper_cmd=255, normal_n=n) for n in (4.0, 5.0, 6.0, 7.0)] == [False, False, False, True]
+
+
+def test_measured_inflation_of_an_ar1_error():
+    """For AR(1) errors with coefficient ρ the integrated autocorrelation is (1 + ρ)/(1 − ρ)."""
+    rng = np.random.default_rng(3)
+    rho, errors = 0.8, []
+    for _ in range(50):
+        e = np.zeros(400)
+        for k in range(1, 400):
+            e[k] = rho * e[k - 1] + rng.normal()
+        errors.append(e)
+    sigmas = [np.full(400, 1 / math.sqrt(1 - rho**2))] * 50
+    assert measure_inflation(errors, sigmas) == pytest.approx((1 + rho) / (1 - rho), rel=0.1)
+    white = [rng.normal(size=400) for _ in range(50)]
+    assert measure_inflation(white, [np.ones(400)] * 50) == pytest.approx(1.0, abs=0.1)
+
+
+def test_streaming_fused_estimator_equals_the_logged_trial_run():
+    torch.manual_seed(0)
+    net = build(ModelConfig(kind=ModelKind.RSE_LSTM, hidden=8, layers=1, dropout=0.0, head=(8,))).eval()
+    rng = np.random.default_rng(4)
+    n = 80
+    frames = rng.standard_normal((n, N_CHANNELS)).astype(np.float32)
+    seq = TrialSequence(name="t", object_name="x", shape="box", frames=frames, alpha_deg=np.zeros(n),
+                        omega_deg_s=np.zeros(n), gripper_cmd=np.r_[np.full(30, 200.0), np.full(50, 190.0)], phi0_rad=0.1)
+    params = FusionParams(prior=PriorParams(kappa=40.0, beta=3.0, damping=2.0, kappa_std=10.0, beta_std=1.0,
+                                            sigma_alpha=3e-3, sigma_omega=0.2, sigma_kappa_step=0.5,
+                                            sigma_beta_step=0.1), ekf=EkfConfig(r_inflation=(4.0, 2.0)))
+    logged = run_fused(net, params, seq)
+    online = FusedEstimator(net, params, phi0_rad=0.1)
+    steps = [online.step(f, gripper_cmd=c)[0] for f, c in zip(frames, seq.gripper_cmd)]
+    np.testing.assert_allclose([s.alpha_deg for s in steps], logged.alpha_deg, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose([math.sqrt(s.cov[1, 1]) for s in steps], logged.omega_std_deg_s, rtol=1e-4)
