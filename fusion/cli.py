@@ -157,38 +157,103 @@ def cmd_train(args: argparse.Namespace) -> int:
                               config={"model": str(args.out), "data": str(args.data), "split": args.split})
 
 
-def _report_evaluation(model, seqs, *, estimator: str, split: str, json_out, config: dict) -> int:
-    from fusion.learned import evaluate
-    from fusion.learned.evaluate import SECTION_COLUMNS
+def _report_evaluation(model, seqs, *, estimator: str, split: str, json_out, config: dict,
+                       fusion_params=None, fuse: tuple[str, ...] = ("none",)) -> int:
+    from fusion.learned.evaluate import SECTION_COLUMNS, predict, score
 
-    rows = evaluate(model, seqs, estimator=estimator, split=split)
-    print(format_table(rows, ["object", "n_trials", *SECTION_COLUMNS, "alpha_cov1", "alpha_cov2", "omega_cov1",
-                              "omega_cov2", "nll"]))
+    rows = []
+    for how in fuse:
+        if how == "none":
+            preds, name = [predict(model, s) for s in seqs], estimator
+        else:
+            from fusion.fused import run_fused
+
+            preds, name = [run_fused(model, fusion_params, s) for s in _progress(seqs, f"fusing ({how})")], how
+        rows += score(preds, seqs, estimator=name, split=split)
+    columns = ["estimator", "object", "n_trials", *SECTION_COLUMNS, "alpha_cov1", "alpha_cov2", "omega_cov1",
+               "omega_cov2", "nll"] + (["nees_in_bounds"] if any("nees_in_bounds" in r for r in rows) else [])
+    print(format_table(rows, columns))
     if json_out:
         write_results(json_out, "evaluate", config, rows)
     return 0
 
 
-def cmd_evaluate(args: argparse.Namespace) -> int:
-    from fusion.learned import Split, default_model_path, load, load_sequences
-    from fusion.learned.checkpoint import check_layout
+def _progress(items, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(items, desc=desc, unit="trial", leave=False)
+
+
+def _held_out(args: argparse.Namespace, info, seqs):
+    """(test trials, split name): the model's own held-out part on its training data, else all."""
+    from fusion.learned import Split
     from fusion.learned.data import data_hash
 
-    path = args.model or default_model_path()
-    model, info = load(path)
-    check_layout(info, path)
-    seqs = load_sequences(args.data)
     split, seed = args.split, info.training.get("seed", 0)
     if split is None and info.training.get("data_hash") == data_hash(args.data):
         split = info.training.get("split")
         print(f"this is the model's training data: evaluating its held-out part ({split}, seed {seed})")
     if split is None:
-        test, split = seqs, "all"
+        return seqs, "all"
+    return Split(split).parts(seqs, seed=seed)[1], split
+
+
+def _fusion_params(info, path):
+    from fusion.fused import FusionParams
+
+    if info.fusion is None:
+        raise ValueError(f"{path} has no fusion parameters yet; run `pivot model fit-fusion {path} --data DIR` "
+                         "on its training data")
+    return FusionParams.from_json_dict(info.fusion)
+
+
+def _one_thread() -> None:
+    """Inference on these small models is fastest on one thread, and far faster than two
+    threads competing with another process for two cores (seen here: 6 ms vs 1.2 s a trial)."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from fusion.learned import default_model_path, load, load_sequences
+    from fusion.learned.checkpoint import check_layout
+
+    _one_thread()
+    fuse = tuple(dict.fromkeys(f.strip() for f in args.fuse.split(",")))
+    unknown = [f for f in fuse if f not in ("none", "ekf")]
+    if unknown:
+        raise ValueError(f"--fuse takes none and/or ekf (comma-separated), got {unknown}")
+    path = args.model or default_model_path()
+    model, info = load(path)
+    check_layout(info, path)
+    params = _fusion_params(info, path) if "ekf" in fuse else None
+    test, split = _held_out(args, info, load_sequences(args.data))
+    return _report_evaluation(model, test, estimator=model.config.kind.value, split=split, json_out=args.json,
+                              config={"model": str(path), "data": str(args.data), "split": split, "fuse": list(fuse)},
+                              fusion_params=params, fuse=fuse)
+
+
+def cmd_model_fit_fusion(args: argparse.Namespace) -> int:
+    import json
+
+    from fusion.fused import fit
+    from fusion.learned import Split, load, load_sequences, save
+    from fusion.learned.data import data_hash
+
+    _one_thread()
+    model, info = load(args.model)
+    seqs = load_sequences(args.data)
+    if info.training.get("data_hash") == data_hash(args.data):
+        seqs = Split(info.training["split"]).parts(seqs, seed=info.training.get("seed", 0))[0]
+        print(f"fitting on the model's own training part ({len(seqs)} trials)")
     else:
-        test = Split(split).parts(seqs, seed=seed)[1]
-    estimator = model.config.kind.value
-    return _report_evaluation(model, test, estimator=estimator, split=split, json_out=args.json,
-                              config={"model": str(path), "data": str(args.data), "split": split})
+        print(f"fitting on all {len(seqs)} trials of {args.data} (not the model's training data)")
+    params = fit(model, seqs)
+    out = save(model, args.out or args.model, training=info.training, fusion=params.to_json_dict())
+    print(json.dumps(params.to_json_dict(), indent=2))
+    print(f"fusion parameters written to {out}")
+    return 0
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
@@ -309,6 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--split", help="evaluate this split's held-out part (default: the model's own split on its "
                                    "training data, else every trial)")
+    p.add_argument("--fuse", default="none", help="none, ekf, or both as 'none,ekf' (side by side; default: none)")
     _add_json(p, "rows")
     p.set_defaults(func=cmd_evaluate)
 
@@ -329,6 +395,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = model.add_parser("info", help="print a checkpoint's configuration and training record")
     p.add_argument("model", type=Path)
     p.set_defaults(func=cmd_model_info)
+    p = model.add_parser("fit-fusion", help="identify the dynamics prior and the EKF's R inflation for a model",
+                         description="Fit the fusion constants on the model's training part (when given its "
+                                     "training data) and store them in the checkpoint's header.")
+    p.add_argument("model", type=Path)
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--out", type=Path, help="write a new checkpoint instead of updating MODEL")
+    p.set_defaults(func=cmd_model_fit_fusion)
     p = model.add_parser("import-paper", help="convert the paper's RegressionLSTM state_dict into a checkpoint")
     p.add_argument("state_dict", type=Path)
     p.add_argument("--out", type=Path, required=True)

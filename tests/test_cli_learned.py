@@ -52,3 +52,20 @@ def test_bench_infer_reports_both_presets(tmp_path):
     rows = json.loads((tmp_path / "b.json").read_text())["rows"]
     assert [r["preset"] for r in rows] == ["small", "paper"]
     assert all(r["stage"] == "network" and r["n"] == 30 and 0 < r["p50_ms"] <= r["p99_ms"] for r in rows)
+
+
+def test_fit_fusion_then_evaluate_network_and_ekf_side_by_side(data, tmp_path, capsys):
+    model = tmp_path / "m.safetensors"
+    assert main(["train", "--data", str(data), "--split", "object:pill", "--epochs", "1", "--out", str(model),
+                 "--no-progress"]) == 0
+    assert main(["evaluate", "--model", str(model), "--data", str(data), "--fuse", "ekf"]) == 2
+    assert "fit-fusion" in capsys.readouterr().err
+    assert main(["model", "fit-fusion", str(model), "--data", str(data)]) == 0
+    assert "own training part" in capsys.readouterr().out
+    assert main(["evaluate", "--model", str(model), "--data", str(data), "--fuse", "none,ekf",
+                 "--json", str(tmp_path / "f.json")]) == 0
+    rows = json.loads((tmp_path / "f.json").read_text())["rows"]
+    assert [r["estimator"] for r in rows if r["object"] == "all"] == ["rse-lstm", "ekf"]
+    ekf = next(r for r in rows if r["estimator"] == "ekf" and r["object"] == "all")
+    assert DESIGN_KEYS | {"nees_in_bounds"} <= set(ekf) and 0.0 <= ekf["nees_in_bounds"] <= 1.0
+    assert main(["evaluate", "--model", str(model), "--data", str(data), "--fuse", "smoother"]) == 2
