@@ -10,6 +10,7 @@ from pathlib import Path
 from fusion.results import format_table, write_results
 from fusion.trial import Protocol
 
+FUSE_CHOICES = ("none", "ekf", "smoother")
 PROTOCOL_CHOICES = {"rotate-to-stop": [Protocol.ROTATE_TO_STOP], "angle-goal": [Protocol.ANGLE_GOAL],
                     "both": [Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL]}
 
@@ -165,10 +166,14 @@ def _report_evaluation(model, seqs, *, estimator: str, split: str, json_out, con
     for how in fuse:
         if how == "none":
             preds, name = [predict(model, s) for s in seqs], estimator
-        else:
+        elif how == "ekf":
             from fusion.fused import run_fused
 
-            preds, name = [run_fused(model, fusion_params, s) for s in _progress(seqs, f"fusing ({how})")], how
+            preds, name = [run_fused(model, fusion_params, s) for s in _progress(seqs, "EKF")], how
+        else:
+            from fusion.smoother import smooth
+
+            preds, name = [smooth(model, fusion_params, s) for s in _progress(seqs, "smoothing")], how
         rows += score(preds, seqs, estimator=name, split=split)
     columns = ["estimator", "object", "n_trials", *SECTION_COLUMNS, "alpha_cov1", "alpha_cov2", "omega_cov1",
                "omega_cov2", "nll"] + (["nees_in_bounds"] if any("nees_in_bounds" in r for r in rows) else [])
@@ -221,17 +226,45 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     _one_thread()
     fuse = tuple(dict.fromkeys(f.strip() for f in args.fuse.split(",")))
-    unknown = [f for f in fuse if f not in ("none", "ekf")]
+    unknown = [f for f in fuse if f not in FUSE_CHOICES]
     if unknown:
-        raise ValueError(f"--fuse takes none and/or ekf (comma-separated), got {unknown}")
+        raise ValueError(f"--fuse takes {', '.join(FUSE_CHOICES)} (comma-separated), got {unknown}")
     path = args.model or default_model_path()
     model, info = load(path)
     check_layout(info, path)
-    params = _fusion_params(info, path) if "ekf" in fuse else None
+    params = _fusion_params(info, path) if set(fuse) - {"none"} else None
     test, split = _held_out(args, info, load_sequences(args.data))
     return _report_evaluation(model, test, estimator=model.config.kind.value, split=split, json_out=args.json,
                               config={"model": str(path), "data": str(args.data), "split": split, "fuse": list(fuse)},
                               fusion_params=params, fuse=fuse)
+
+
+def cmd_smooth(args: argparse.Namespace) -> int:
+    from fusion.learned import TrialSequence, default_model_path, load
+    from fusion.learned.checkpoint import check_layout
+    from fusion.learned.evaluate import SECTION_COLUMNS, score
+    from fusion.smoother import SmootherConfig, smooth, write_smoothed
+    from fusion.trialfile import read_trial
+
+    _one_thread()
+    path = args.model or default_model_path()
+    model, info = load(path)
+    check_layout(info, path)
+    params = _fusion_params(info, path)
+    config = SmootherConfig(lag_s=args.lag if args.lag is not None else float("inf"), robust=not args.no_robust)
+    rows = []
+    for trial_path in _progress(args.trials, "smoothing"):
+        trial = read_trial(trial_path)
+        seq = TrialSequence.from_trial(trial, trial_path.name)
+        pred = smooth(model, params, seq, config)
+        out = write_smoothed(args.out / f"{trial_path.stem}.smoothed.parquet", trial, pred,
+                             meta={"model": str(path), "trial": str(trial_path), "lag_s": config.lag_s})
+        row = score([pred], [seq], estimator="smoother", split="-")[0]
+        rows.append({"trial": trial_path.name, "out": out.name, **{k: row[k] for k in SECTION_COLUMNS}})
+    print(format_table(rows))
+    if args.json:
+        write_results(args.json, "smooth", {"model": str(path), "lag_s": config.lag_s}, rows)
+    return 0
 
 
 def cmd_model_fit_fusion(args: argparse.Namespace) -> int:
@@ -374,9 +407,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--split", help="evaluate this split's held-out part (default: the model's own split on its "
                                    "training data, else every trial)")
-    p.add_argument("--fuse", default="none", help="none, ekf, or both as 'none,ekf' (side by side; default: none)")
+    p.add_argument("--fuse", default="none", help="none, ekf, smoother, or several side by side, e.g. "
+                                                  "'none,ekf,smoother' (default: none)")
     _add_json(p, "rows")
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("smooth", help="smooth logged trials offline (network + prior, gtsam)",
+                       description="Smooth each trial with the network and the dynamics prior as a gtsam factor "
+                                   "graph; write per-step α, ω and covariance as TRIAL.smoothed.parquet in --out, and "
+                                   "print the section MAE against the trial's labels.")
+    p.add_argument("trials", type=Path, nargs="+")
+    p.add_argument("--model", type=Path, help="checkpoint with fusion parameters (default: the bundled model)")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--lag", type=float, help="fixed lag in seconds (default: the whole trial, a batch solve)")
+    p.add_argument("--no-robust", action="store_true", help="plain Gaussian measurement factors instead of Huber")
+    _add_json(p, "rows")
+    p.set_defaults(func=cmd_smooth)
 
     p = sub.add_parser("experiment", help="one of the paper's estimation experiments, as its table",
                        description="Train and evaluate every job of a paper experiment (resumable: finished jobs in "

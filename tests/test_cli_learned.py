@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from fusion.cli import main
@@ -68,4 +70,14 @@ def test_fit_fusion_then_evaluate_network_and_ekf_side_by_side(data, tmp_path, c
     assert [r["estimator"] for r in rows if r["object"] == "all"] == ["rse-lstm", "ekf"]
     ekf = next(r for r in rows if r["estimator"] == "ekf" and r["object"] == "all")
     assert DESIGN_KEYS | {"nees_in_bounds"} <= set(ekf) and 0.0 <= ekf["nees_in_bounds"] <= 1.0
-    assert main(["evaluate", "--model", str(model), "--data", str(data), "--fuse", "smoother"]) == 2
+    assert main(["evaluate", "--model", str(model), "--data", str(data), "--fuse", "kalman"]) == 2
+    assert "--fuse takes none, ekf, smoother" in capsys.readouterr().err
+    trial = sorted(data.glob("*pill*.parquet"))[0]
+    assert main(["smooth", str(trial), "--model", str(model), "--out", str(tmp_path / "sm"),
+                 "--json", str(tmp_path / "s.json")]) == 0
+    smoothed = pq.read_table(tmp_path / "sm" / f"{trial.stem}.smoothed.parquet")
+    assert smoothed.num_rows == pq.read_table(trial).num_rows
+    assert {"alpha_deg", "omega_deg_s", "alpha_var_deg2", "omega_var_deg2_s2"} <= set(smoothed.column_names)
+    assert np.all(smoothed.column("alpha_var_deg2").to_numpy() > 0)
+    assert json.loads((tmp_path / "s.json").read_text())["rows"][0]["trial"] == trial.name
+    assert main(["smooth", str(tmp_path / "missing.parquet"), "--model", str(model), "--out", str(tmp_path)]) == 2

@@ -1,0 +1,148 @@
+"""Offline smoothing of logged trials: the network's per-step estimates and the dynamics prior as
+one factor graph (``fusion.factors``), solved either whole (Levenberg–Marquardt, the reference) or
+by gtsam's ``BatchFixedLagSmoother`` with a configurable lag (what a fixed delay allows online).
+
+We use the batch fixed-lag smoother: it re-solves the window each step, which is exact and
+stable; the incremental one (iSAM2) is faster per update but users report crashes and
+marginalisation failures with it (gtsam#1795, #1935, #2478). Each step's output is its estimate
+once ``lag_s`` of later data has been seen, with its marginal covariance.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from fusion.dynamics import PivotModel, grip_force
+from fusion.ekf import GripMonitor
+from fusion.factors import dynamics_factor, measurement_factor, prior_factor, zero_velocity_factor
+from fusion.fused import FusionParams
+from fusion.learned.data import TrialSequence
+from fusion.learned.evaluate import Prediction, predict
+from fusion.learned.models import Estimator
+from fusion.timing import DT_S
+from fusion.trial import Trial
+from fusion.trialfile import atomic_write_bytes
+
+
+@dataclasses.dataclass(frozen=True)
+class SmootherConfig:
+    lag_s: float = math.inf  # longer than any trial: the full smoothing solution
+    robust: bool = True
+
+
+class _TrialGraph:
+    """The factors of one trial, step by step (built once, used by both solvers)."""
+
+    def __init__(self, params: FusionParams, net: Prediction, seq: TrialSequence, *, robust: bool) -> None:
+        if seq.phi0_rad is None or seq.gripper_cmd is None:
+            raise ValueError(f"trial {seq.name} lacks φ0 or the gripper command; the smoother needs both")
+        self.model = model = PivotModel(params.prior, augmented=params.augmented)
+        inflation = np.asarray(params.ekf.r_inflation)
+        force = grip_force(seq.frames.astype(np.float64))
+        hold = GripMonitor(params.ekf.hold_samples)
+        q = gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(np.diag(model.process_noise())))
+        zero_sigma = math.radians(params.ekf.zero_velocity_sigma_deg_s)
+        self.steps: list[list] = []
+        self.guess: list[np.ndarray] = []
+        for k in range(len(force)):
+            factors = []
+            if k == 0:
+                factors.append(prior_factor(0, model.initial_state(), model.initial_covariance()))
+            else:
+                factors.append(dynamics_factor(model, k - 1, k, [force[k - 1], seq.phi0_rad], q))
+            z = np.radians([net.alpha_deg[k], net.omega_deg_s[k]])
+            sigmas = np.radians([net.alpha_std_deg[k], net.omega_std_deg_s[k]]) * np.sqrt(inflation)
+            if np.isfinite(z).all() and np.isfinite(sigmas).all():
+                factors.append(measurement_factor(k, z, sigmas, n=model.n, robust=robust))
+            if hold.update(gripper_cmd=seq.gripper_cmd[k], normal_n=force[k]):
+                factors.append(zero_velocity_factor(k, zero_sigma, n=model.n))
+            self.steps.append(factors)
+            guess = model.initial_state()
+            if np.isfinite(z).all():
+                guess[:2] = z[0], max(z[1], 0.0)
+            self.guess.append(guess)
+
+
+def _lm_params() -> gtsam.LevenbergMarquardtParams:
+    """Converge tightly: both solvers must reach the same optimum, not merely nearby ones."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-10)
+    params.setAbsoluteErrorTol(1e-12)
+    params.setMaxIterations(100)
+    return params
+
+
+def _prediction(means: np.ndarray, covs: np.ndarray) -> Prediction:
+    scale = math.degrees(1.0)
+    return Prediction(alpha_deg=means[:, 0] * scale, omega_deg_s=means[:, 1] * scale,
+                      alpha_std_deg=np.sqrt(covs[:, 0, 0]) * scale, omega_std_deg_s=np.sqrt(covs[:, 1, 1]) * scale,
+                      alpha_omega_cov=covs[:, 0, 1] * scale**2)
+
+
+def solve_batch(graph: _TrialGraph) -> tuple[np.ndarray, np.ndarray]:
+    """Every step at once: (means (T, n), marginal covariances (T, n, n))."""
+    g, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for k, factors in enumerate(graph.steps):
+        for f in factors:
+            g.add(f)
+        values.insert(k, graph.guess[k])
+    result = gtsam.LevenbergMarquardtOptimizer(g, values, _lm_params()).optimize()
+    marginals = gtsam.Marginals(g, result)
+    keys = range(len(graph.steps))
+    return np.array([result.atVector(k) for k in keys]), np.array([marginals.marginalCovariance(k) for k in keys])
+
+
+def solve_fixed_lag(graph: _TrialGraph, lag_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Step by step through gtsam's BatchFixedLagSmoother; each state as estimated ``lag_s`` later."""
+    smoother = gtsam.BatchFixedLagSmoother(lag_s, _lm_params())
+    n_steps = len(graph.steps)
+    # A state is marginalised once it is lag_s older than the newest; take it one step before that.
+    lag_steps = n_steps if math.isinf(lag_s) else max(int(round(lag_s / DT_S)) - 1, 0)
+    means, covs = [None] * n_steps, [None] * n_steps
+    for k, factors in enumerate(graph.steps):
+        new = gtsam.NonlinearFactorGraph()
+        for f in factors:
+            new.add(f)
+        values, stamps = gtsam.Values(), gtsam.FixedLagSmootherKeyTimestampMap()
+        values.insert(k, graph.guess[k])
+        stamps.insert((k, k * DT_S))
+        smoother.update(new, values, stamps)
+        done = k - lag_steps
+        if done >= 0 or k == n_steps - 1:
+            estimate = smoother.calculateEstimate()
+            marginals = gtsam.Marginals(smoother.getFactors(), estimate)
+            for j in ([done] if k < n_steps - 1 else range(max(done, 0), n_steps)):
+                means[j] = estimate.atVector(j)
+                covs[j] = marginals.marginalCovariance(j)
+    return np.array(means), np.array(covs)
+
+
+def smooth(network: Estimator, params: FusionParams, seq: TrialSequence,
+           config: SmootherConfig = SmootherConfig()) -> Prediction:
+    """Smoothed (α, ω) with covariance for a logged trial."""
+    graph = _TrialGraph(params, predict(network, seq), seq, robust=config.robust)
+    means, covs = solve_batch(graph) if math.isinf(config.lag_s) else solve_fixed_lag(graph, config.lag_s)
+    return _prediction(means, covs)
+
+
+def write_smoothed(path: Path, trial: Trial, pred: Prediction, *, meta: dict) -> Path:
+    """The smoothed estimate as Parquet: t_s, alpha_deg, omega_deg_s, alpha_var_deg2,
+    omega_var_deg2_s2, alpha_omega_cov_deg2_s (deg units), metadata under ``pivot_fusion``."""
+    table = pa.table({
+        "t_s": trial.t_s, "alpha_deg": pred.alpha_deg, "omega_deg_s": pred.omega_deg_s,
+        "alpha_var_deg2": pred.alpha_std_deg**2, "omega_var_deg2_s2": pred.omega_std_deg_s**2,
+        "alpha_omega_cov_deg2_s": pred.alpha_omega_cov,
+    }).replace_schema_metadata({b"pivot_fusion": json.dumps({"kind": "smoothed", **meta}).encode()})
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    path = Path(path)
+    atomic_write_bytes(path, sink.getvalue().to_pybytes())
+    return path

@@ -1,0 +1,83 @@
+"""The offline smoother: on a linear model it is filterpy's RTS smoother; with a lag longer than
+the trial the fixed-lag smoother is the batch solve."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from filterpy.kalman import KalmanFilter, rts_smoother
+
+from fusion.channels import N_CHANNELS
+from fusion.dynamics import PivotModel, PriorParams
+from fusion.ekf import EkfConfig
+from fusion.fused import FusionParams
+from fusion.learned import TrialSequence
+from fusion.learned.evaluate import Prediction
+from fusion.smoother import _TrialGraph, solve_batch, solve_fixed_lag
+
+LINEAR = PriorParams(kappa=0.0, beta=0.0, damping=0.8, kappa_std=0, beta_std=0, sigma_alpha=2e-3, sigma_omega=0.05,
+                     sigma_kappa_step=0, sigma_beta_step=0)
+CURVED = PriorParams(kappa=40.0, beta=2.0, damping=2.0, kappa_std=10.0, beta_std=0.5, sigma_alpha=3e-3,
+                     sigma_omega=0.2, sigma_kappa_step=0.5, sigma_beta_step=0.05)
+
+
+def _trial(n: int, seed: int = 0) -> tuple[TrialSequence, Prediction, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / 60
+    alpha = 0.2 + 0.5 * t + rng.normal(0, 0.01, n)
+    omega = 0.5 + rng.normal(0, 0.05, n)
+    std = np.column_stack([rng.uniform(0.7, 1.4, n) * 0.01, rng.uniform(0.7, 1.4, n) * 0.05])  # rad, rad/s
+    frames = np.zeros((n, N_CHANNELS), np.float32)
+    frames[:, [2, 73]] = 2.0  # both pads' gfZ: 2 N of grip
+    seq = TrialSequence(name="t", object_name="x", shape="box", frames=frames, alpha_deg=np.degrees(alpha),
+                        omega_deg_s=np.degrees(omega), gripper_cmd=100.0 - np.arange(n), phi0_rad=0.1)
+    net = Prediction(alpha_deg=np.degrees(alpha), omega_deg_s=np.degrees(omega), alpha_std_deg=np.degrees(std[:, 0]),
+                     omega_std_deg_s=np.degrees(std[:, 1]))
+    return seq, net, std
+
+
+def test_batch_smoother_equals_filterpy_rts_on_a_linear_model():
+    seq, net, std = _trial(120)
+    params = FusionParams(prior=LINEAR, ekf=EkfConfig(), augmented=False)
+    means, covs = solve_batch(_TrialGraph(params, net, seq, robust=False))
+    model = PivotModel(LINEAR)
+    _, a = model.step_jacobian(np.zeros(2), [0.0, 0.0])
+    kf = KalmanFilter(dim_x=2, dim_z=2)
+    kf.F, kf.H, kf.Q = a, np.eye(2), model.process_noise()
+    kf.x, kf.P = model.initial_state().reshape(2, 1), model.initial_covariance()
+    xs, ps = [], []
+    z = np.radians(np.column_stack([net.alpha_deg, net.omega_deg_s]))
+    for k in range(len(z)):
+        if k:
+            kf.predict()
+        kf.update(z[k].reshape(2, 1), R=np.diag(std[k] ** 2))
+        xs.append(kf.x.ravel().copy())
+        ps.append(kf.P.copy())
+    xs_s, ps_s, _, _ = rts_smoother(np.array(xs), np.array(ps), np.array([a] * len(z)), np.array([kf.Q] * len(z)))
+    np.testing.assert_allclose(means, xs_s, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(covs, ps_s, rtol=1e-5, atol=1e-12)
+
+
+def test_fixed_lag_with_a_long_lag_equals_the_batch_solve():
+    seq, net, _ = _trial(40, seed=1)
+    params = FusionParams(prior=CURVED, ekf=EkfConfig(r_inflation=(3.0, 2.0)), augmented=True)
+    graph = _TrialGraph(params, net, seq, robust=True)
+    batch_means, batch_covs = solve_batch(graph)
+    lag_means, lag_covs = solve_fixed_lag(graph, lag_s=100.0)
+    np.testing.assert_allclose(lag_means, batch_means, rtol=1e-5, atol=1e-5)  # κ is weakly observed: flat optimum
+    np.testing.assert_allclose(lag_covs, batch_covs, rtol=1e-4, atol=1e-10)
+
+
+def test_more_lag_means_less_uncertainty():
+    seq, net, _ = _trial(60, seed=2)
+    params = FusionParams(prior=CURVED, ekf=EkfConfig(), augmented=True)
+    graph = _TrialGraph(params, net, seq, robust=False)
+    _, full = solve_batch(graph)
+    ratios = []
+    for lag_steps in (2, 5):
+        _, short = solve_fixed_lag(graph, lag_s=lag_steps / 60)
+        assert np.all(short[:, 0, 0] >= full[:, 0, 0] * (1 - 1e-3))  # never surer than the full smoother
+        ratios.append(float(np.mean(short[:-lag_steps, 1, 1] / full[:-lag_steps, 1, 1])))
+        assert math.isfinite(short.sum())
+    assert ratios[0] > ratios[1] > 1.0  # ω gains most from seeing further ahead
