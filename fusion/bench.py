@@ -9,8 +9,10 @@ import numpy as np
 import torch
 
 from fusion.channels import N_CHANNELS
+from fusion.dynamics import grip_force
 from fusion.learned.config import ModelKind, Preset, preset
-from fusion.learned.models import build
+from fusion.learned.data import TrialSequence
+from fusion.learned.models import Estimator, build
 from fusion.learned.streaming import StreamingEstimator
 from fusion.timing import DT_S
 
@@ -22,11 +24,20 @@ def _percentiles(samples_s: list[float]) -> tuple[float, float]:
     return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
 
 
+class _OneThread:
+    """Time on one thread (the rig's loop owns one core), restoring torch's setting after."""
+
+    def __enter__(self) -> None:
+        self._threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+
+    def __exit__(self, *exc) -> None:
+        torch.set_num_threads(self._threads)
+
+
 def bench_infer(*, n_frames: int, seed: int) -> list[dict[str, Any]]:
     """Per-frame latency of the streaming RSE-LSTM, small and paper presets, on one thread."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with _OneThread():
         rng = np.random.default_rng(seed)
         frames = rng.standard_normal((n_frames + WARMUP_FRAMES, N_CHANNELS)).astype(np.float32)
         rows = []
@@ -42,8 +53,40 @@ def bench_infer(*, n_frames: int, seed: int) -> list[dict[str, Any]]:
             p50, p99 = _percentiles(samples)
             rows.append({"stage": "network", "preset": which.value, "p50_ms": p50, "p99_ms": p99, "n": len(samples),
                          "tick_budget_share_p99": p99 / (DT_S * 1000.0)})
-    finally:
-        torch.set_num_threads(threads)
     small, paper = rows
     paper["p50_vs_small"] = paper["p50_ms"] / small["p50_ms"]
+    return rows
+
+
+def bench_fuse(network: Estimator, params, seqs: list[TrialSequence]) -> list[dict[str, Any]]:
+    """Per-tick latency of network + EKF, and of each stage alone, over real trials; then the
+    offline smoother's throughput (batch solve per trial) — all in one run, on one thread."""
+    from fusion.fused import FusedEstimator
+    from fusion.smoother import smooth
+
+    rows = []
+    with _OneThread():
+        net_s, ekf_s, tick_s = [], [], []
+        for seq in seqs:
+            est = FusedEstimator(network, params, phi0_rad=seq.phi0_rad)
+            for frame, cmd in zip(seq.frames, seq.gripper_cmd):
+                start = time.perf_counter()
+                net = est.network.step(frame)
+                mid = time.perf_counter()
+                est.ekf.step(alpha_deg=net.alpha_deg, omega_deg_s=net.omega_deg_s, alpha_var=net.alpha_var,
+                             omega_var=net.omega_var, normal_n=float(grip_force(frame)), gripper_cmd=cmd)
+                end = time.perf_counter()
+                net_s.append(mid - start)
+                ekf_s.append(end - mid)
+                tick_s.append(end - start)
+        budget_ms = DT_S * 1000.0
+        for stage, samples in (("network", net_s), ("ekf", ekf_s), ("tick", tick_s)):
+            p50, p99 = _percentiles(samples)
+            rows.append({"stage": stage, "preset": network.config.kind.value, "p50_ms": p50, "p99_ms": p99,
+                         "n": len(samples), "tick_budget_share_p99": p99 / budget_ms})
+        start = time.perf_counter()
+        for seq in seqs:
+            smooth(network, params, seq)
+        elapsed = time.perf_counter() - start
+        rows.append({"stage": "smooth_trials", "per_second": len(seqs) / elapsed, "n": len(seqs)})
     return rows

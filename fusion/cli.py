@@ -340,6 +340,20 @@ def cmd_bench_infer(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench_fuse(args: argparse.Namespace) -> int:
+    from fusion.bench import bench_fuse
+    from fusion.learned import default_model_path, load, load_sequences
+
+    path = args.model or default_model_path()
+    model, info = load(path)
+    seqs = load_sequences(args.data)[: args.trials]
+    rows = bench_fuse(model, _fusion_params(info, path), seqs)
+    print(format_table(rows))
+    if args.json:
+        write_results(args.json, "bench-fuse", {"model": str(path), "data": str(args.data), "trials": len(seqs)}, rows)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pivot", description="In-hand gravitational pivoting with tactile sensing.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -459,6 +473,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     _add_json(p, "rows")
     p.set_defaults(func=cmd_bench_infer)
+    p = bench.add_parser("fuse", help="per-tick latency of network + EKF, and smoother throughput, on real trials")
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--model", type=Path, help="checkpoint with fusion parameters (default: the bundled model)")
+    p.add_argument("--trials", type=_positive, default=10, help="trials to time (default 10)")
+    _add_json(p, "rows")
+    p.set_defaults(func=cmd_bench_fuse)
 
     p = sub.add_parser("plot", help="plot one trial file (α, ω, gripper, tactile; sections shaded)")
     p.add_argument("trial", type=Path)

@@ -81,3 +81,15 @@ def test_fit_fusion_then_evaluate_network_and_ekf_side_by_side(data, tmp_path, c
     assert np.all(smoothed.column("alpha_var_deg2").to_numpy() > 0)
     assert json.loads((tmp_path / "s.json").read_text())["rows"][0]["trial"] == trial.name
     assert main(["smooth", str(tmp_path / "missing.parquet"), "--model", str(model), "--out", str(tmp_path)]) == 2
+
+
+def test_bench_fuse_reports_each_stage_and_smoother_throughput(data, tmp_path):
+    model = tmp_path / "m.safetensors"
+    assert main(["train", "--data", str(data), "--split", "object:pill", "--epochs", "1", "--out", str(model),
+                 "--no-progress"]) == 0
+    assert main(["model", "fit-fusion", str(model), "--data", str(data)]) == 0
+    assert main(["bench", "fuse", "--data", str(data), "--model", str(model), "--trials", "2",
+                 "--json", str(tmp_path / "b.json")]) == 0
+    rows = {r["stage"]: r for r in json.loads((tmp_path / "b.json").read_text())["rows"]}
+    assert set(rows) == {"network", "ekf", "tick", "smooth_trials"}
+    assert rows["tick"]["p50_ms"] >= rows["network"]["p50_ms"] and rows["smooth_trials"]["per_second"] > 0

@@ -8,7 +8,7 @@ import math
 import numpy as np
 from filterpy.kalman import KalmanFilter, rts_smoother
 
-from fusion.channels import N_CHANNELS
+from fusion.channels import N_CHANNELS, global_index
 from fusion.dynamics import PivotModel, PriorParams
 from fusion.ekf import EkfConfig
 from fusion.fused import FusionParams
@@ -29,7 +29,7 @@ def _trial(n: int, seed: int = 0) -> tuple[TrialSequence, Prediction, np.ndarray
     omega = 0.5 + rng.normal(0, 0.05, n)
     std = np.column_stack([rng.uniform(0.7, 1.4, n) * 0.01, rng.uniform(0.7, 1.4, n) * 0.05])  # rad, rad/s
     frames = np.zeros((n, N_CHANNELS), np.float32)
-    frames[:, [2, 73]] = 2.0  # both pads' gfZ: 2 N of grip
+    frames[:, [global_index(0, "gfZ"), global_index(1, "gfZ")]] = 2.0  # 2 N of grip
     seq = TrialSequence(name="t", object_name="x", shape="box", frames=frames, alpha_deg=np.degrees(alpha),
                         omega_deg_s=np.degrees(omega), gripper_cmd=100.0 - np.arange(n), phi0_rad=0.1)
     net = Prediction(alpha_deg=np.degrees(alpha), omega_deg_s=np.degrees(omega), alpha_std_deg=np.degrees(std[:, 0]),
