@@ -300,8 +300,11 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     todo = jobs(experiment, objects=sorted({s.object_name for s in seqs}), repeats=args.repeats)
     bar = tqdm(total=len(todo), desc=experiment.value, unit="job", disable=args.no_progress)
     results = run(experiment, seqs, args.out, which=which, repeats=args.repeats, epochs=args.epochs,
-                  data_hash=data_hash(args.data), on_job=lambda job, cached: bar.update())
+                  data_hash=data_hash(args.data), on_job=lambda job, cached: bar.update(),
+                  finished_only=args.finished_only)
     bar.close()
+    if not results:
+        raise ValueError(f"no finished jobs of {experiment.value} in {args.out}")
     rows = table(experiment, results)
     text = markdown(experiment, rows)
     (args.out / f"{experiment.value}.md").write_text(text + "\n")
@@ -448,6 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=_positive, default=1, help="seeds per job (the paper used 5 on the random split)")
     p.add_argument("--epochs", type=_positive, help="default: 100 for the paper preset, 60 for small")
     _add_json(p, "table (default: OUT/NAME.json)")
+    p.add_argument("--finished-only", action="store_true", help="train nothing; tabulate the jobs already done")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_experiment)
 

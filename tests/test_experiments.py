@@ -71,3 +71,14 @@ def test_table_is_mean_and_std_over_a_rows_jobs(tmp_path):
     text = markdown(Experiment.RANDOM, rows)
     assert "| LSTM both | " in text and "2.00±1.00 (4.39±0.18)" in text
     json.dumps(rows)  # plain JSON
+
+
+def test_finished_only_tabulates_without_training(tmp_path):
+    seqs = _seqs()
+    assert run(Experiment.WINDOW, seqs, tmp_path, which=Preset.SMALL, repeats=1, epochs=1, data_hash="h",
+               finished_only=True) == []
+    run(Experiment.WINDOW, seqs, tmp_path, which=Preset.SMALL, repeats=1, epochs=1, data_hash="h")
+    sorted(tmp_path.glob("window_*.json"))[0].unlink()
+    partial = run(Experiment.WINDOW, seqs, tmp_path, which=Preset.SMALL, repeats=1, epochs=1, data_hash="h",
+                  finished_only=True)
+    assert len(partial) == 4 and len(list(tmp_path.glob("window_*.json"))) == 4

@@ -131,8 +131,9 @@ def run_job(job: Job, seqs: Sequence[TrialSequence], *, which: Preset, epochs: i
 
 def run(experiment: Experiment, seqs: Sequence[TrialSequence], out_dir: Path, *, which: Preset, repeats: int,
         epochs: int | None, data_hash: str, on_job: Callable[[Job, bool], None] = lambda job, cached: None,
-        ) -> list[dict[str, Any]]:
-    """Run (or resume) an experiment into ``out_dir``; returns every job's result."""
+        finished_only: bool = False) -> list[dict[str, Any]]:
+    """Run (or resume) an experiment into ``out_dir``; returns every job's result. With
+    ``finished_only``, train nothing: collect the jobs already done (a partial table)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     names = sorted({s.object_name for s in seqs})
@@ -142,6 +143,8 @@ def run(experiment: Experiment, seqs: Sequence[TrialSequence], out_dir: Path, *,
         cached = path.exists() and json.loads(path.read_text()).get("data_hash") == data_hash
         if cached:
             results.append(json.loads(path.read_text()))
+        elif finished_only:
+            continue
         else:
             result = {**run_job(job, seqs, which=which, epochs=epochs), "data_hash": data_hash}
             tmp = path.with_suffix(".tmp")
