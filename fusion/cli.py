@@ -270,6 +270,7 @@ def cmd_smooth(args: argparse.Namespace) -> int:
 def cmd_model_fit_fusion(args: argparse.Namespace) -> int:
     import json
 
+    from fusion.ekf import Correlation
     from fusion.fused import fit
     from fusion.learned import Split, load, load_sequences, save
     from fusion.learned.data import data_hash
@@ -282,7 +283,7 @@ def cmd_model_fit_fusion(args: argparse.Namespace) -> int:
         print(f"fitting on the model's own training part ({len(seqs)} trials)")
     else:
         print(f"fitting on all {len(seqs)} trials of {args.data} (not the model's training data)")
-    params = fit(model, seqs)
+    params = fit(model, seqs, correlation=Correlation(args.correlation))
     out = save(model, args.out or args.model, training=info.training, fusion=params.to_json_dict())
     print(json.dumps(params.to_json_dict(), indent=2))
     print(f"fusion parameters written to {out}")
@@ -465,6 +466,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("model", type=Path)
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--out", type=Path, help="write a new checkpoint instead of updating MODEL")
+    p.add_argument("--correlation", choices=["inflation", "bias"], default="inflation",
+                   help="how the EKF treats the network's time-correlated errors (default: inflation)")
     p.set_defaults(func=cmd_model_fit_fusion)
     p = model.add_parser("import-paper", help="convert the paper's RegressionLSTM state_dict into a checkpoint")
     p.add_argument("state_dict", type=Path)

@@ -1,18 +1,27 @@
 """Online fusion: the network's (α̂, ω̂) with its predicted variance as measurements of the pivot
 dynamics prior, in filterpy's ExtendedKalmanFilter, one step per 60 Hz frame.
 
-Per step: predict with the prior (casadi step and Jacobian), then update with the network
-(R = diag(σ̂²) times ``r_inflation``), gated on the normalised innovation squared (NIS); then the
-soft constraints (ω ≥ 0, α in [0, π]) as pseudo-measurements when violated, and a zero-velocity
-pseudo-measurement while the grip holds the object. The network's errors are correlated in time,
-so a frame carries less than one frame's worth of information: ``r_inflation`` is their integrated
-autocorrelation, measured on training trials (:func:`measure_inflation`), not guessed.
+Per step: predict with the prior (casadi step and Jacobian), then update with the network,
+gated on the normalised innovation squared (NIS); then the soft constraints (ω ≥ 0, α in [0, π])
+as pseudo-measurements when violated, and a zero-velocity pseudo-measurement while the grip holds
+the object. The network's errors are strongly correlated in time; two treatments, both measured
+on training trials rather than guessed:
+
+* ``Correlation.INFLATION`` (default): R = diag(σ̂²) times the errors' integrated autocorrelation
+  (:func:`measure_inflation`): a frame carries less than a frame's worth of information.
+* ``Correlation.BIAS``: each measured component gets a Gauss-Markov error state,
+  z = x + b + v, b_{k+1} = ρ·b_k + w, carrying ``share`` of the network's variance; ρ and the share
+  come from the errors' autocorrelation (:func:`measure_bias`). The filter then still uses the
+  network's fast information while the slow error is estimated, not averaged away. Measured on
+  the bundled model it is more accurate but less consistent than INFLATION (README), hence not
+  the default.
 State and internals in rad / rad/s; the API speaks degrees.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
 from collections.abc import Sequence
 
@@ -25,13 +34,26 @@ from fusion.dynamics import PivotModel
 GATE_PROBABILITY = 0.9999
 CONSTRAINT_SIGMA_RAD_S = math.radians(1.0)
 MAX_INFLATION_LAG = 120
+BIAS_FIT_LAG = 10
+MAX_BIAS_RHO = 0.999
+MAX_BIAS_SHARE = 0.95
+
+
+class Correlation(enum.Enum):
+    INFLATION = "inflation"
+    BIAS = "bias"
 
 
 @dataclasses.dataclass(frozen=True)
 class EkfConfig:
-    """Filter settings. ``r_inflation`` multiplies the network's variances of α and ω (≥ 1)."""
+    """Filter settings. ``r_inflation`` multiplies the network's variances of α and ω (≥ 1) in the
+    INFLATION treatment; ``bias_rho`` (per-sample correlation) and ``bias_share`` (share of σ̂² that
+    is correlated) define the BIAS treatment's error states."""
 
+    correlation: Correlation = Correlation.INFLATION
     r_inflation: tuple[float, float] = (1.0, 1.0)
+    bias_rho: tuple[float, float] = (0.0, 0.0)
+    bias_share: tuple[float, float] = (0.0, 0.0)
     gate_nis: float = float(chi2.ppf(GATE_PROBABILITY, 2))
     zero_velocity_sigma_deg_s: float = 0.5
     hold_samples: int = 15
@@ -49,16 +71,23 @@ class FusedEstimate:
 
 
 class _PriorEkf(ExtendedKalmanFilter):
-    """filterpy's EKF with the prior's nonlinear propagation (filterpy's own predict is linear)."""
+    """filterpy's EKF with the prior's nonlinear propagation (filterpy's own predict is linear),
+    and, after the prior's states, the network-error states decaying by ``rho`` per sample."""
 
-    def __init__(self, model: PivotModel) -> None:
-        super().__init__(dim_x=model.n, dim_z=2)
+    def __init__(self, model: PivotModel, rho: tuple[float, ...]) -> None:
+        super().__init__(dim_x=model.n + len(rho), dim_z=2)
         self.model = model
+        self.rho = np.asarray(rho)
         self.u = np.zeros(2)
 
     def predict_x(self, u=0) -> None:
-        x_next, self.F = self.model.step_jacobian(self.x.ravel(), self.u)
-        self.x = x_next.reshape(-1, 1)
+        n = self.model.n
+        x = self.x.ravel()
+        x_next, f = self.model.step_jacobian(x[:n], self.u)
+        self.F = np.eye(self.dim_x)
+        self.F[:n, :n] = f
+        self.F[n:, n:] = np.diag(self.rho)
+        self.x = np.r_[x_next, self.rho * x[n:]].reshape(-1, 1)
 
 
 class GripMonitor:
@@ -83,11 +112,20 @@ class PivotEkf:
 
     def __init__(self, model: PivotModel, config: EkfConfig, *, phi0_rad: float) -> None:
         self.model, self.config, self.phi0 = model, config, phi0_rad
-        self.kf = _PriorEkf(model)
-        self.kf.x = model.initial_state().reshape(-1, 1)
-        self.kf.P = model.initial_covariance()
-        self.kf.Q = model.process_noise()
-        self._h = np.eye(2, model.n)
+        self._bias = config.correlation is Correlation.BIAS
+        rho = config.bias_rho if self._bias else ()
+        self.kf = _PriorEkf(model, rho)
+        self.dim = self.kf.dim_x
+        self.kf.x = np.zeros((self.dim, 1))
+        self.kf.x[: model.n, 0] = model.initial_state()
+        self.kf.P = np.zeros((self.dim, self.dim))
+        self.kf.P[: model.n, : model.n] = model.initial_covariance()
+        self.kf.Q = np.zeros((self.dim, self.dim))
+        self.kf.Q[: model.n, : model.n] = model.process_noise()
+        self._h = np.eye(2, self.dim)
+        if self._bias:
+            self._h[:, model.n:] = np.eye(2)  # z = [α, ω] + b + v
+        self._sigma = None  # the network's last finite σ̂ (rad, rad/s)
         self._hold = GripMonitor(config.hold_samples)
         self._first = True
 
@@ -96,13 +134,22 @@ class PivotEkf:
         """One frame: predict (except on the first), update, constrain. A non-finite network
         estimate (a dropped frame) makes it a predict-only step."""
         self.kf.u = np.array([normal_n, self.phi0])
+        z = np.radians([alpha_deg, omega_deg_s])
+        sigma = np.radians(np.sqrt([alpha_var, omega_var]))
+        usable = bool(np.isfinite(z).all() and np.isfinite(sigma).all())
+        if usable:
+            self._sigma = sigma
+        if self._bias and self._sigma is not None:
+            self._set_bias_noise(self._sigma)
         if not self._first:
             self.kf.predict()
         self._first = False
         nis, gated = float("nan"), False
-        z = np.radians([alpha_deg, omega_deg_s])
-        r = np.diag(np.radians(np.sqrt([alpha_var, omega_var])) ** 2 * np.asarray(self.config.r_inflation))
-        if np.isfinite(z).all() and np.isfinite(r).all():
+        if self._bias:
+            r = np.diag((1.0 - np.asarray(self.config.bias_share)) * sigma**2)
+        else:
+            r = np.diag(sigma**2 * np.asarray(self.config.r_inflation))
+        if usable:
             y = z - self._h @ self.kf.x.ravel()
             s = self._h @ self.kf.P @ self._h.T + r
             nis = float(y @ np.linalg.solve(s, y))
@@ -116,13 +163,20 @@ class PivotEkf:
         scale = np.degrees(1.0)
         return FusedEstimate(alpha_deg=x[0] * scale, omega_deg_s=x[1] * scale, cov=p * scale**2, nis=nis, gated=gated)
 
+    def _set_bias_noise(self, sigma: np.ndarray) -> None:
+        """Error states follow the network's current σ̂: stationary variance share·σ̂²."""
+        n, share, rho = self.model.n, np.asarray(self.config.bias_share), np.asarray(self.config.bias_rho)
+        self.kf.Q[n:, n:] = np.diag((1.0 - rho**2) * share * sigma**2)
+        if self._first:
+            self.kf.P[n:, n:] = np.diag(share * sigma**2)
+
     def _update(self, z: np.ndarray, h: np.ndarray, r: np.ndarray) -> None:
         self.kf.update(z.reshape(-1, 1), HJacobian=lambda x: h, Hx=lambda x: h @ x, R=r)
         self.kf.P = 0.5 * (self.kf.P + self.kf.P.T)  # keep P symmetric
 
     def _pseudo(self, index: int, value: float, sigma: float) -> None:
         """A scalar pseudo-measurement x[index] = value ± sigma (filterpy with a 1-row H)."""
-        h = np.zeros((1, self.model.n))
+        h = np.zeros((1, self.dim))
         h[0, index] = 1.0
         self._update(np.array([value]), h, np.array([[sigma**2]]))
 
@@ -135,6 +189,22 @@ class PivotEkf:
             self._pseudo(0, 0.0, CONSTRAINT_SIGMA_RAD_S * 0.1)
         elif x[0] > math.pi:
             self._pseudo(0, math.pi, CONSTRAINT_SIGMA_RAD_S * 0.1)
+
+
+def measure_bias(errors: Sequence[np.ndarray], sigmas: Sequence[np.ndarray]) -> tuple[float, float]:
+    """(ρ, share) of an AR(1)-plus-white model of the normalised errors e/σ: with a share s of
+    AR(1) with coefficient ρ, the autocorrelation is s·ρ^k for k ≥ 1, so ρ = (r₁₀/r₁)^(1/9), s = r₁/ρ."""
+    z = [np.asarray(e) / np.asarray(s) for e, s in zip(errors, sigmas)]
+    var = float(np.mean(np.concatenate(z) ** 2))
+
+    def r(lag: int) -> float:
+        return float(np.mean(np.concatenate([a[:-lag] * a[lag:] for a in z if len(a) > lag]))) / var
+
+    r1, r10 = r(1), r(BIAS_FIT_LAG)
+    if r1 <= 0 or r10 <= 0:
+        return 0.0, 0.0  # no usable correlation: white errors
+    rho = min((r10 / r1) ** (1.0 / (BIAS_FIT_LAG - 1)), MAX_BIAS_RHO)
+    return rho, min(r1 / rho, MAX_BIAS_SHARE)
 
 
 def measure_inflation(errors: Sequence[np.ndarray], sigmas: Sequence[np.ndarray]) -> float:

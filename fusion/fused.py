@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from fusion.dynamics import PivotModel, PriorParams, grip_force, identify
-from fusion.ekf import EkfConfig, FusedEstimate, PivotEkf, measure_inflation
+from fusion.ekf import Correlation, EkfConfig, FusedEstimate, PivotEkf, measure_bias, measure_inflation
 from fusion.learned.data import TrialSequence
 from fusion.learned.evaluate import Prediction, predict
 from fusion.learned.models import Estimator
@@ -29,25 +29,36 @@ class FusionParams:
     augmented: bool = True
 
     def to_json_dict(self) -> dict[str, Any]:
-        ekf = dataclasses.asdict(self.ekf)
-        ekf["r_inflation"] = list(self.ekf.r_inflation)
+        ekf = {**dataclasses.asdict(self.ekf), "correlation": self.ekf.correlation.value}
+        ekf.update({k: list(ekf[k]) for k in _PAIRS})
         return {"prior": self.prior.to_json_dict(), "ekf": ekf, "augmented": self.augmented}
 
     @classmethod
     def from_json_dict(cls, d: dict[str, Any]) -> FusionParams:
-        ekf = {**d["ekf"], "r_inflation": tuple(d["ekf"]["r_inflation"])}
+        ekf = {**d["ekf"], "correlation": Correlation(d["ekf"]["correlation"])}
+        ekf.update({k: tuple(ekf[k]) for k in _PAIRS})
         return cls(prior=PriorParams.from_json_dict(d["prior"]), ekf=EkfConfig(**ekf), augmented=d["augmented"])
 
 
-def fit(network: Estimator, seqs: Sequence[TrialSequence]) -> FusionParams:
-    """Identify the prior and measure the network's error correlation on (training) trials."""
+_PAIRS = ("r_inflation", "bias_rho", "bias_share")
+
+
+def fit(network: Estimator, seqs: Sequence[TrialSequence], *,
+        correlation: Correlation = Correlation.INFLATION) -> FusionParams:
+    """Identify the prior and measure the network's error correlation on (training) trials; both
+    treatments' numbers are stored, ``correlation`` picks the EKF's."""
     prior = identify([s.pivot_record() for s in seqs])
     preds = [predict(network, s) for s in seqs]
-    inflation = tuple(
-        max(1.0, measure_inflation([getattr(p, mean) - getattr(s, label) for p, s in zip(preds, seqs)],
-                                   [getattr(p, std) for p in preds]))
-        for mean, std, label in (("alpha_deg", "alpha_std_deg", "alpha_deg"), ("omega_deg_s", "omega_std_deg_s", "omega_deg_s")))
-    return FusionParams(prior=prior, ekf=EkfConfig(r_inflation=inflation))
+    inflation, rho, share = [], [], []
+    for mean, std, label in (("alpha_deg", "alpha_std_deg", "alpha_deg"), ("omega_deg_s", "omega_std_deg_s", "omega_deg_s")):
+        errors = [getattr(p, mean) - getattr(s, label) for p, s in zip(preds, seqs)]
+        sigmas = [getattr(p, std) for p in preds]
+        inflation.append(max(1.0, measure_inflation(errors, sigmas)))
+        r, sh = measure_bias(errors, sigmas)
+        rho.append(r)
+        share.append(sh)
+    ekf = EkfConfig(correlation=correlation, r_inflation=tuple(inflation), bias_rho=tuple(rho), bias_share=tuple(share))
+    return FusionParams(prior=prior, ekf=ekf)
 
 
 def _filter(params: FusionParams, phi0_rad: float) -> PivotEkf:

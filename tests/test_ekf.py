@@ -12,7 +12,7 @@ from filterpy.kalman import KalmanFilter
 
 from fusion.channels import N_CHANNELS
 from fusion.dynamics import PivotModel, PriorParams
-from fusion.ekf import EkfConfig, GripMonitor, PivotEkf, measure_inflation
+from fusion.ekf import Correlation, EkfConfig, GripMonitor, PivotEkf, measure_bias, measure_inflation
 from fusion.fused import FusedEstimator, FusionParams, run_fused
 from fusion.learned import ModelConfig, ModelKind, TrialSequence, build
 
@@ -118,3 +118,46 @@ def test_streaming_fused_estimator_equals_the_logged_trial_run():
     steps = [online.step(f, gripper_cmd=c)[0] for f, c in zip(frames, seq.gripper_cmd)]
     np.testing.assert_allclose([s.alpha_deg for s in steps], logged.alpha_deg, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose([math.sqrt(s.cov[1, 1]) for s in steps], logged.omega_std_deg_s, rtol=1e-4)
+
+
+def test_measured_bias_of_an_ar1_plus_white_error():
+    """A share s of AR(1) with coefficient ρ, the rest white: measure_bias returns (ρ, s)."""
+    rng = np.random.default_rng(5)
+    rho, share, errors = 0.95, 0.7, []
+    for _ in range(60):
+        b = np.zeros(500)
+        for k in range(1, 500):
+            b[k] = rho * b[k - 1] + rng.normal(0, math.sqrt(1 - rho**2))
+        errors.append(math.sqrt(share) * b + math.sqrt(1 - share) * rng.normal(size=500))
+    got_rho, got_share = measure_bias(errors, [np.ones(500)] * 60)
+    assert got_rho == pytest.approx(rho, abs=0.01)
+    assert got_share == pytest.approx(share, abs=0.05)
+    assert measure_bias([rng.normal(size=500) for _ in range(20)], [np.ones(500)] * 20)[1] < 0.05
+
+
+def test_bias_state_ekf_equals_filterpy_on_the_augmented_linear_system():
+    """With error states z = x + b + v, b ← ρ·b + w, the filter is a linear KF on [α, ω, b_α, b_ω]."""
+    model = PivotModel(LINEAR)
+    rho, share = (0.97, 0.9), (0.8, 0.6)
+    sigma = np.array([0.01, 0.05])  # constant network σ̂ (rad, rad/s), so the reference's Q is constant
+    config = EkfConfig(correlation=Correlation.BIAS, bias_rho=rho, bias_share=share, gate_nis=1e12)
+    ekf = PivotEkf(model, config, phi0_rad=0.0)
+    _, a = model.step_jacobian(np.zeros(2), [0.0, 0.0])
+    kf = KalmanFilter(dim_x=4, dim_z=2)
+    kf.F = np.block([[a, np.zeros((2, 2))], [np.zeros((2, 2)), np.diag(rho)]])
+    kf.H = np.hstack([np.eye(2), np.eye(2)])
+    kf.Q = np.diag(np.r_[np.diag(model.process_noise()), (1 - np.square(rho)) * np.array(share) * sigma**2])
+    kf.R = np.diag((1 - np.array(share)) * sigma**2)
+    kf.x = np.zeros((4, 1))
+    kf.P = np.diag(np.r_[np.diag(model.initial_covariance()), np.array(share) * sigma**2])
+    alpha, omega, _ = _measurements(150, seed=6)
+    var_deg = np.degrees(sigma) ** 2
+    for k in range(150):
+        got = ekf.step(alpha_deg=math.degrees(alpha[k]), omega_deg_s=math.degrees(omega[k]), alpha_var=var_deg[0],
+                       omega_var=var_deg[1], normal_n=1.0, gripper_cmd=100.0 - k)
+        if k:
+            kf.predict()
+        kf.update(np.array([[alpha[k]], [omega[k]]]))
+        np.testing.assert_allclose(math.radians(got.alpha_deg), kf.x[0, 0], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(math.radians(got.omega_deg_s), kf.x[1, 0], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.radians(np.radians(got.cov)), kf.P[:2, :2], rtol=1e-6, atol=1e-12)
