@@ -38,7 +38,7 @@ class SmootherConfig:
     robust: bool = True
 
 
-class _TrialGraph:
+class TrialGraph:
     """The factors of one trial, step by step (built once, used by both solvers)."""
 
     def __init__(self, params: FusionParams, net: Prediction, seq: TrialSequence, *, robust: bool) -> None:
@@ -87,7 +87,7 @@ def _prediction(means: np.ndarray, covs: np.ndarray) -> Prediction:
                       alpha_omega_cov=covs[:, 0, 1] * scale**2)
 
 
-def solve_batch(graph: _TrialGraph) -> tuple[np.ndarray, np.ndarray]:
+def solve_batch(graph: TrialGraph) -> tuple[np.ndarray, np.ndarray]:
     """Every step at once: (means (T, n), marginal covariances (T, n, n))."""
     g, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     for k, factors in enumerate(graph.steps):
@@ -100,7 +100,7 @@ def solve_batch(graph: _TrialGraph) -> tuple[np.ndarray, np.ndarray]:
     return np.array([result.atVector(k) for k in keys]), np.array([marginals.marginalCovariance(k) for k in keys])
 
 
-def solve_fixed_lag(graph: _TrialGraph, lag_s: float) -> tuple[np.ndarray, np.ndarray]:
+def solve_fixed_lag(graph: TrialGraph, lag_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Step by step through gtsam's BatchFixedLagSmoother; each state as estimated ``lag_s`` later."""
     smoother = gtsam.BatchFixedLagSmoother(lag_s, _lm_params())
     n_steps = len(graph.steps)
@@ -128,7 +128,7 @@ def solve_fixed_lag(graph: _TrialGraph, lag_s: float) -> tuple[np.ndarray, np.nd
 def smooth(network: Estimator, params: FusionParams, seq: TrialSequence,
            config: SmootherConfig = SmootherConfig()) -> Prediction:
     """Smoothed (α, ω) with covariance for a logged trial."""
-    graph = _TrialGraph(params, predict(network, seq), seq, robust=config.robust)
+    graph = TrialGraph(params, predict(network, seq), seq, robust=config.robust)
     means, covs = solve_batch(graph) if math.isinf(config.lag_s) else solve_fixed_lag(graph, config.lag_s)
     return _prediction(means, covs)
 

@@ -14,7 +14,7 @@ from fusion.ekf import EkfConfig
 from fusion.fused import FusionParams
 from fusion.learned import TrialSequence
 from fusion.learned.evaluate import Prediction
-from fusion.smoother import _TrialGraph, solve_batch, solve_fixed_lag
+from fusion.smoother import TrialGraph, solve_batch, solve_fixed_lag
 
 LINEAR = PriorParams(kappa=0.0, beta=0.0, damping=0.8, kappa_std=0, beta_std=0, sigma_alpha=2e-3, sigma_omega=0.05,
                      sigma_kappa_step=0, sigma_beta_step=0)
@@ -40,7 +40,7 @@ def _trial(n: int, seed: int = 0) -> tuple[TrialSequence, Prediction, np.ndarray
 def test_batch_smoother_equals_filterpy_rts_on_a_linear_model():
     seq, net, std = _trial(120)
     params = FusionParams(prior=LINEAR, ekf=EkfConfig(), augmented=False)
-    means, covs = solve_batch(_TrialGraph(params, net, seq, robust=False))
+    means, covs = solve_batch(TrialGraph(params, net, seq, robust=False))
     model = PivotModel(LINEAR)
     _, a = model.step_jacobian(np.zeros(2), [0.0, 0.0])
     kf = KalmanFilter(dim_x=2, dim_z=2)
@@ -62,7 +62,7 @@ def test_batch_smoother_equals_filterpy_rts_on_a_linear_model():
 def test_fixed_lag_with_a_long_lag_equals_the_batch_solve():
     seq, net, _ = _trial(40, seed=1)
     params = FusionParams(prior=CURVED, ekf=EkfConfig(r_inflation=(3.0, 2.0)), augmented=True)
-    graph = _TrialGraph(params, net, seq, robust=True)
+    graph = TrialGraph(params, net, seq, robust=True)
     batch_means, batch_covs = solve_batch(graph)
     lag_means, lag_covs = solve_fixed_lag(graph, lag_s=100.0)
     np.testing.assert_allclose(lag_means, batch_means, rtol=1e-5, atol=1e-5)  # κ is weakly observed: flat optimum
@@ -72,7 +72,7 @@ def test_fixed_lag_with_a_long_lag_equals_the_batch_solve():
 def test_more_lag_means_less_uncertainty():
     seq, net, _ = _trial(60, seed=2)
     params = FusionParams(prior=CURVED, ekf=EkfConfig(), augmented=True)
-    graph = _TrialGraph(params, net, seq, robust=False)
+    graph = TrialGraph(params, net, seq, robust=False)
     _, full = solve_batch(graph)
     ratios = []
     for lag_steps in (2, 5):
