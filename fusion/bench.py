@@ -62,6 +62,7 @@ def bench_fuse(network: Estimator, params, seqs: list[TrialSequence]) -> list[di
     """Per-tick latency of network + EKF, and of each stage alone, over real trials; then the
     offline smoother's throughput (batch solve per trial) — all in one run, on one thread."""
     from fusion.fused import FusedEstimator
+    from fusion.learned.evaluate import predict
     from fusion.smoother import smooth
 
     rows = []
@@ -86,7 +87,7 @@ def bench_fuse(network: Estimator, params, seqs: list[TrialSequence]) -> list[di
                          "n": len(samples), "tick_budget_share_p99": p99 / budget_ms})
         start = time.perf_counter()
         for seq in seqs:
-            smooth(network, params, seq)
+            smooth(params, seq, predict(network, seq))
         elapsed = time.perf_counter() - start
         rows.append({"stage": "smooth_trials", "per_second": len(seqs) / elapsed, "n": len(seqs)})
     return rows

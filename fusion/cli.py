@@ -162,18 +162,19 @@ def _report_evaluation(model, seqs, *, estimator: str, split: str, json_out, con
                        fusion_params=None, fuse: tuple[str, ...] = ("none",)) -> int:
     from fusion.learned.evaluate import SECTION_COLUMNS, predict, score
 
+    net = [predict(model, s) for s in seqs]  # once: the fusions take the network's predictions
     rows = []
     for how in fuse:
         if how == "none":
-            preds, name = [predict(model, s) for s in seqs], estimator
+            preds, name = net, estimator
         elif how == "ekf":
             from fusion.fused import run_fused
 
-            preds, name = [run_fused(model, fusion_params, s) for s in _progress(seqs, "EKF")], how
+            preds, name = [run_fused(fusion_params, s, p) for s, p in zip(_progress(seqs, "EKF"), net)], how
         else:
             from fusion.smoother import smooth
 
-            preds, name = [smooth(model, fusion_params, s) for s in _progress(seqs, "smoothing")], how
+            preds, name = [smooth(fusion_params, s, p) for s, p in zip(_progress(seqs, "smoothing"), net)], how
         rows += score(preds, seqs, estimator=name, split=split)
     columns = ["estimator", "object", "n_trials", *SECTION_COLUMNS, "alpha_cov1", "alpha_cov2", "omega_cov1",
                "omega_cov2", "nll"] + (["nees_in_bounds"] if any("nees_in_bounds" in r for r in rows) else [])
@@ -242,7 +243,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def cmd_smooth(args: argparse.Namespace) -> int:
     from fusion.learned import TrialSequence, default_model_path, load
     from fusion.learned.checkpoint import check_layout
-    from fusion.learned.evaluate import SECTION_COLUMNS, score
+    from fusion.learned.evaluate import SECTION_COLUMNS, predict, score
     from fusion.smoother import SmootherConfig, smooth, write_smoothed
     from fusion.trialfile import read_trial
 
@@ -256,7 +257,7 @@ def cmd_smooth(args: argparse.Namespace) -> int:
     for trial_path in _progress(args.trials, "smoothing"):
         trial = read_trial(trial_path)
         seq = TrialSequence.from_trial(trial, trial_path.name)
-        pred = smooth(model, params, seq, config)
+        pred = smooth(params, seq, predict(model, seq), config)
         out = write_smoothed(args.out / f"{trial_path.stem}.smoothed.parquet", trial, pred,
                              meta={"model": str(path), "trial": str(trial_path), "lag_s": config.lag_s})
         row = score([pred], [seq], estimator="smoother", split="-")[0]

@@ -65,11 +65,11 @@ def _filter(params: FusionParams, phi0_rad: float) -> PivotEkf:
     return PivotEkf(PivotModel(params.prior, augmented=params.augmented), params.ekf, phi0_rad=phi0_rad)
 
 
-def run_fused(network: Estimator, params: FusionParams, seq: TrialSequence) -> Prediction:
-    """Network + EKF over a logged trial (the network's batch pass equals its streaming one)."""
+def run_fused(params: FusionParams, seq: TrialSequence, net: Prediction) -> Prediction:
+    """The EKF over a logged trial, given the network's predictions of it (its batch pass equals
+    its streaming one, so this is what the online loop would have estimated)."""
     if seq.phi0_rad is None or seq.gripper_cmd is None:
         raise ValueError(f"trial {seq.name} lacks φ0 or the gripper command; the EKF needs both")
-    net = predict(network, seq)
     ekf = _filter(params, seq.phi0_rad)
     force = grip_force(seq.frames.astype(np.float64))
     out = [ekf.step(alpha_deg=a, omega_deg_s=w, alpha_var=sa**2, omega_var=sw**2, normal_n=n, gripper_cmd=c)

@@ -25,8 +25,7 @@ from fusion.ekf import GripMonitor
 from fusion.factors import dynamics_factor, measurement_factor, prior_factor, zero_velocity_factor
 from fusion.fused import FusionParams
 from fusion.learned.data import TrialSequence
-from fusion.learned.evaluate import Prediction, predict
-from fusion.learned.models import Estimator
+from fusion.learned.evaluate import Prediction
 from fusion.timing import DT_S
 from fusion.trial import Trial
 from fusion.trialfile import atomic_write_bytes
@@ -125,10 +124,10 @@ def solve_fixed_lag(graph: TrialGraph, lag_s: float) -> tuple[np.ndarray, np.nda
     return np.array(means), np.array(covs)
 
 
-def smooth(network: Estimator, params: FusionParams, seq: TrialSequence,
+def smooth(params: FusionParams, seq: TrialSequence, net: Prediction,
            config: SmootherConfig = SmootherConfig()) -> Prediction:
-    """Smoothed (α, ω) with covariance for a logged trial."""
-    graph = TrialGraph(params, predict(network, seq), seq, robust=config.robust)
+    """Smoothed (α, ω) with covariance for a logged trial, given the network's predictions of it."""
+    graph = TrialGraph(params, net, seq, robust=config.robust)
     means, covs = solve_batch(graph) if math.isinf(config.lag_s) else solve_fixed_lag(graph, config.lag_s)
     return _prediction(means, covs)
 

@@ -14,7 +14,7 @@ from fusion.channels import N_CHANNELS
 from fusion.dynamics import PivotModel, PriorParams
 from fusion.ekf import Correlation, EkfConfig, GripMonitor, PivotEkf, measure_bias, measure_inflation
 from fusion.fused import FusedEstimator, FusionParams, run_fused
-from fusion.learned import ModelConfig, ModelKind, TrialSequence, build
+from fusion.learned import ModelConfig, ModelKind, TrialSequence, build, predict
 
 LINEAR = PriorParams(kappa=0.0, beta=0.0, damping=0.8, kappa_std=0, beta_std=0, sigma_alpha=2e-3, sigma_omega=0.05,
                      sigma_kappa_step=0, sigma_beta_step=0)
@@ -113,7 +113,7 @@ def test_streaming_fused_estimator_equals_the_logged_trial_run():
     params = FusionParams(prior=PriorParams(kappa=40.0, beta=3.0, damping=2.0, kappa_std=10.0, beta_std=1.0,
                                             sigma_alpha=3e-3, sigma_omega=0.2, sigma_kappa_step=0.5,
                                             sigma_beta_step=0.1), ekf=EkfConfig(r_inflation=(4.0, 2.0)))
-    logged = run_fused(net, params, seq)
+    logged = run_fused(params, seq, predict(net, seq))
     online = FusedEstimator(net, params, phi0_rad=0.1)
     steps = [online.step(f, gripper_cmd=c)[0] for f, c in zip(frames, seq.gripper_cmd)]
     np.testing.assert_allclose([s.alpha_deg for s in steps], logged.alpha_deg, rtol=1e-4, atol=1e-4)
