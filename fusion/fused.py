@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from fusion.channels import N_CHANNELS
 from fusion.dynamics import PivotModel, PriorParams, grip_force, identify
 from fusion.ekf import Correlation, EkfConfig, FusedEstimate, PivotEkf, measure_bias, measure_inflation
 from fusion.learned.data import TrialSequence
@@ -82,14 +83,27 @@ def run_fused(params: FusionParams, seq: TrialSequence, net: Prediction) -> Pred
 
 
 class FusedEstimator:
-    """The online loop's estimator: ``step(frame, gripper_cmd=...)`` at the sensor rate."""
+    """The online loop's estimator: ``step(frame, gripper_cmd=...)`` at the sensor rate.
+
+    A frame with non-finite values (a dropped or corrupt frame) does not reach the network, whose
+    hidden state is kept; the filter makes a predict-only step and the returned network estimate
+    is None.
+    """
 
     def __init__(self, network: Estimator, params: FusionParams, *, phi0_rad: float) -> None:
         self.network = StreamingEstimator(network)
         self.ekf = _filter(params, phi0_rad)
+        self._last_force = 0.0
 
-    def step(self, frame: np.ndarray, *, gripper_cmd: float) -> tuple[FusedEstimate, NetworkEstimate]:
-        net = self.network.step(frame)
+    def step(self, frame: np.ndarray, *, gripper_cmd: float) -> tuple[FusedEstimate, NetworkEstimate | None]:
+        frame = np.asarray(frame, dtype=np.float64)
+        if frame.shape == (N_CHANNELS,) and not np.isfinite(frame).all():
+            nan = float("nan")
+            fused = self.ekf.step(alpha_deg=nan, omega_deg_s=nan, alpha_var=nan, omega_var=nan,
+                                  normal_n=self._last_force, gripper_cmd=gripper_cmd)
+            return fused, None
+        net = self.network.step(frame)  # refuses a wrong channel count
+        self._last_force = float(grip_force(frame))
         fused = self.ekf.step(alpha_deg=net.alpha_deg, omega_deg_s=net.omega_deg_s, alpha_var=net.alpha_var,
-                              omega_var=net.omega_var, normal_n=float(grip_force(frame)), gripper_cmd=gripper_cmd)
+                              omega_var=net.omega_var, normal_n=self._last_force, gripper_cmd=gripper_cmd)
         return fused, net

@@ -161,3 +161,21 @@ def test_bias_state_ekf_equals_filterpy_on_the_augmented_linear_system():
         np.testing.assert_allclose(math.radians(got.alpha_deg), kf.x[0, 0], rtol=0, atol=1e-9)
         np.testing.assert_allclose(math.radians(got.omega_deg_s), kf.x[1, 0], rtol=0, atol=1e-9)
         np.testing.assert_allclose(np.radians(np.radians(got.cov)), kf.P[:2, :2], rtol=1e-6, atol=1e-12)
+
+
+def test_a_corrupt_frame_online_is_a_predict_only_step_not_a_crash():
+    torch.manual_seed(1)
+    net = build(ModelConfig(kind=ModelKind.RSE_LSTM, hidden=8, layers=1, dropout=0.0, head=(8,))).eval()
+    params = FusionParams(prior=LINEAR, ekf=EkfConfig(), augmented=False)
+    online = FusedEstimator(net, params, phi0_rad=0.0)
+    frames = np.random.default_rng(8).standard_normal((20, N_CHANNELS))
+    for k, f in enumerate(frames[:10]):
+        before, _ = online.step(f, gripper_cmd=100 - k)
+    bad = frames[10].copy()
+    bad[5] = np.nan
+    fused, net_estimate = online.step(bad, gripper_cmd=90)
+    assert net_estimate is None and math.isnan(fused.nis) and fused.cov[0, 0] > before.cov[0, 0]
+    fused, net_estimate = online.step(frames[11], gripper_cmd=89)
+    assert net_estimate is not None and math.isfinite(fused.alpha_deg)
+    with pytest.raises(ValueError, match="142 channels"):
+        online.step(np.zeros(100), gripper_cmd=88)
