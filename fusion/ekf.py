@@ -191,17 +191,24 @@ class PivotEkf:
             self._pseudo(0, math.pi, CONSTRAINT_SIGMA_RAD_S * 0.1)
 
 
-def measure_bias(errors: Sequence[np.ndarray], sigmas: Sequence[np.ndarray]) -> tuple[float, float]:
-    """(ρ, share) of an AR(1)-plus-white model of the normalised errors e/σ: with a share s of
-    AR(1) with coefficient ρ, the autocorrelation is s·ρ^k for k ≥ 1, so ρ = (r₁₀/r₁)^(1/9), s = r₁/ρ."""
+def _autocorrelation(errors: Sequence[np.ndarray], sigmas: Sequence[np.ndarray]):
+    """r(lag) of the normalised errors e/σ, pooled over trials; None where no trial is long enough."""
     z = [np.asarray(e) / np.asarray(s) for e, s in zip(errors, sigmas)]
     var = float(np.mean(np.concatenate(z) ** 2))
 
-    def r(lag: int) -> float:
-        return float(np.mean(np.concatenate([a[:-lag] * a[lag:] for a in z if len(a) > lag]))) / var
+    def r(lag: int) -> float | None:
+        pairs = [a[:-lag] * a[lag:] for a in z if len(a) > lag]
+        return float(np.mean(np.concatenate(pairs))) / var if pairs else None
 
+    return r
+
+
+def measure_bias(errors: Sequence[np.ndarray], sigmas: Sequence[np.ndarray]) -> tuple[float, float]:
+    """(ρ, share) of an AR(1)-plus-white model of the normalised errors e/σ: with a share s of
+    AR(1) with coefficient ρ, the autocorrelation is s·ρ^k for k ≥ 1, so ρ = (r₁₀/r₁)^(1/9), s = r₁/ρ."""
+    r = _autocorrelation(errors, sigmas)
     r1, r10 = r(1), r(BIAS_FIT_LAG)
-    if r1 <= 0 or r10 <= 0:
+    if r1 is None or r10 is None or r1 <= 0 or r10 <= 0:
         return 0.0, 0.0  # no usable correlation: white errors
     rho = min((r10 / r1) ** (1.0 / (BIAS_FIT_LAG - 1)), MAX_BIAS_RHO)
     return rho, min(r1 / rho, MAX_BIAS_SHARE)
@@ -210,16 +217,11 @@ def measure_bias(errors: Sequence[np.ndarray], sigmas: Sequence[np.ndarray]) -> 
 def measure_inflation(errors: Sequence[np.ndarray], sigmas: Sequence[np.ndarray]) -> float:
     """Integrated autocorrelation 1 + 2·Σρ_k of the normalised network errors e/σ (pooled over
     trials, lags while ρ stays positive): how many frames one independent error spans."""
-    z = [np.asarray(e) / np.asarray(s) for e, s in zip(errors, sigmas)]
-    var = float(np.mean(np.concatenate(z) ** 2))
+    r = _autocorrelation(errors, sigmas)
     total = 1.0
     for lag in range(1, MAX_INFLATION_LAG):
-        pairs = [(a[:-lag] * a[lag:]) for a in z if len(a) > lag]
-        if not pairs:
-            break
-        rho = float(np.mean(np.concatenate(pairs))) / var
-        if rho <= 0:
+        rho = r(lag)
+        if rho is None or rho <= 0:
             break
         total += 2.0 * rho
     return total
-
