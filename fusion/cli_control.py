@@ -1,5 +1,6 @@
-"""``pivot control``, ``pivot measure-close`` and ``pivot bench control``: the closed loop from the
-command line. Thin shells over :mod:`fusion.control`; registered by :mod:`fusion.cli`."""
+"""``pivot control`` (``--sim``, ``--hil``, ``--rig``), ``pivot measure-close``, ``pivot rig
+calibrate-width`` and ``pivot bench control``: the closed loop from the command line. Thin shells
+over :mod:`fusion.control` and :mod:`fusion.hw`; registered by :mod:`fusion.cli`."""
 
 from __future__ import annotations
 
@@ -53,13 +54,14 @@ def _progress(items, desc: str, enabled: bool = True):
     return tqdm(list(items), desc=desc, unit="trial", leave=False, disable=not enabled)
 
 
-def _run_pairs(setup, specs, pairs, *, progress: bool):
+def _run_pairs(setup, specs, pairs, *, progress: bool, runner=None):
     from fusion.control.experiment import run_pair, score
+    from fusion.sim.closed_loop import simulate_closed_loop
 
     rows, firsts, outcomes = [], [], {}
     for estimator, policy in pairs:
         name = f"{estimator.value}/{policy.value}"
-        runs = run_pair(setup, specs, estimator=estimator, policy=policy,
+        runs = run_pair(setup, specs, estimator=estimator, policy=policy, runner=runner or simulate_closed_loop,
                         progress=lambda s, n=name: _progress(s, n, progress))
         outcomes[name] = runs
         rows += score(runs, estimator=estimator.value, policy=policy.value)
@@ -75,21 +77,35 @@ def cmd_control(args: argparse.Namespace) -> int:
     from fusion.sim.objects import load_objects, select_objects
     from fusion.trialfile import write_trial
 
-    if not args.sim:
-        raise ValueError("only the simulated loop (--sim) is available so far; the rig's loop lands with the drivers")
+    estimators, policies = _choices(EstimatorKind, args.estimator), _choices(PolicyKind, args.policy)
+    if args.rig:
+        return _control_rig(args, estimators, policies)
+    if args.hil and EstimatorKind.ORACLE in estimators:
+        raise ValueError("the oracle reads the simulator's truth, which the HIL path (like the rig) does not have; "
+                         "run it with --sim")
     objects = load_objects(args.object_file) if args.object_file else select_objects(args.object)
-    pairs = [(e, p) for e in _choices(EstimatorKind, args.estimator) for p in _choices(PolicyKind, args.policy)]
+    pairs = [(e, p) for e in estimators for p in policies]
     setup, _, path = _setup(args)
     specs = control_specs(objects, goals=_floats(args.goal), approaches=_floats(args.approach), repeats=args.trials,
                           seed=args.seed)
-    rows, firsts, outcomes = _run_pairs(setup, specs, pairs, progress=not args.no_progress)
+    runner = None
+    if args.hil:
+        import functools
+
+        from fusion.hw.hil import HilConfig, run_hil_trial
+
+        runner = functools.partial(run_hil_trial, hil=HilConfig(transport=args.transport))
+        print(f"hardware in the loop: the rig's loop and Robotiq driver over Modbus RTU ({args.transport}), "
+              "simulated devices; each trial runs in real time")
+    rows, firsts, outcomes = _run_pairs(setup, specs, pairs, progress=not args.no_progress, runner=runner)
     trial_rows = [{"pair": name, "object": o.outcome.trial.meta.object_name, "seed": o.outcome.trial.meta.seed,
                    "goal_deg": o.goal_deg, "rest_deg": o.rest_deg, "te_deg": o.te_deg, "failed": o.failed,
                    "creeps": o.creeps, "reason": o.reason or "-"}
                   for name, runs in outcomes.items() for o in runs]
     print(format_table(trial_rows))
     print()
-    print(format_table([r for r in rows if r["object"] == "all"], SUMMARY_COLUMNS))
+    print(format_table([r for r in rows if r["object"] == "all"],
+                       SUMMARY_COLUMNS + (["tick_ms_p50", "tick_ms_p99", "missed_ticks"] if args.hil else [])))
     if args.save_trials:
         args.save_trials.mkdir(parents=True, exist_ok=True)
         for name, runs in outcomes.items():
@@ -99,9 +115,94 @@ def cmd_control(args: argparse.Namespace) -> int:
     if args.plot:
         print(f"plot written to {plot_closed_loop(firsts, args.plot)}")
     if args.json:
-        write_results(args.json, "control", {"model": str(path), "goal_deg": _floats(args.goal),
-                                             "approach_deg": _floats(args.approach),
+        write_results(args.json, "control", {"model": str(path), "mode": "hil" if args.hil else "sim",
+                                             "goal_deg": _floats(args.goal), "approach_deg": _floats(args.approach),
                                              "trials": args.trials, "seed": args.seed}, rows)
+    return 0
+
+
+def _control_rig(args: argparse.Namespace, estimators, policies) -> int:
+    """One pivot on the physical rig, recorded as it happens; the trial file is written at the end."""
+    import datetime
+    import math
+
+    from fusion.control.estimators import EstimatorKind
+    from fusion.hw.recorder import TrialRecorder
+    from fusion.hw.rig import RigConfig, open_rig, run_pivot
+    from fusion.trial import Protocol, TrialMeta
+
+    if len(estimators) != 1 or len(policies) != 1 or len(_floats(args.goal)) != 1:
+        raise ValueError("on the rig, give one --estimator, one --policy and one --goal per trial")
+    if estimators[0] is EstimatorKind.ORACLE:
+        raise ValueError("the rig has no ground truth for the oracle estimator; choose lstm, mlp or fused")
+    if args.config is None:
+        raise ValueError("--rig needs --config rig.toml (start from examples/rig.toml)")
+    config = RigConfig.load(args.config)
+    args.close_pipeline = args.close_pipeline or config.close_pipeline
+    setup, _, path = _setup(args)
+    make = setup.factory(estimators[0], policies[0])
+    goal, plan = _floats(args.goal)[0], config.trial
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    recording = config.record_dir / f"{stamp}_{plan.object_name}_goal{goal:g}.arrows"
+    meta = TrialMeta(object_name=plan.object_name, protocol=Protocol.ANGLE_GOAL, source="rig", goal_deg=goal,
+                     config={"rig": str(args.config), "model": str(path), "estimator": estimators[0].value,
+                             "policy": policies[0].value})
+
+    def ready() -> None:
+        if not args.yes:
+            input(f"Place the {plan.object_name} between the jaws, then press Enter to grip it at "
+                  f"{plan.hold_counts} counts (Ctrl-C aborts) ")
+
+    with open_rig(config, ready=ready) as ports, TrialRecorder(recording, meta=meta) as recorder:
+        loop, result = run_pivot(ports, make, goal_deg=goal, plan=plan, watchdogs=config.watchdogs,
+                                 recorder=recorder, scale=config.gripper.scale)
+    trial_path = recorder.finish()
+    last = loop.ticks[-1] if loop.ticks else None
+    row = {"object": plan.object_name, "goal_deg": goal, "estimator": estimators[0].value,
+           "policy": policies[0].value, "stopped_by": result.stopped_by.value if result.stopped_by else "-",
+           "detail": result.detail or "-", "est_rest_deg": last.alpha_deg if last else math.nan,
+           "est_rest_std_deg": last.alpha_std_deg if last else math.nan, "creeps": loop.policy.creeps,
+           "n_ticks": result.n_ticks, "missed_ticks": result.missed_ticks, "tick_ms_p50": result.tick_ms_p50,
+           "tick_ms_p99": result.tick_ms_p99, "trial": str(trial_path)}
+    print(format_table([row]))
+    if args.json:
+        write_results(args.json, "control", {"model": str(path), "mode": "rig", "rig": str(args.config)}, [row])
+    return 0 if result.stopped_by is None else 1
+
+
+def cmd_rig_calibrate_width(args: argparse.Namespace) -> int:
+    """Counts ↔ jaw opening on the rig: move to each position, measure the opening, fit the scale."""
+    from fusion.gripper_counts import CountsScale
+    from fusion.hw.rig import RigConfig
+
+    config = RigConfig.load(args.config)
+    counts = [int(v) for v in _floats(args.counts)]
+    given = _floats(args.widths_mm) if args.widths_mm else None
+    if given is not None and len(given) != len(counts):
+        raise ValueError(f"--widths-mm needs one opening per position: {len(counts)} positions, {len(given)} widths")
+    measured, widths = [], []
+    with config.gripper.connect() as gripper:
+        gripper.activate()
+        try:
+            for i, c in enumerate(counts):
+                gripper.move(c)
+                status = gripper.wait_until_stopped()
+                measured.append(status.position)
+                widths.append(given[i] if given else float(input(
+                    f"jaws at {status.position} counts (asked {c}): measured opening in mm? ")))
+        finally:
+            gripper.close()
+    scale, rms = CountsScale.fit(measured, widths)
+    rows = [{"counts": c, "width_mm": w, "fit_mm": scale.width_of(c), "residual_mm": w - scale.width_of(c)}
+            for c, w in zip(measured, widths)]
+    print(format_table(rows))
+    print(f"open width {scale.open_width_mm:.2f} mm, {scale.mm_per_count:.4f} mm/count (data sheet 85 mm, 0.33), "
+          f"RMS residual {rms:.3f} mm")
+    print(f"counts scale written to {scale.save(args.out)}; point [calibration] counts_scale at it in rig.toml")
+    if args.json:
+        write_results(args.json, "rig_calibrate_width", {"rig": str(args.config), "rms_mm": rms,
+                                                          "open_width_mm": scale.open_width_mm,
+                                                          "mm_per_count": scale.mm_per_count}, rows)
     return 0
 
 
@@ -173,7 +274,16 @@ def add_parsers(sub, bench) -> None:
                        description="Pivot to a goal angle with an estimator and a policy in the loop. The controller "
                                    "sees only tactile frames, its gripper command and φ0; the truth only scores. "
                                    "Comma-separated --estimator/--policy lists run every pair on the same trials.")
-    p.add_argument("--sim", action="store_true", required=True, help="in the simulator")
+    mode = p.add_mutually_exclusive_group(required=True)
+    mode.add_argument("--sim", action="store_true", help="in the simulator")
+    mode.add_argument("--hil", action="store_true",
+                      help="hardware in the loop without hardware: the rig's real-time loop and Robotiq driver over "
+                           "Modbus RTU, talking to the simulated gripper and sensors (real time)")
+    mode.add_argument("--rig", action="store_true", help="on the physical rig (needs --config, the rig extra and ROS1)")
+    p.add_argument("--transport", choices=("tcp", "serial"), default="tcp",
+                   help="--hil: Modbus RTU over loopback TCP or over a pseudo-terminal serial pair (default tcp)")
+    p.add_argument("--config", type=Path, help="--rig: the rig's TOML file (see examples/rig.toml)")
+    p.add_argument("--yes", action="store_true", help="--rig: do not wait for Enter before gripping the object")
     p.add_argument("--object", default="toothpaste", help="object name(s), comma-separated (default: toothpaste)")
     p.add_argument("--object-file", type=Path, help="TOML file of [[object]] tables instead of --object")
     p.add_argument("--goal", required=True, help="goal angle(s), deg, comma-separated")
@@ -194,6 +304,20 @@ def add_parsers(sub, bench) -> None:
     p.add_argument("--data", type=Path, required=True, help="data set folder with Angle-Goal trials")
     p.add_argument("--out", type=Path, required=True, help="JSON file to write")
     p.set_defaults(func=cmd_measure_close)
+
+    rig = sub.add_parser("rig", help="rig calibration").add_subparsers(dest="rig_command", required=True)
+    p = rig.add_parser("calibrate-width", help="measure the gripper's counts ↔ jaw opening map",
+                       description="Moves the jaws (empty) to each position, asks for the opening measured with "
+                                   "calipers (or takes --widths-mm), fits opening = open_width − mm_per_count · "
+                                   "counts and writes it for rig.toml's [calibration] counts_scale. The close "
+                                   "delay is the other calibration: record Angle-Goal trials, then "
+                                   "`pivot measure-close --data DIR`.")
+    p.add_argument("--config", type=Path, required=True, help="the rig's TOML file (its [gripper] link is used)")
+    p.add_argument("--counts", default="0,50,100,150,200,230", help="positions to measure, comma-separated counts")
+    p.add_argument("--widths-mm", help="the measured openings in the same order, instead of asking")
+    p.add_argument("--out", type=Path, required=True, help="JSON file to write")
+    p.add_argument("--json", type=Path, help="write the rows as results JSON ('-' for stdout)")
+    p.set_defaults(func=cmd_rig_calibrate_width)
 
     p = bench.add_parser("control", help="closed-loop TE and FR of every estimator × policy pair on unseen objects",
                          description="The paper's control experiment (approach −30/0/30°, goals 30/45/60°) on the "

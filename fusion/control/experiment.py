@@ -20,7 +20,6 @@ from fusion.control.risk_aware import RiskAwareParams
 from fusion.fused import FusionParams
 from fusion.learned.models import Estimator
 from fusion.sim.closed_loop import ClosedLoopOutcome, LoopFactory, simulate_closed_loop
-from fusion.sim.config import SimConfig
 from fusion.sim.objects import ObjectSpec
 from fusion.sim.protocols import TrialSpec
 from fusion.trial import Protocol
@@ -79,10 +78,14 @@ def control_specs(objects: Sequence[ObjectSpec], *, goals: Sequence[float] = GOA
                       seed=int(s), goal_deg=float(g)) for (o, a, g, _), s in zip(cells, seeds)]
 
 
+# runner(spec, make_loop) → one closed-loop trial: simulate_closed_loop, or the HIL path (fusion.hw.hil)
+Runner = Callable[[TrialSpec, LoopFactory], ClosedLoopOutcome]
+
+
 def run_pair(setup: ControlSetup, specs: Iterable[TrialSpec], *, estimator: EstimatorKind, policy: PolicyKind,
-             config: SimConfig = SimConfig(), progress: Callable[[Iterable], Iterable] = iter) -> list[ClosedLoopOutcome]:
+             runner: Runner = simulate_closed_loop, progress: Callable[[Iterable], Iterable] = iter) -> list[ClosedLoopOutcome]:
     make = setup.factory(estimator, policy)
-    return [simulate_closed_loop(spec, make, config) for spec in progress(specs)]
+    return [runner(spec, make) for spec in progress(specs)]
 
 
 def score(outcomes: Sequence[ClosedLoopOutcome], *, estimator: str, policy: str) -> list[dict[str, Any]]:
@@ -103,7 +106,8 @@ def score(outcomes: Sequence[ClosedLoopOutcome], *, estimator: str, policy: str)
                      "creeps_mean": float(np.mean([o.creeps for o in group]))})
     ticks_ms = 1000.0 * np.concatenate([o.tick_s for o in outcomes])
     if len(ticks_ms):
-        rows[0].update(tick_ms_p50=float(np.percentile(ticks_ms, 50)), tick_ms_p99=float(np.percentile(ticks_ms, 99)))
+        rows[0].update(tick_ms_p50=float(np.percentile(ticks_ms, 50)), tick_ms_p99=float(np.percentile(ticks_ms, 99)),
+                       missed_ticks=int(sum(o.missed_ticks for o in outcomes)))
     return rows
 
 

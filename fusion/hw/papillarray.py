@@ -23,6 +23,7 @@ import math
 import threading
 from collections.abc import Iterable
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -100,6 +101,23 @@ def sensor_values(msg: Any) -> np.ndarray:
 def frame_values(msg0: Any, msg1: Any) -> np.ndarray:
     """The 142-channel frame of sensor 0's and sensor 1's messages, shape (142,)."""
     return np.concatenate([sensor_values(msg0), sensor_values(msg1)])
+
+
+def sensor_states(frame: np.ndarray, *, t_us: int = 0) -> tuple[SimpleNamespace, SimpleNamespace]:
+    """The two SensorState messages that :func:`frame_values` turns into ``frame`` (142,): what the
+    driver would publish for it (flags set as in contact; slip states 0), for the simulated sensors."""
+    frame = np.asarray(frame, dtype=float)
+    if frame.shape != (N_CHANNELS,):
+        raise TactileMessageError(f"a frame has {N_CHANNELS} channels, got shape {frame.shape}")
+    messages = []
+    for s in range(N_SENSORS):
+        pillars = [SimpleNamespace(id=p, slip_state=0, **{
+            f: bool(frame[pillar_index(s, p, f)] > 0.5) if f == "in_contact" else float(frame[pillar_index(s, p, f)])
+            for f in PILLAR_FIELDS}) for p in range(N_PILLARS)]
+        messages.append(SimpleNamespace(tus=t_us, pillars=pillars, is_sd_active=True, is_ref_loaded=True,
+                                        is_contact=any(p.in_contact for p in pillars),
+                                        **{f: float(frame[global_index(s, f)]) for f in GLOBAL_FIELDS}))
+    return messages[0], messages[1]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -22,7 +22,7 @@ from typing import Protocol
 import numpy as np
 
 from fusion.control.loop import ControlLoop
-from fusion.gripper_counts import width_of
+from fusion.gripper_counts import DATASHEET, CountsScale
 from fusion.hw.papillarray import TactileFrame
 from fusion.hw.recorder import TrialRecorder
 from fusion.hw.robotiq import GripperFault, GripperStatus
@@ -74,7 +74,8 @@ class _Stop(Exception):
 @dataclasses.dataclass(frozen=True)
 class RigResult:
     """How the trial ended: ``stopped_by`` None when it ran to its end; tick times (ms, the loop's
-    own work per tick) and how many ticks' deadlines were missed."""
+    own work per tick: sensor read, estimate, decision, gripper I/O) and how many ticks' deadlines
+    were missed; ``tick_s`` every tick's time (s); ``started_s`` the clock's reading at t = 0."""
 
     stopped_by: Watchdog | None
     detail: str
@@ -82,6 +83,8 @@ class RigResult:
     missed_ticks: int
     tick_ms_p50: float
     tick_ms_p99: float
+    tick_s: tuple[float, ...] = ()
+    started_s: float = 0.0
 
 
 class RigLoop:
@@ -89,8 +92,10 @@ class RigLoop:
 
     def __init__(self, *, loop: ControlLoop, gripper: GripperPort, sensor: TactilePort, rate_hz: float = 60.0,
                  watchdogs: WatchdogConfig = WatchdogConfig(), recorder: TrialRecorder | None = None,
-                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep) -> None:
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep,
+                 scale: CountsScale = DATASHEET) -> None:
         self.loop, self.gripper, self.sensor = loop, gripper, sensor
+        self.scale = scale  # counts → recorded jaw width (mm)
         self.period = 1.0 / rate_hz
         self.watchdogs, self.recorder = watchdogs, recorder
         self.clock, self.sleep = clock, sleep
@@ -140,7 +145,8 @@ class RigLoop:
                 self.recorder.event(name=f"watchdog_{stopped_by.value}_s", t_s=self.clock() - t0)
         ms = 1000.0 * np.array(work_s) if work_s else np.array([math.nan])
         return RigResult(stopped_by=stopped_by, detail=detail, n_ticks=len(work_s), missed_ticks=missed,
-                         tick_ms_p50=float(np.percentile(ms, 50)), tick_ms_p99=float(np.percentile(ms, 99)))
+                         tick_ms_p50=float(np.percentile(ms, 50)), tick_ms_p99=float(np.percentile(ms, 99)),
+                         tick_s=tuple(work_s), started_s=t0)
 
     def _tick(self, t: float, *, control: bool, loosen_counts: int) -> None:
         frame = self._frame(t)
@@ -160,7 +166,7 @@ class RigLoop:
         status = self.gripper.status()  # raises GripperFault
         if self.recorder is not None:
             self.recorder.frame(t_s=t, tactile=frame.values, gripper_pos=status.position,
-                                gripper_cmd=self._command, width_mm=width_of(status.position), alpha_cam_deg=0.0)
+                                gripper_cmd=self._command, width_mm=self.scale.width_of(status.position), alpha_cam_deg=0.0)
             self.recorder.estimate(t_s=t, alpha_deg=tick.alpha_deg, omega_deg_s=tick.omega_deg_s,
                                    alpha_std_deg=tick.alpha_std_deg, omega_std_deg_s=tick.omega_std_deg_s)
 

@@ -2,7 +2,9 @@
 
 :class:`SimRobotiq` is the gripper: the register map of :mod:`fusion.hw.robotiq` in front of the
 simulator's jaw model (:class:`fusion.sim.gripper.SimGripper`: command latency, close dead time,
-trapezoidal travel, force limit), advanced on a clock each time the registers are touched. It runs
+trapezoidal travel, force limit), advanced on a clock each time the registers are touched (with a
+:class:`fusion.sim.realtime.RealtimeWorld` behind it, the jaws hold the world's object and every
+step moves the object too: hardware-in-the-loop without hardware). It runs
 the activation sequence, reports object detection and can be made to report a fault.
 :class:`RobotiqSimServer` serves it with pymodbus' server, RTU framing, over a serial port or TCP,
 from a background thread. :class:`VirtualSerialCable` is a null-modem cable made of two
@@ -43,6 +45,7 @@ from fusion.hw.robotiq import (
 )
 from fusion.gripper_counts import MAX_COUNT
 from fusion.sim.gripper import GripperConfig, SimGripper
+from fusion.sim.realtime import RealtimeWorld
 
 # 2F-85 data sheet: closing speed 20 … 150 mm/s and grip force 20 … 235 N over the 0 … 255 settings.
 SPEED_RANGE_MM_S = (20.0, 150.0)
@@ -78,15 +81,18 @@ class SimRobotiq:
     register is read or written, in steps of ``config.step_s``.
     """
 
-    def __init__(self, config: SimRobotiqConfig = SimRobotiqConfig(), *, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, config: SimRobotiqConfig = SimRobotiqConfig(), *, clock: Callable[[], float] = time.monotonic,
+                 world: RealtimeWorld | None = None) -> None:
         self.config = config
         self._clock = clock
         self._t0 = clock()
         self._t = 0.0
         self._lock = threading.Lock()
-        self._servo = SimGripper(config.servo, object_mm=config.object_mm or 0.0,
-                                 press_stiffness=config.press_stiffness_n_per_mm, start_counts=0,
-                                 rng=np.random.default_rng(config.seed))
+        self._world = world  # with a world, its jaws are the servo and each step moves the object too
+        self._step_s = config.step_s if world is None else world.dt
+        self._servo = world.gripper if world is not None else SimGripper(
+            config.servo, object_mm=config.object_mm or 0.0, press_stiffness=config.press_stiffness_n_per_mm,
+            start_counts=0, rng=np.random.default_rng(config.seed))
         self._output = [0] * N_REGISTERS
         self._activated = False
         self._activation_done_s = 0.0
@@ -94,6 +100,16 @@ class SimRobotiq:
         self._request = 0
         self._fault = FaultCode.NONE
         self._delayed_go = False  # rGTO arrived during activation (fault 0x05): run it once complete
+
+    @property
+    def epoch_s(self) -> float:
+        """The clock's reading at the gripper's time zero (s): device time + epoch = clock time."""
+        return self._t0
+
+    def advance_to_now(self) -> None:
+        """Bring the jaws (and the world, if any) up to the clock's time."""
+        with self._lock:
+            self._advance()
 
     def inject_fault(self, code: FaultCode) -> None:
         """Report ``code`` from now on; a major fault also stops the jaws. A reset (rACT = 0) clears it."""
@@ -128,11 +144,13 @@ class SimRobotiq:
 
     def _advance(self) -> None:
         """Step the jaws to the clock's time (frozen while a major fault is reported)."""
-        now, dt = self._now(), self.config.step_s
+        now, dt = self._now(), self._step_s
         frozen = _is_major(self._fault)
         while self._t + dt <= now:
             self._run_delayed_go()
-            if not frozen:
+            if self._world is not None:
+                self._world.physics_step(now_s=self._t, dt=dt, jaws_move=not frozen)
+            elif not frozen:
                 self._servo.step(now_s=self._t, dt=dt)
             self._t += dt
         self._run_delayed_go()
@@ -222,6 +240,15 @@ class SimRobotiq:
 
 def _is_major(code: FaultCode) -> bool:
     return code is not FaultCode.NONE and describe_fault(code)[0] is FaultSeverity.MAJOR
+
+
+def settings_for(servo: GripperConfig) -> tuple[int, int]:
+    """The (rSP, rFR) settings, 0–255, nearest to a jaw model's speed and force limit."""
+    def setting(bounds: tuple[float, float], value: float) -> int:
+        lo, hi = bounds
+        return int(min(max(round((value - lo) / (hi - lo) * MAX_COUNT), 0), MAX_COUNT))
+
+    return setting(SPEED_RANGE_MM_S, servo.speed_mm_s), setting(FORCE_RANGE_N, servo.force_limit_n)
 
 
 def _lerp(bounds: tuple[float, float], setting: int) -> float:

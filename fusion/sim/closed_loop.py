@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from fusion.control.loop import ControlLoop
+from fusion.control.loop import ControlLoop, Tick
 from fusion.control.paper_policy import GripAction
 from fusion.gripper_counts import MAX_COUNT
 from fusion.sim.config import SimConfig
@@ -40,7 +40,8 @@ class ClosedLoopOutcome:
     failed: bool
     reason: str
     creeps: int
-    tick_s: tuple[float, ...] = ()  # the controller's time per frame (estimate + decision), s
+    tick_s: tuple[float, ...] = ()  # the controller's time per frame (estimate + decision; on the HIL path the whole tick), s
+    missed_ticks: int = 0  # ticks whose deadline passed (the HIL path's real-time loop)
 
     @property
     def te_deg(self) -> float:
@@ -51,18 +52,13 @@ class ClosedLoopOutcome:
 class _ClosedLoopEpisode(_Episode):
     def __init__(self, spec: TrialSpec, config: SimConfig, make_loop: LoopFactory) -> None:
         super().__init__(spec, config)
-        p = config.protocol
-        self.arm_phi0 = self.wrist + math.radians(p.tilt_per_approach * spec.approach_deg)
-        self.loop = make_loop(self.arm_phi0, spec.goal_deg, p.hold_s)
+        self.loop = make_loop(self.arm_phi0, spec.goal_deg, config.protocol.hold_s)
         self._stream = self.sensor.stream()
         self._frames: list[np.ndarray] = []
         self._command: int | None = None
 
     def _on_frame(self, t: float, phase: str) -> None:
-        last = self.rec.last()
-        contact = self.contact(*(np.array([last[k]]) for k in ("phi", "omega", "accel", "normal", "torque",
-                                                               "slipping", "capacity")))
-        frame = self._stream.push(contact)[0]
+        frame = self._stream.push(self.last_contact())[0]
         self._frames.append(frame)
         truth = (math.degrees(self.state.alpha), math.degrees(self.state.omega))
         self._command = self.loop.tick(t_s=t, frame=frame, gripper_cmd=self.gripper.command_counts,
@@ -72,10 +68,8 @@ class _ClosedLoopEpisode(_Episode):
         return np.array(self._frames)
 
     def _loosen(self, t: float) -> str:
-        p = self.config.protocol
         self.events["loosen_s"] = t
-        loosen = p.ag_loosen_margin * self.params.holding_force(self.phi0)
-        self.gripper.command(self._counts_for(min(loosen, self.f_hold)), now_s=t)
+        self.gripper.command(self.angle_goal_loosen_counts(), now_s=t)
         return "control"
 
     def _control(self, t: float, alpha_deg: float, omega_deg_s: float) -> str:
@@ -91,15 +85,10 @@ class _ClosedLoopEpisode(_Episode):
         return "closing" if self.loop.finished else "control"
 
 
-def simulate_closed_loop(spec: TrialSpec, make_loop: LoopFactory, config: SimConfig = SimConfig()) -> ClosedLoopOutcome:
-    """One closed-loop Angle-Goal pivot of ``spec`` (its goal, object, approach, seed)."""
-    if spec.protocol is not Protocol.ANGLE_GOAL or spec.goal_deg is None:
-        raise ValueError("the closed loop runs Angle-Goal trials with a goal")
-    episode = _ClosedLoopEpisode(spec, config, make_loop)
-    reason = episode.run()
-    if not reason and "timeout_s" in episode.events:
-        reason = f"timed out after {config.protocol.control_timeout_s:.0f} s without the controller finishing"
-    ticks = episode.loop.ticks
+def tick_series(ticks: Sequence[Tick], index: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The controller's estimates as the trial's extra per-frame series. ``index``: which tick each
+    frame shows, where ticks and frames are not one to one (the real-time loop); default one each."""
+    ticks = list(ticks) if index is None else [ticks[i] for i in index]
     est_alpha = np.array([k.alpha_deg for k in ticks])
     predicted = np.array([k.predicted_rest_deg for k in ticks])
     extra = {
@@ -113,6 +102,18 @@ def simulate_closed_loop(spec: TrialSpec, make_loop: LoopFactory, config: SimCon
     network = np.array([k.network_alpha_deg for k in ticks])
     if np.isfinite(network).all():  # a fused estimator ran its network on every frame
         extra["network_alpha_deg"] = network
+    return extra
+
+
+def simulate_closed_loop(spec: TrialSpec, make_loop: LoopFactory, config: SimConfig = SimConfig()) -> ClosedLoopOutcome:
+    """One closed-loop Angle-Goal pivot of ``spec`` (its goal, object, approach, seed)."""
+    if spec.protocol is not Protocol.ANGLE_GOAL or spec.goal_deg is None:
+        raise ValueError("the closed loop runs Angle-Goal trials with a goal")
+    episode = _ClosedLoopEpisode(spec, config, make_loop)
+    reason = episode.run()
+    if not reason and "timeout_s" in episode.events:
+        reason = f"timed out after {config.protocol.control_timeout_s:.0f} s without the controller finishing"
+    extra = tick_series(episode.loop.ticks)
     outcome = _finish(episode, reason, extra=extra)
     return ClosedLoopOutcome(outcome=outcome, rest_deg=float(outcome.trial.alpha_true_deg[-1]), goal_deg=spec.goal_deg,
                              failed=bool(reason), reason=reason, creeps=episode.loop.policy.creeps,

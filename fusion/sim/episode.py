@@ -105,6 +105,23 @@ class _Episode:
         self.cam_deg: list[float] = []
         self.events: dict[str, float] = {}
 
+    @property
+    def arm_phi0(self) -> float:
+        """φ0 as the arm knows it (rad): the wrist tilt and the nominal grasp, not the grasp's jitter."""
+        p = self.config.protocol
+        return self.wrist + math.radians(p.tilt_per_approach * self.spec.approach_deg)
+
+    def angle_goal_loosen_counts(self) -> int:
+        """Where the Angle-Goal protocol loosens the jaws to (counts): just below holding at φ0."""
+        loosen = self.config.protocol.ag_loosen_margin * self.params.holding_force(self.phi0)
+        return self._counts_for(min(loosen, self.f_hold))
+
+    def last_contact(self) -> ContactRecord:
+        """The contact record of the newest recorded sample (what the pads feel now)."""
+        last = self.rec.last()
+        return self.contact(*(np.array([last[k]]) for k in ("phi", "omega", "accel", "normal", "torque",
+                                                            "slipping", "capacity")))
+
     def _counts_for(self, force_n: float) -> int:
         """The widest jaw position (counts) that still grips with at least ``force_n``."""
         c = counts_of(self.obj.thickness_mm - force_n / self.stiffness)
@@ -191,8 +208,7 @@ class _Episode:
             keep = p.weight_margin * self.f_weight  # the experimenter never opens so far it drops
             self.gripper.command(self._counts_for(max(share * self.f_horizontal, keep)), now_s=t)
             return "rotate"
-        loosen = p.ag_loosen_margin * self.params.holding_force(self.phi0)
-        self.gripper.command(self._counts_for(min(loosen, self.f_hold)), now_s=t)
+        self.gripper.command(self.angle_goal_loosen_counts(), now_s=t)
         self.controller = PaperController(goal_deg=self.spec.goal_deg, start_s=t)
         return "control"
 

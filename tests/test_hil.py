@@ -1,0 +1,194 @@
+"""Hardware in the loop: the rig's trial (RigLoop, the Robotiq driver over Modbus RTU, the sensor
+pairer, φ0 from an arm pose) against the simulator's world behind simulated devices; the rig's
+configuration; the counts ↔ width calibration. The closed-loop checks run on a manual clock, so
+nothing here depends on the machine's speed; one trial runs in real time as a smoke run."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pymodbus", reason="the HIL path needs the rig extra (pymodbus)")
+
+from fusion import channels  # noqa: E402
+from fusion.cli import main  # noqa: E402
+from fusion.control.close_pipeline import ClosePipeline, default_pipeline_path  # noqa: E402
+from fusion.control.estimators import EstimatorKind  # noqa: E402
+from fusion.control.experiment import ControlSetup, control_specs  # noqa: E402
+from fusion.control.loop import PolicyKind  # noqa: E402
+from fusion.fused import FusionParams  # noqa: E402
+from fusion.gripper_counts import MAX_COUNT, CountsScale  # noqa: E402
+from fusion.hw.hil import HilConfig, arm_at, run_hil_trial  # noqa: E402
+from fusion.hw.papillarray import TactileMessageError, frame_values, sensor_states  # noqa: E402
+from fusion.hw.rig import RigConfig, RigConfigError  # noqa: E402
+from fusion.hw.robotiq_sim import RobotiqSimServer, SimRobotiq, SimRobotiqConfig  # noqa: E402
+from fusion.learned import default_model_path, load  # noqa: E402
+from fusion.sim.closed_loop import simulate_closed_loop  # noqa: E402
+from fusion.sim.objects import select_objects  # noqa: E402
+
+EXAMPLE = "examples/rig.toml"
+
+
+class ManualClock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, dt: float) -> None:
+        self.t += dt
+
+
+@pytest.fixture(scope="module")
+def setup() -> ControlSetup:
+    import torch
+
+    torch.set_num_threads(1)  # as the CLI runs inference
+    network, info = load(default_model_path())
+    return ControlSetup(network=network, params=FusionParams.from_checkpoint(info), mlp=None,
+                        pipeline=ClosePipeline.load(default_pipeline_path()))
+
+
+@pytest.fixture(scope="module")
+def specs():
+    return control_specs(select_objects("toothpaste"), goals=[45.0], approaches=[0.0], repeats=2, seed=0)
+
+
+def _manual_hil(spec, make, **kw):
+    clock = ManualClock()
+    return run_hil_trial(spec, make, hil=HilConfig(realtime=False, **kw), clock=clock, sleep=clock.sleep)
+
+
+def test_sensor_states_are_the_inverse_of_frame_values() -> None:
+    rng = np.random.default_rng(0)
+    frame = rng.normal(size=channels.N_CHANNELS)
+    contact = [channels.pillar_index(s, p, "in_contact") for s in range(2) for p in range(9)]
+    frame[contact] = rng.integers(0, 2, len(contact))
+    msg0, msg1 = sensor_states(frame)
+    np.testing.assert_allclose(frame_values(msg0, msg1), frame, rtol=0, atol=0)
+    with pytest.raises(TactileMessageError, match="142 channels"):
+        sensor_states(frame[:-1])
+
+
+@pytest.mark.parametrize(("estimator", "policy", "transport"), [(EstimatorKind.LSTM, PolicyKind.PAPER, "tcp"),
+                                                                 (EstimatorKind.FUSED, PolicyKind.RISK_AWARE, "serial")])
+def test_hil_lands_where_the_simulated_loop_does(setup, specs, estimator, policy, transport) -> None:
+    """Same grasp, same controller: through the driver, Modbus and the sensor messages the object
+    rests within a degree of the simulated loop's (commands land up to a frame later)."""
+    make = setup.factory(estimator, policy)
+    for spec in specs:
+        sim, hil = simulate_closed_loop(spec, make), _manual_hil(spec, make, transport=transport)
+        assert not sim.failed and not hil.failed, (sim.reason, hil.reason)
+        assert abs(hil.rest_deg - sim.rest_deg) < 1.0
+        assert hil.te_deg == pytest.approx(abs(hil.rest_deg - spec.goal_deg))
+        trial = hil.outcome.trial
+        assert trial.gripper_cmd[-1] == MAX_COUNT  # closed at the end
+        assert len(trial.extra["est_alpha_deg"]) == len(trial.t_s)  # the estimates, one per frame
+        assert hil.missed_ticks == 0  # a manual clock never runs late
+
+
+def test_hil_fault_closes_the_gripper_and_fails_the_trial(setup, specs) -> None:
+    """An estimator that blows up mid-pivot: the exception watchdog closes the jaws on the object."""
+    make = setup.factory(EstimatorKind.FUSED, PolicyKind.RISK_AWARE)
+
+    def failing(phi0, goal, start):
+        loop = make(phi0, goal, start)
+        step = loop.estimator.step
+
+        def bad_step(frame, **kw):
+            if len(loop.ticks) > 45:
+                raise RuntimeError("network blew up")
+            return step(frame, **kw)
+
+        loop.estimator.step = bad_step
+        return loop
+
+    out = _manual_hil(specs[0], failing)
+    assert out.failed and "exception watchdog" in out.reason and "network blew up" in out.reason
+    assert out.outcome.trial.gripper_cmd[-1] == MAX_COUNT
+
+
+def test_hil_in_real_time(setup, specs) -> None:
+    """The real clock, the world on its own thread: the pivot completes and every tick is timed."""
+    out = run_hil_trial(specs[0], setup.factory(EstimatorKind.LSTM, PolicyKind.PAPER))
+    assert not out.failed, out.reason
+    assert len(out.tick_s) > 60 and all(t > 0 for t in out.tick_s)
+    assert math.isfinite(out.rest_deg)
+
+
+def test_arm_pose_reports_its_phi0() -> None:
+    assert arm_at(0.3).phi0_rad() == pytest.approx(0.3, abs=1e-12)
+
+
+def test_counts_scale_fit_recovers_a_known_scale() -> None:
+    truth = CountsScale(open_width_mm=86.2, mm_per_count=0.341)
+    counts = np.array([0, 40, 90, 150, 200, 240])
+    noise = np.array([0.05, -0.03, 0.02, -0.04, 0.01, -0.01])
+    widths = np.array([truth.width_of(c) for c in counts]) + noise
+    scale, rms = CountsScale.fit(counts, widths)
+    design = np.stack([np.ones_like(counts), -counts], axis=1).astype(float)  # width = a − b·counts
+    (a, b), *_ = np.linalg.lstsq(design, widths, rcond=None)
+    assert scale.open_width_mm == pytest.approx(a, abs=1e-9) and scale.mm_per_count == pytest.approx(b, abs=1e-12)
+    assert rms == pytest.approx(np.sqrt(np.mean((widths - design @ [a, b]) ** 2)), abs=1e-12)
+    assert scale.counts_of(scale.width_of(123.0)) == pytest.approx(123.0)
+    with pytest.raises(ValueError, match="two or more"):
+        CountsScale.fit([10, 10], [80.0, 80.0])
+    with pytest.raises(ValueError, match="grows with counts"):
+        CountsScale.fit([0, 100], [50.0, 80.0])
+
+
+def test_example_rig_toml_loads(tmp_path) -> None:
+    config = RigConfig.load(EXAMPLE)
+    assert config.gripper.port == "/dev/ttyUSB0" and config.trial.hold_counts == 230
+    assert config.record_dir.name == "recordings" and config.record_dir.parent.name == "examples"
+    assert config.trial.max_s == pytest.approx(0.5 + 8.0 + 2.0)
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda d: d.replace('[record]', '[recrod]'), "unknown sections"),
+    (lambda d: d.replace('device_id = 9', 'devce_id = 9'), "unknown keys"),
+    (lambda d: d.replace('host = "192.168.1.10"', ''), "needs"),
+    (lambda d: d.replace('loosen_counts = 226', 'loosen_counts = 240'), "loosen_counts"),
+    (lambda d: d.replace('# counts_scale = "rig_counts_scale.json"', 'counts_scale = "nope.json"'), "calibrate-width"),
+    (lambda d: d + "\n[[", "not valid TOML"),
+])
+def test_bad_rig_toml_is_refused_with_what_to_fix(tmp_path, edit, message) -> None:
+    path = tmp_path / "rig.toml"
+    path.write_text(edit(open(EXAMPLE).read()))
+    with pytest.raises((RigConfigError, FileNotFoundError), match=message):
+        RigConfig.load(path)
+
+
+def test_calibrate_width_over_modbus(tmp_path, capsys) -> None:
+    """`pivot rig calibrate-width` against the simulated 2F-85 through a TCP bridge address in rig.toml."""
+    device = SimRobotiq(SimRobotiqConfig(activation_s=0.0))
+    with RobotiqSimServer.tcp(device) as server:
+        host, port = server.address
+        rig = tmp_path / "rig.toml"
+        rig.write_text(open(EXAMPLE).read().replace('"/dev/ttyUSB0"', f'"tcp://{host}:{port}"'))
+        out = tmp_path / "scale.json"
+        widths = [85.1, 68.6, 52.2, 35.4]
+        assert main(["rig", "calibrate-width", "--config", str(rig), "--counts", "0,50,100,150",
+                     "--widths-mm", ",".join(map(str, widths)), "--out", str(out), "--json", str(tmp_path / "r.json")]) == 0
+    scale = CountsScale.load(out)
+    expected, _ = CountsScale.fit([0, 50, 100, 150], widths)
+    assert dataclasses.asdict(scale) == pytest.approx(dataclasses.asdict(expected))
+    result = json.loads((tmp_path / "r.json").read_text())
+    assert [r["counts"] for r in result["rows"]] == [0, 50, 100, 150]  # the jaws reached each position
+    assert "counts_scale" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--hil", "--estimator", "oracle"], "oracle reads the simulator's truth"),
+    (["--rig", "--estimator", "fused"], "--config rig.toml"),
+    (["--rig", "--estimator", "fused,lstm", "--config", EXAMPLE], "one --estimator"),
+    (["--rig", "--estimator", "oracle", "--config", EXAMPLE], "no ground truth"),
+])
+def test_control_refuses_what_cannot_run(capsys, argv, message) -> None:
+    assert main(["control", "--goal", "45", *argv]) != 0
+    assert message in capsys.readouterr().err
