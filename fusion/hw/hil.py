@@ -35,6 +35,7 @@ from fusion.trial import Protocol
 
 TRANSPORTS = ("tcp", "serial")
 WORLD_PERIOD_S = 0.001  # how often the world thread brings the simulation up to the clock
+MOVED_DEG = 0.5  # a trial whose object never turned further than this failed, as in the simulated loop
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,6 +110,8 @@ def run_hil_trial(spec: TrialSpec, make_loop: LoopFactory, *, config: SimConfig 
         reason = f"stopped by the {result.stopped_by.value} watchdog: {result.detail}"
     if not reason and not loop.finished:
         reason = f"timed out after {p.control_timeout_s:.0f} s without the controller finishing"
+    if not reason and world.max_alpha_deg < MOVED_DEG:
+        reason = "did not rotate after loosening"
     if not reason and abs(math.degrees(world.state.omega)) > p.rest_omega_deg_s:
         reason = f"still moving {math.degrees(world.state.omega):.1f} °/s when the loop ended"
     # Each frame shows the newest tick at or before it (the loop's times on the world's clock).

@@ -26,8 +26,8 @@ from fusion.timing import DT_S, SAMPLE_RATE_HZ
 class RealtimeWorld(_Episode):
     """One trial's object, jaws and sensors, advanced by :meth:`physics_step` calls of ``dt`` s.
 
-    ``dropped``: why the object was lost ('' while it is held). ``frame_times_s``: the world time of
-    each tactile frame made so far (s since the world's start).
+    ``dropped``: why the object was lost ('' while it is held); ``max_alpha_deg``: how far it has
+    turned; ``frame_times_s``: the world time of each tactile frame made so far (s since the world's start).
     """
 
     def __init__(self, spec: TrialSpec, config: SimConfig = SimConfig()) -> None:
@@ -35,6 +35,7 @@ class RealtimeWorld(_Episode):
         self.substeps = max(1, round(config.physics_hz / SAMPLE_RATE_HZ))
         self.dt = DT_S / self.substeps
         self.dropped = ""
+        self.max_alpha_deg = 0.0  # the furthest the object has turned (true α, deg)
         self.frame_times_s: list[float] = []
         self._stream = self.sensor.stream()
         self._frames: list[np.ndarray] = []
@@ -72,5 +73,6 @@ class RealtimeWorld(_Episode):
         self._observe()
         self._frames.append(self._stream.push(self.last_contact())[0])
         self.frame_times_s.append(t)
+        self.max_alpha_deg = max(self.max_alpha_deg, math.degrees(self.state.alpha))
         if not self.dropped and self.gripper.force_n < self.f_weight:
             self.dropped = f"dropped at t={t:.2f} s: grip force {self.gripper.force_n:.2f} N cannot carry the weight"
