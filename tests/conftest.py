@@ -79,3 +79,16 @@ def assert_trials_equal(a: Trial, b: Trial) -> None:
     assert a.extra.keys() == b.extra.keys()
     for name in a.extra:
         np.testing.assert_array_equal(a.extra[name], b.extra[name], err_msg=f"extra {name}")
+
+
+class ManualClock:
+    """A clock that moves only when slept on: real-time loops run at machine-independent speed."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def sleep(self, dt: float) -> None:
+        self.t += dt

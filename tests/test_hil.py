@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 import pytest
+from conftest import ManualClock
 
 pytest.importorskip("pymodbus", reason="the HIL path needs the rig extra (pymodbus)")
 
@@ -31,17 +32,6 @@ from fusion.sim.closed_loop import simulate_closed_loop  # noqa: E402
 from fusion.sim.objects import select_objects  # noqa: E402
 
 EXAMPLE = "examples/rig.toml"
-
-
-class ManualClock:
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def __call__(self) -> float:
-        return self.t
-
-    def sleep(self, dt: float) -> None:
-        self.t += dt
 
 
 @pytest.fixture(scope="module")

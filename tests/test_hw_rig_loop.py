@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 import pytest
+from conftest import ManualClock
 
 pytest.importorskip("pymodbus", reason="the Robotiq driver needs pymodbus")
 
@@ -23,17 +24,6 @@ from fusion.trial import Protocol, TrialMeta  # noqa: E402
 
 RATE = 60.0
 GOAL = 30.0
-
-
-class ManualClock:
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def __call__(self) -> float:
-        return self.t
-
-    def sleep(self, dt: float) -> None:
-        self.t += dt
 
 
 class ScriptedSensor:
