@@ -1,9 +1,10 @@
 """Uncertainty calibration for any Gaussian estimate of (α, ω) — network output or fused: metrics
 (NLL, CRPS, coverage, calibration curve, ENCE, sharpness, PIT, NEES/NIS with χ² bounds, per-section
 splits, a results-row summary) and recalibration maps fitted on a calibration split (variance
-scaling, Kuleshov isotonic), serialisable to JSON, and a model's pair of them (``Recalibration``).
-Pure numpy/scipy; ``calibration.pipeline`` (the network + EKF recalibration ``pivot calibrate``
-runs) and ``calibration.plots`` (matplotlib) are imported on their own.
+scaling, Kuleshov isotonic), serialisable to JSON, and a model's set of them (``Recalibration``:
+one per ``Estimate``, the network's σ̂ and each fusion's output). Pure numpy/scipy;
+``calibration.pipeline`` (the network, EKF and smoother recalibration ``pivot calibrate`` runs)
+and ``calibration.plots`` (matplotlib) are imported on their own.
 """
 
 from calibration.metrics import (
@@ -28,6 +29,8 @@ from calibration.metrics import (
     summarize_pit,
 )
 from calibration.recalibrate import (
+    FUSIONS,
+    Estimate,
     IsotonicRecalibration,
     MapKind,
     Recalibration,
@@ -38,8 +41,8 @@ from calibration.recalibrate import (
 )
 
 __all__ = [
-    "CalibrationSummary", "IsotonicRecalibration", "MapKind", "Recalibration", "RecalibrationMap",
-    "VarianceScaling", "by_section", "calibration_curve", "chi2_bounds", "ence", "fit_map", "gaussian_crps",
-    "gaussian_nll", "interval_coverage", "load_map", "miscalibration_area", "nees", "nis", "pit", "pit_coverage",
-    "pit_histogram", "sharpness", "share_in_bounds", "sigma_coverage", "summarize", "summarize_pit",
+    "FUSIONS", "CalibrationSummary", "Estimate", "IsotonicRecalibration", "MapKind", "Recalibration",
+    "RecalibrationMap", "VarianceScaling", "by_section", "calibration_curve", "chi2_bounds", "ence", "fit_map",
+    "gaussian_crps", "gaussian_nll", "interval_coverage", "load_map", "miscalibration_area", "nees", "nis", "pit",
+    "pit_coverage", "pit_histogram", "sharpness", "share_in_bounds", "sigma_coverage", "summarize", "summarize_pit",
 ]

@@ -1,44 +1,50 @@
-"""A model's recalibration end to end: fit the maps for the network's σ̂ and for the EKF's output on
-a calibration split, and compare before with after on any split, per output, section and object.
+"""A model's recalibration end to end: fit the maps for the network's σ̂ and for each fusion's
+output (the EKF's, the smoother's) on a calibration split, and compare before with after on any
+split, per output, section and object.
 
-The chain is network σ̂ → ``Recalibration.network`` → EKF (R from the mapped σ̂) → EKF covariance
-→ ``Recalibration.fused``: the fused map is fitted on the EKF as it runs with the network map, and
-both maps on the raw network (a map the model already carries is ignored and replaced). Estimates
+The chain is network σ̂ → ``Recalibration.network`` → fusion (R from the mapped σ̂) → its output
+covariance → ``Recalibration.output_map(fusion)``: each fusion's map is fitted on that fusion as it
+runs with the network map, and the network map on the raw network (a map the model already carries
+is ignored and replaced). The EKF and the smoother go through the same code (:class:`Fusion`:
+which map, how to run it over a trial); the smoother is offline anyway, so it is run over the
+calibration trials, as many at a time as the :class:`fusion.parallel.Backend` allows. Estimates
 are checked against the simulator's noise-free truth where every trial has it, else the labels
 (:func:`fusion.learned.evaluate.consistency_reference`).
 
-The stages compared (:class:`Stage`) for the network and the EKF:
+The stages compared (:class:`Stage`) for the network and each fusion:
 
-* ``raw``: as the estimator reports it, no map anywhere;
-* ``input-mapped`` (EKF only): the EKF fed the mapped σ̂, with its own covariance;
-* ``mapped-sigma``: the Gaussian with the map's σ' (for the network, the σ̂ the EKF is fed; for the
-  EKF, its input-mapped output with the fused map's σ');
+* ``raw``: as the estimator reports it, no map anywhere (for a fusion only when
+  :attr:`Fusion.raw`: the smoother's costs a second pass and is left out by default);
+* ``input-mapped`` (fusions only): the fusion fed the mapped σ̂, with its own covariance;
+* ``mapped-sigma``: the Gaussian with the map's σ' (for the network, the σ̂ the fusions are fed; for
+  a fusion, its input-mapped output with its map's σ');
 * ``mapped-cdf``: the map's recalibrated CDF — not Gaussian for the isotonic map; the same
   forecast as ``mapped-sigma`` for variance scaling. Its NLL, CRPS, ENCE and sharpness are NaN
   (:func:`calibration.summarize_pit`).
 
-Imported on its own (``from calibration.pipeline import ...``): it runs the network and the EKF.
+Imported on its own (``from calibration.pipeline import ...``): it runs the network and the fusions.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import enum
-from collections.abc import Callable, Iterable, Sequence
+import functools
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from calibration.metrics import by_section, pit, summarize, summarize_pit
-from calibration.recalibrate import MapKind, Recalibration, RecalibrationMap, fit_map
+from calibration.recalibrate import FUSIONS, Estimate, MapKind, Recalibration, RecalibrationMap, fit_map
 from fusion.fused import FusionParams, run_fused
 from fusion.learned.checkpoint import CheckpointInfo
 from fusion.learned.data import Split, TrialSequence, data_hash
 from fusion.learned.evaluate import ALL, Prediction, consistency_reference, predict, recalibrated
 from fusion.learned.models import Estimator
+from fusion.parallel import Backend
 
-EKF = "ekf"
 # (name, unit, mean field, std field) of the two outputs, in the maps' column order
 OUTPUTS = (("alpha", "deg", "alpha_deg", "alpha_std_deg"), ("omega", "deg_s", "omega_deg_s", "omega_std_deg_s"))
 
@@ -56,16 +62,64 @@ class Stage(enum.Enum):
     MAPPED_CDF = "mapped-cdf"
 
 
+FusionRun = Callable[[FusionParams, TrialSequence, Prediction], Prediction]
+
+
+@dataclasses.dataclass(frozen=True)
+class Fusion:
+    """One fusion of the network with the prior, as the pipeline fits and reads its map:
+    ``estimate`` names its map (and its rows' estimator), ``run(params, seq, net)`` runs it over a
+    trial given the network's raw predictions, mapping σ̂ by ``params.network_map`` first (a
+    module-level function or a partial of one, so worker processes can run it); ``raw``: also run
+    it fed the raw σ̂ (stage ``raw``, for reports only); ``settings``: what its map depends on
+    beyond the checkpoint's fusion parameters, stored in the record under ``fusions``."""
+
+    estimate: Estimate
+    run: FusionRun
+    raw: bool = True
+    settings: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.estimate not in FUSIONS:
+            raise ValueError(f"a fusion's map is one of {[e.value for e in FUSIONS]}, got {self.estimate.value!r}")
+
+
+EKF = Fusion(Estimate.EKF, run_fused)
+
+
+def smoother_fusion(config: Any = None, *, raw: bool = False) -> Fusion:
+    """The smoother (``fusion.smoother``, gtsam) with ``config`` (default: the whole trial, robust:
+    what ``pivot evaluate --fuse smoother`` runs). ``raw`` off by default: a second pass at about a
+    second a trial buys only the before-everything row."""
+    from fusion.smoother import SmootherConfig, run_smoothed
+
+    config = SmootherConfig() if config is None else config
+    return Fusion(Estimate.SMOOTHER, functools.partial(run_smoothed, config=config), raw=raw,
+                  settings=config.to_json_dict())
+
+
+def default_fusions() -> tuple[Fusion, ...]:
+    """The EKF (with its raw stage) and the batch smoother (without)."""
+    return (EKF, smoother_fusion())
+
+
+@dataclasses.dataclass(frozen=True)
+class FusionOutputs:
+    """One fusion's per-trial estimates on a split: fed the raw σ̂ (None: not run) and the mapped σ̂."""
+
+    raw: tuple[Prediction, ...] | None
+    input_mapped: tuple[Prediction, ...]
+
+
 @dataclasses.dataclass(frozen=True)
 class SplitRun:
-    """One split's estimates: the network's raw predictions, and (with fusion parameters) the EKF
-    fed with them and the EKF fed with ``recalibration.network``'s σ̂ — the maps the run is read with."""
+    """One split's estimates: the network's raw predictions, and (with fusion parameters) each
+    fusion's outputs fed with them (``fused``) — read with ``recalibration``'s maps."""
 
     seqs: tuple[TrialSequence, ...]
     recalibration: Recalibration
     network: tuple[Prediction, ...]
-    ekf_raw: tuple[Prediction, ...] | None = None
-    ekf_mapped: tuple[Prediction, ...] | None = None
+    fused: Mapping[Estimate, FusionOutputs] = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,44 +170,80 @@ def _fit(kind: MapKind, preds: Sequence[Prediction], refs: Sequence[np.ndarray],
     return fit_map(kind, mean=np.concatenate(means), std=std, truth=np.concatenate(refs))
 
 
-def _fuse(params: FusionParams, seqs: Sequence[TrialSequence], net: Sequence[Prediction],
-          recal: Recalibration | None, progress: Progress, desc: str) -> tuple[Prediction, ...]:
-    p = dataclasses.replace(params, recalibration=recal)
-    return tuple(run_fused(p, s, q) for s, q in zip(progress(seqs, desc), net))
+class _Sized:
+    """Results that arrive in any order, with their count (for progress bars)."""
+
+    def __init__(self, items: Iterator, n: int) -> None:
+        self._items, self._n = items, n
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __iter__(self) -> Iterator:
+        return self._items
 
 
-def _run(params: FusionParams | None, seqs: tuple[TrialSequence, ...], net: tuple[Prediction, ...],
-         recal: Recalibration, progress: Progress) -> SplitRun:
-    if params is None:
-        return SplitRun(seqs=seqs, recalibration=recal, network=net)
-    return SplitRun(seqs=seqs, recalibration=recal, network=net,
-                    ekf_raw=_fuse(params, seqs, net, None, progress, "EKF"),
-                    ekf_mapped=_fuse(params, seqs, net, Recalibration(network=recal.network), progress,
-                                     "EKF, mapped σ̂"))
+def _run_one(item: tuple[int, TrialSequence, Prediction], *, run: FusionRun,
+             params: FusionParams) -> Prediction:
+    return run(params, item[1], item[2])
+
+
+def _fuse(fusion: Fusion, params: FusionParams, seqs: Sequence[TrialSequence], net: Sequence[Prediction],
+          network_map: RecalibrationMap | None, backend: Backend, progress: Progress,
+          desc: str) -> tuple[Prediction, ...]:
+    p = dataclasses.replace(params, recalibration=None if network_map is None else Recalibration(network=network_map))
+    results = backend.map_unordered(_run_one, list(zip(range(len(seqs)), seqs, net)),
+                                    shared={"run": fusion.run, "params": p})
+    out: list[Prediction | None] = [None] * len(seqs)
+    for (i, _, _), pred in progress(_Sized(results, len(seqs)), desc):
+        out[i] = pred
+    return tuple(out)
+
+
+def _run(params: FusionParams | None, fusions: Sequence[Fusion], seqs: tuple[TrialSequence, ...],
+         net: tuple[Prediction, ...], recal: Recalibration, backend: Backend, progress: Progress) -> SplitRun:
+    if len({f.estimate for f in fusions}) != len(fusions):
+        raise ValueError(f"one fusion per map, got {[f.estimate.value for f in fusions]}")
+    fused = {}
+    if params is not None:
+        for f in fusions:
+            name = f.estimate.value
+            fused[f.estimate] = FusionOutputs(
+                raw=_fuse(f, params, seqs, net, None, backend, progress, name) if f.raw else None,
+                input_mapped=_fuse(f, params, seqs, net, recal.network, backend, progress, f"{name}, mapped σ̂"))
+    return SplitRun(seqs=seqs, recalibration=recal, network=net, fused=fused)
 
 
 def fit(model: Estimator, params: FusionParams | None, seqs: Sequence[TrialSequence], *, kind: MapKind,
+        fusions: Sequence[Fusion] | None = None, backend: Backend = Backend(),
         record: dict[str, Any] | None = None, progress: Progress = _quiet) -> tuple[Recalibration, SplitRun]:
     """Fit the network map on ``seqs`` (a calibration split, never the network's training trials),
-    then, with fusion ``params``, the fused map on the EKF fed with the mapped σ̂. Returns the maps
-    (``record`` plus the method, trials, objects and reference) and the split's run, for reports."""
+    then, with fusion ``params``, each of ``fusions``' maps (default :func:`default_fusions`) on that
+    fusion fed with the mapped σ̂, run on ``backend``. Returns the maps (``record`` plus the method,
+    trials, objects, reference and the fusions' settings) and the split's run, for reports."""
     seqs = tuple(seqs)
+    fusions = default_fusions() if fusions is None else tuple(fusions)
     reference, refs = _references(seqs)
     net = tuple(predict(model, s) for s in progress(seqs, "network"))
-    run = _run(params, seqs, net, Recalibration(network=_fit(kind, net, refs, "network")), progress)
+    run = _run(params, fusions, seqs, net, Recalibration(network=_fit(kind, net, refs, "network")), backend, progress)
     full_record = {**(record or {}), "method": kind.value, "n_trials": len(seqs),
                    "objects": sorted({s.object_name for s in seqs}), "consistency_reference": reference}
-    recal = Recalibration(network=run.recalibration.network, record=full_record,
-                          fused=None if run.ekf_mapped is None else _fit(kind, run.ekf_mapped, refs, "EKF"))
+    if run.fused:
+        full_record["fusions"] = {f.estimate.value: dict(f.settings) for f in fusions}
+    maps = {e.value: _fit(kind, out.input_mapped, refs, e.value) for e, out in run.fused.items()}
+    recal = Recalibration(network=run.recalibration.network, record=full_record, **maps)
     return recal, dataclasses.replace(run, recalibration=recal)
 
 
 def run_split(model: Estimator, params: FusionParams | None, recal: Recalibration, seqs: Sequence[TrialSequence], *,
+              fusions: Sequence[Fusion] | None = None, backend: Backend = Backend(),
               progress: Progress = _quiet) -> SplitRun:
-    """The estimates of ``seqs`` to compare before and after ``recal`` (e.g. a test split); the EKF
-    parts need fusion ``params``."""
+    """The estimates of ``seqs`` to compare before and after ``recal`` (e.g. a test split); the
+    fusions (default :func:`default_fusions`) need ``params``."""
     seqs = tuple(seqs)
-    return _run(params, seqs, tuple(predict(model, s) for s in progress(seqs, "network")), recal, progress)
+    fusions = default_fusions() if fusions is None else tuple(fusions)
+    net = tuple(predict(model, s) for s in progress(seqs, "network"))
+    return _run(params, fusions, seqs, net, recal, backend, progress)
 
 
 def variants(run: SplitRun, *, network_name: str) -> list[Variant]:
@@ -162,11 +252,14 @@ def variants(run: SplitRun, *, network_name: str) -> list[Variant]:
     out = [Variant(network_name, Stage.RAW, run.network),
            Variant(network_name, Stage.MAPPED_SIGMA, tuple(recalibrated(p, recal.network) for p in run.network)),
            Variant(network_name, Stage.MAPPED_CDF, run.network, recal.network)]
-    if run.ekf_raw is not None:
-        out += [Variant(EKF, Stage.RAW, run.ekf_raw), Variant(EKF, Stage.INPUT_MAPPED, run.ekf_mapped)]
-        if recal.fused is not None:
-            out += [Variant(EKF, Stage.MAPPED_SIGMA, tuple(recalibrated(p, recal.fused) for p in run.ekf_mapped)),
-                    Variant(EKF, Stage.MAPPED_CDF, run.ekf_mapped, recal.fused)]
+    for estimate, fused in run.fused.items():
+        name, output_map = estimate.value, recal.output_map(estimate)
+        if fused.raw is not None:
+            out.append(Variant(name, Stage.RAW, fused.raw))
+        out.append(Variant(name, Stage.INPUT_MAPPED, fused.input_mapped))
+        if output_map is not None:
+            out += [Variant(name, Stage.MAPPED_SIGMA, tuple(recalibrated(p, output_map) for p in fused.input_mapped)),
+                    Variant(name, Stage.MAPPED_CDF, fused.input_mapped, output_map)]
     return out
 
 

@@ -4,8 +4,9 @@ Fits take arrays (N, K) — N steps, one column per output (e.g. α, ω) — or 
 raise ValueError on a non-finite entry. At run time ``apply(std=...)`` takes any (..., K), so one
 step's (K,) works too, and maps a NaN σ (an output not predicted) to NaN. Every map serialises with
 ``to_json_dict`` (a ``kind`` key) and comes back through :func:`load_map`. Both kinds expose
-``sigma_factors`` (σ'/σ per output) and ``cdf`` (the recalibrated CDF). :class:`Recalibration` is
-a model's pair of maps (network σ̂, fused output) as stored in its checkpoint.
+``sigma_factors`` (σ'/σ per output), ``cdf`` (the recalibrated CDF), ``quantile`` and ``interval``
+(its quantiles and central intervals). :class:`Recalibration` is a model's maps as stored in its
+checkpoint: one per :class:`Estimate` (the network's σ̂, the EKF's output, the smoother's output).
 """
 
 from __future__ import annotations
@@ -48,8 +49,23 @@ def _check_kind(d: dict[str, Any], kind: MapKind) -> None:
         raise ValueError(f"not a {kind.value!r} map: kind = {d.get('kind')!r}")
 
 
+class _Intervals:
+    """Central intervals from a map's ``quantile`` (shared by both kinds)."""
+
+    def quantile(self, *, mean: ArrayLike, std: ArrayLike, level: float) -> np.ndarray:
+        raise NotImplementedError
+
+    def interval(self, *, mean: ArrayLike, std: ArrayLike, level: float) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper) of the recalibrated central interval of probability ``level`` in (0, 1),
+        arrays (..., K): the quantiles at (1 − level)/2 and (1 + level)/2."""
+        if not 0 < level < 1:
+            raise ValueError(f"level must be in (0, 1), got {level}")
+        return (self.quantile(mean=mean, std=std, level=(1 - level) / 2),
+                self.quantile(mean=mean, std=std, level=(1 + level) / 2))
+
+
 @dataclasses.dataclass(frozen=True)
-class VarianceScaling:
+class VarianceScaling(_Intervals):
     """σ' = s·σ, one factor s per output, the same in every section. Fitted in closed form as
     s² = mean(z²), z = (truth − mean)/σ: the minimiser of the Gaussian NLL over s, which gives the
     normalised errors unit mean square (a bias counts as error, as it does for the EKF)."""
@@ -81,6 +97,12 @@ class VarianceScaling:
         m, s = np.asarray(mean, dtype=np.float64), self.apply(std=std)
         return ndtr((np.asarray(x, dtype=np.float64) - m) / s)
 
+    def quantile(self, *, mean: ArrayLike, std: ArrayLike, level: float) -> np.ndarray:
+        """Recalibrated quantile μ + s·σ·Φ⁻¹(level) of arrays (..., K), level in (0, 1)."""
+        if not 0 < level < 1:
+            raise ValueError(f"level must be in (0, 1), got {level}")
+        return np.asarray(mean, dtype=np.float64) + self.apply(std=std) * float(ndtri(level))
+
     def apply(self, *, std: ArrayLike) -> np.ndarray:
         """Recalibrated σ', same shape as ``std`` (..., K)."""
         s = np.asarray(std, dtype=np.float64)
@@ -106,7 +128,7 @@ def _inverse(u: float, x: np.ndarray, y: np.ndarray) -> float:
 
 
 @dataclasses.dataclass(frozen=True)
-class IsotonicRecalibration:
+class IsotonicRecalibration(_Intervals):
     """Kuleshov et al. (2018), one map per output: the recalibrated CDF is R(Φ(z)), z = (x − μ)/σ,
     with R: [0, 1] → [0, 1] the isotonic regression (``scipy.optimize.isotonic_regression``) of the
     calibration split's observed frequency P(PIT ≤ τ) on the level τ, stored as knots
@@ -185,11 +207,6 @@ class IsotonicRecalibration:
         _check_outputs(s, self.n_outputs)
         return m + s * self._standard_quantiles(level)
 
-    def interval(self, *, mean: ArrayLike, std: ArrayLike, level: float) -> tuple[np.ndarray, np.ndarray]:
-        """(lower, upper) of the recalibrated central interval of probability ``level``."""
-        return (self.quantile(mean=mean, std=std, level=(1 - level) / 2),
-                self.quantile(mean=mean, std=std, level=(1 + level) / 2))
-
     def apply(self, *, std: ArrayLike) -> np.ndarray:
         """Equivalent σ (see the class), same shape as ``std`` (..., K)."""
         s = np.asarray(std, dtype=np.float64)
@@ -226,34 +243,69 @@ def load_map(d: dict[str, Any]) -> RecalibrationMap:
     return _MAP_TYPES[kind].from_json_dict(d)
 
 
+class Estimate(enum.Enum):
+    """Whose Gaussian (α, ω) a :class:`Recalibration` map reads: the network's σ̂, or the output
+    covariance of one of the fusions of the network with the dynamics prior (the EKF online, the
+    smoother offline). The values are the ``estimator`` names of the results rows (the network's
+    row is named by its model kind)."""
+
+    NETWORK = "network"
+    EKF = "ekf"
+    SMOOTHER = "smoother"
+
+
+FUSIONS = (Estimate.EKF, Estimate.SMOOTHER)
+# header keys that older checkpoints used: the EKF's map was the only fused one, ``fused``
+_LEGACY_KEYS = {Estimate.EKF: "fused"}
+
+
 @dataclasses.dataclass(frozen=True)
 class Recalibration:
     """A model's recalibration, as ``pivot calibrate`` stores it (checkpoint header key
-    ``recalibration``). Both maps act on the two outputs (α, ω).
+    ``recalibration``): one map per :class:`Estimate`, each acting on the two outputs (α, ω).
 
-    ``network`` maps the network's σ̂: the EKF builds R from the mapped σ̂ (``sigma_factors``, so
-    R' = diag(f)·R·diag(f)), and the network's reported σ is the mapped one. ``fused`` maps the EKF's
-    output σ, fitted on the EKF as it runs with ``network`` (None: not fitted, e.g. a model without
-    fusion parameters); the filter's own covariance is left as it is (its recursion needs it), so
-    ``fused`` is for reading calibrated intervals off it (``fused.cdf`` / ``fused.interval``).
+    ``network`` maps the network's σ̂: the EKF and the smoother build their measurement noise from
+    the mapped σ̂ (``sigma_factors``, so R' = diag(f)·R·diag(f)), and the network's reported σ is the
+    mapped one. ``ekf`` and ``smoother`` map each fusion's output covariance, fitted on that fusion
+    as it runs with ``network`` (None: not fitted, e.g. a model without fusion parameters, or a
+    checkpoint from before the smoother had one). A fusion's own covariance is left as it is (the
+    EKF's recursion needs it), so its map is for reading calibrated intervals off it
+    (:meth:`output_map` ``.cdf`` / ``.interval``), or its Gaussian equivalent (``recalibrated``).
     ``record``: on what and how they were fitted (data folder and hash, trials, objects, method,
-    reference, command).
+    reference, command, and under ``fusions`` each fusion's settings, e.g. the smoother's lag).
     """
 
     network: RecalibrationMap
-    fused: RecalibrationMap | None = None
+    ekf: RecalibrationMap | None = None
+    smoother: RecalibrationMap | None = None
     record: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for name, m in (("network", self.network), ("fused", self.fused)):
+        for estimate in Estimate:
+            m = self.output_map(estimate)
             if m is not None and m.n_outputs != 2:
-                raise ValueError(f"the {name} map must have 2 outputs (α, ω), got {m.n_outputs}")
+                raise ValueError(f"the {estimate.value} map must have 2 outputs (α, ω), got {m.n_outputs}")
+
+    def output_map(self, estimate: Estimate) -> RecalibrationMap | None:
+        """The map of ``estimate``'s output (None: not fitted)."""
+        return getattr(self, estimate.value)
+
+    def network_only(self) -> Recalibration:
+        """The network's map alone: the fusions' maps describe one fusion's outputs and go stale
+        when it is re-fitted (``pivot model fit-fusion``)."""
+        return dataclasses.replace(self, **{e.value: None for e in FUSIONS})
 
     def to_json_dict(self) -> dict[str, Any]:
-        return {"network": self.network.to_json_dict(),
-                "fused": None if self.fused is None else self.fused.to_json_dict(), "record": dict(self.record)}
+        maps = {e.value: None if (m := self.output_map(e)) is None else m.to_json_dict() for e in Estimate}
+        return {**maps, "record": dict(self.record)}
 
     @classmethod
     def from_json_dict(cls, d: dict[str, Any]) -> Recalibration:
-        return cls(network=load_map(d["network"]), fused=None if d.get("fused") is None else load_map(d["fused"]),
-                   record=dict(d.get("record") or {}))
+        """Also reads the older header, whose EKF map is under ``fused`` and that has no smoother map."""
+        maps = {}
+        for e in Estimate:
+            value = d.get(e.value, d.get(_LEGACY_KEYS.get(e, e.value)))
+            maps[e.value] = None if value is None else load_map(value)
+        if maps["network"] is None:
+            raise ValueError("a recalibration needs the network's map (key 'network')")
+        return cls(**maps, record=dict(d.get("record") or {}))

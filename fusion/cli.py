@@ -187,26 +187,30 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def _report_evaluation(model, seqs, *, estimator: str, split: str, json_out, config: dict,
-                       fusion_params=None, fuse: tuple[str, ...] = ("none",), network_map=None) -> int:
-    from fusion.learned.evaluate import SECTION_COLUMNS, predict, recalibrated, score
+                       fusion_params=None, fuse: tuple[str, ...] = ("none",), recalibration=None) -> int:
+    from calibration import Estimate
+    from fusion.learned.evaluate import SECTION_COLUMNS, predict, score
 
     net = [predict(model, s) for s in seqs]  # once: the fusions take the network's predictions
     rows = []
-    for how in fuse:
-        if how == "none":  # as the model reports itself: its σ recalibrated when it carries a map
-            preds, name = [recalibrated(p, network_map) for p in net], estimator
+    for how in fuse:  # each as the model reports it: through its map of that output when it carries one
+        if how == "none":
+            preds, name, estimate = net, estimator, Estimate.NETWORK
         elif how == "ekf":
             from fusion.fused import run_fused
 
-            preds, name = [run_fused(fusion_params, s, p) for s, p in zip(_progress(seqs, "EKF"), net)], how
+            preds = [run_fused(fusion_params, s, p) for s, p in zip(_progress(seqs, "EKF"), net)]
+            name, estimate = how, Estimate.EKF
         else:
-            from fusion.smoother import smooth
+            from fusion.smoother import run_smoothed
 
-            preds, name = [smooth(fusion_params, s, recalibrated(p, network_map))
-                           for s, p in zip(_progress(seqs, "smoothing"), net)], how
-        rows += score(preds, seqs, estimator=name, split=split)
+            preds = [run_smoothed(fusion_params, s, p) for s, p in zip(_progress(seqs, "smoothing"), net)]
+            name, estimate = how, Estimate.SMOOTHER
+        output_map = None if recalibration is None else recalibration.output_map(estimate)
+        rows += score(preds, seqs, estimator=name, split=split, output_map=output_map)
     columns = ["estimator", "object", "n_trials", *SECTION_COLUMNS, "alpha_cov1", "alpha_cov2", "omega_cov1",
                "omega_cov2", "nll"] + (["nees_in_bounds"] if any("nees_in_bounds" in r for r in rows) else [])
+    columns += ["recalibration"] if recalibration is not None else []
     print(format_table(rows, columns))
     if json_out:
         write_results(json_out, "evaluate", config, rows)
@@ -242,11 +246,11 @@ def _fusion_params(info, path):
     return FusionParams.from_checkpoint(info)
 
 
-def _network_map(info):
-    """The checkpoint's recalibration of the network's σ̂ (``pivot calibrate``), or None."""
+def _recalibration(info):
+    """The checkpoint's recalibration maps (``pivot calibrate``), or None."""
     from calibration import Recalibration
 
-    return None if info.recalibration is None else Recalibration.from_json_dict(info.recalibration).network
+    return None if info.recalibration is None else Recalibration.from_json_dict(info.recalibration)
 
 
 def _one_thread() -> None:
@@ -273,7 +277,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     test, split = _held_out(args, info, load_sequences(args.data))
     return _report_evaluation(model, test, estimator=model.config.kind.value, split=split, json_out=args.json,
                               config={"model": str(path), "data": str(args.data), "split": split, "fuse": list(fuse)},
-                              fusion_params=params, fuse=fuse, network_map=_network_map(info))
+                              fusion_params=params, fuse=fuse, recalibration=_recalibration(info))
 
 
 def cmd_smooth(args: argparse.Namespace) -> int:
@@ -282,7 +286,7 @@ def cmd_smooth(args: argparse.Namespace) -> int:
     from fusion.learned.checkpoint import check_layout
     from fusion.learned.evaluate import SECTION_COLUMNS, score
     from fusion.parallel import JobsFailed
-    from fusion.smoother import SmootherConfig, smooth_network, write_smoothed
+    from fusion.smoother import SmootherConfig, output_map_for, smooth_network, write_smoothed
     from fusion.trialfile import read_trial
     from tqdm import tqdm
 
@@ -297,6 +301,9 @@ def cmd_smooth(args: argparse.Namespace) -> int:
     check_layout(info, path)
     params = _fusion_params(info, path)
     config = SmootherConfig(lag_s=args.lag if args.lag is not None else float("inf"), robust=not args.no_robust)
+    output_map, why_not = output_map_for(params.recalibration, config)
+    if why_not:
+        print(f"no calibrated interval columns: {why_not}")
     trials = {p.name: (p, read_trial(p)) for p in args.trials}
     seqs = [TrialSequence.from_trial(trial, name) for name, (_, trial) in trials.items()]
     rows = {}
@@ -306,7 +313,9 @@ def cmd_smooth(args: argparse.Namespace) -> int:
                                                                            "config": config}):
             trial_path, trial = trials[seq.name]
             out = write_smoothed(args.out / f"{trial_path.stem}.smoothed.parquet", trial, pred,
-                                 meta={"model": str(path), "trial": str(trial_path), "lag_s": config.lag_s})
+                                 meta={"model": str(path), "trial": str(trial_path), "lag_s": config.lag_s,
+                                       "calibrated_intervals": None if output_map is None else output_map.kind.value},
+                                 output_map=output_map)
             row = score([pred], [seq], estimator="smoother", split="-")[0]
             rows[seq.name] = {"trial": seq.name, "out": out.name, **{k: row[k] for k in SECTION_COLUMNS}}
             bar.update()
@@ -340,9 +349,12 @@ def cmd_model_fit_fusion(args: argparse.Namespace) -> int:
         print(f"fitting on all {len(seqs)} trials of {args.data} (not the model's training data)")
     params = fit(model, seqs, correlation=Correlation(args.correlation))
     recal = None
-    if info.recalibration is not None:  # the network's map still holds; the fused one described the old fusion
-        recal = {**info.recalibration, "fused": None}
-        print("kept the model's recalibration of the network's σ; its map of the old EKF output is dropped")
+    if info.recalibration is not None:  # the network's map still holds; the fusions' described the old fusion
+        from calibration import Recalibration
+
+        recal = Recalibration.from_json_dict(info.recalibration).network_only().to_json_dict()
+        print("kept the model's recalibration of the network's σ; its maps of the old EKF and smoother outputs are "
+              "dropped")
     out = save(model, args.out or args.model, training=info.training, fusion=params.to_json_dict(),
                recalibration=recal)
     print(json.dumps(params.to_json_dict(), indent=2))
@@ -484,8 +496,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("smooth", help="smooth logged trials offline (network + prior, gtsam)",
                        description="Smooth each trial with the network and the dynamics prior as a gtsam factor "
-                                   "graph; write per-step α, ω and covariance as TRIAL.smoothed.parquet in --out, and "
-                                   "print the section MAE against the trial's labels.")
+                                   "graph; write per-step α, ω and covariance as TRIAL.smoothed.parquet in --out (and, "
+                                   "when the model carries a smoother map fitted with the same settings, its calibrated "
+                                   "±1σ/±2σ-probability intervals), and print the section MAE against the trial's "
+                                   "labels.")
     p.add_argument("trials", type=Path, nargs="+")
     p.add_argument("--model", type=Path, help="checkpoint with fusion parameters (default: the bundled model)")
     p.add_argument("--out", type=Path, required=True)

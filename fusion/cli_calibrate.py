@@ -1,6 +1,8 @@
-"""``pivot calibrate``: fit the recalibration maps of a model's network σ̂ and of its EKF's output on
-a calibration split, print the calibration before and after, and write the recalibrated model.
-A thin shell over :mod:`calibration.pipeline`; registered by :mod:`fusion.cli`.
+"""``pivot calibrate``: fit the recalibration maps of a model's network σ̂ and of its fusions'
+outputs (the EKF's and the batch smoother's) on a calibration split, print the calibration before
+and after, and write the recalibrated model. A thin shell over :mod:`calibration.pipeline`;
+registered by :mod:`fusion.cli`. The smoother dominates its time (about a second a trial, twice per
+trial with ``--test``); ``--workers``/``--ray`` spread the fusions' trials.
 
 The calibration data must not be the model's training data: its training part would understate the
 network's errors, and its held-out part is the model's test split (refused, with the reason). The
@@ -25,7 +27,7 @@ OUTPUT_LABELS = {"alpha": "α", "omega": "ω"}
 def _progress(enabled: bool):
     from tqdm import tqdm
 
-    return lambda items, desc: tqdm(list(items), desc=desc, unit="trial", leave=False, disable=not enabled)
+    return lambda items, desc: tqdm(items, desc=desc, unit="trial", leave=False, disable=not enabled)
 
 
 def _calibration_trials(args: argparse.Namespace, info, path):
@@ -61,11 +63,15 @@ def _test_trials(args: argparse.Namespace, info):
 
 
 def _factors(recal) -> str:
+    from calibration import Estimate
+
     parts = []
-    for name, m in (("network σ̂", recal.network), ("EKF σ", recal.fused)):
+    for estimate in Estimate:
+        m = recal.output_map(estimate)
         if m is not None:
             fa, fw = m.sigma_factors
-            parts.append(f"{name} × ({fa:.3g}, {fw:.3g})")
+            parts.append(f"{'network σ̂' if estimate is Estimate.NETWORK else estimate.value + ' σ'} × "
+                         f"({fa:.3g}, {fw:.3g})")
     return "; ".join(parts)
 
 
@@ -90,8 +96,9 @@ def _plots(run, *, network_name: str, split: str, out_dir: Path) -> list[Path]:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     import torch
 
-    from calibration import MapKind
+    from calibration import Estimate, MapKind
     from calibration.pipeline import fit, rows, run_split
+    from fusion.cli_experiment import backend
     from fusion.fused import FusionParams
     from fusion.learned import default_model_path, load, save
     from fusion.learned.checkpoint import check_layout, git_commit
@@ -104,21 +111,22 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     check_layout(info, path)
     seqs = _calibration_trials(args, info, path)
     test = _test_trials(args, info) if args.test else None
-    # the maps are fitted on the raw network and the EKF as fitted, whatever map the model carries now
+    # the maps are fitted on the raw network and the fusions as fitted, whatever map the model carries now
     params = FusionParams.from_json_dict(info.fusion) if info.fusion is not None else None
     if params is None:
         print(f"{path} has no fusion parameters: fitting the network's map only (run `pivot model fit-fusion` first "
-              "for the EKF's)")
+              "for the EKF's and the smoother's)")
     if info.recalibration is not None:
         print(f"replacing the model's recalibration ({info.recalibration.get('record', {}).get('method', '?')}, "
               f"fitted on {info.recalibration.get('record', {}).get('data_dir', '?')})")
     progress = _progress(not args.no_progress)
+    pool = backend(args)
     network_name = model.config.kind.value
     argv = getattr(args, "argv", None)
     record = {"data_dir": str(args.data), "data_hash": data_hash(args.data), "model": str(path),
               "git_commit": git_commit(), "command": "pivot " + " ".join(argv) if argv else "pivot calibrate"}
     print(f"fitting {args.method} maps on {len(seqs)} calibration trials of {args.data}")
-    recal, cal_run = fit(model, params, seqs, kind=kind, record=record, progress=progress)
+    recal, cal_run = fit(model, params, seqs, kind=kind, record=record, backend=pool, progress=progress)
     print(f"σ factors (α, ω): {_factors(recal)}"
           + (" (isotonic: the equivalent σ; the calibrated forecast is the map's CDF, stage mapped-cdf)"
              if kind is MapKind.ISOTONIC else ""))
@@ -128,7 +136,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     shown, shown_split = cal_run, "calibration"
     if test is not None:
         test_seqs, test_split = test
-        shown = run_split(model, params, recal, test_seqs, progress=progress)
+        shown = run_split(model, params, recal, test_seqs, backend=pool, progress=progress)
         shown_split = "test"
         test_rows = rows(shown, network_name=network_name, split="test")
         result_rows += test_rows
@@ -145,8 +153,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                   "objects": recal.record["objects"], "n_calibration_trials": len(seqs),
                   "test": None if test is None else str(args.test), "test_split": None if test is None else test[1],
                   "n_test_trials": None if test is None else len(test[0]),
-                  "network_sigma_factors": [float(f) for f in recal.network.sigma_factors],
-                  "fused_sigma_factors": None if recal.fused is None else [float(f) for f in recal.fused.sigma_factors]}
+                  **{f"{e.value}_sigma_factors": None if (m := recal.output_map(e)) is None
+                     else [float(f) for f in m.sigma_factors] for e in Estimate},
+                  "fusions": recal.record.get("fusions", {})}
         write_results(args.json, "calibrate", config, result_rows)
     return 0
 
@@ -154,12 +163,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def add_parsers(sub) -> None:
     """Register ``calibrate`` on the top-level parsers."""
     p = sub.add_parser(
-        "calibrate", help="fit and store recalibration maps for a model's σ̂ and its EKF's output",
+        "calibrate", help="fit and store recalibration maps for a model's σ̂ and its EKF's and smoother's outputs",
         description="Fit a recalibration map for the network's predicted σ (α, ω) on a calibration split, then one "
-                    "for the EKF's output as it runs with the mapped σ̂; print the calibration before and after per "
-                    "output and section (on the calibration split, in-sample, and on --test); write the model with "
-                    "the maps (header key `recalibration`) to --out, which the EKF then uses. The calibration data "
-                    "must not be the model's training data.")
+                    "each for the EKF's and the (batch) smoother's output as they run with the mapped σ̂; print the "
+                    "calibration before and after per output and section (on the calibration split, in-sample, and "
+                    "on --test); write the model with the maps (header key `recalibration`) to --out, which the EKF "
+                    "and the smoother then use, and `pivot evaluate` reports with. The calibration data must not be "
+                    "the model's training data.")
     p.add_argument("--model", type=Path, help="checkpoint to recalibrate (default: the bundled model); it is only "
                                               "overwritten when --out names it")
     p.add_argument("--data", type=Path, required=True, help="calibration trials (not the model's training data)")
@@ -172,4 +182,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--plots", type=Path, help="folder for reliability-diagram PNGs (of --test if given)")
     p.add_argument("--json", type=Path, help="write the rows as results JSON ('-' for stdout)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from fusion.cli_experiment import add_backend_args
+
+    add_backend_args(p, "the EKF's and the smoother's trials")
     p.set_defaults(func=cmd_calibrate)

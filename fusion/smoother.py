@@ -5,7 +5,9 @@ by gtsam's ``BatchFixedLagSmoother`` with a configurable lag (what a fixed delay
 We use the batch fixed-lag smoother: it re-solves the window each step, which is exact and
 stable; the incremental one (iSAM2) is faster per update but users report crashes and
 marginalisation failures with it (gtsam#1795, #1935, #2478). Each step's output is its estimate
-once ``lag_s`` of later data has been seen, with its marginal covariance.
+once ``lag_s`` of later data has been seen, with its marginal covariance. That covariance is
+reported as it is; a model recalibrated by ``pivot calibrate`` also carries a map of it
+(``Recalibration.smoother``), from which :func:`calibrated_intervals` reads calibrated intervals.
 """
 
 from __future__ import annotations
@@ -14,12 +16,15 @@ import dataclasses
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import gtsam
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from calibration.metrics import SIGMA_LEVELS
+from calibration.recalibrate import Estimate, Recalibration, RecalibrationMap
 from fusion.dynamics import PivotModel, grip_force
 from fusion.ekf import GripMonitor
 from fusion.factors import dynamics_factor, measurement_factor, prior_factor, zero_velocity_factor
@@ -36,6 +41,10 @@ from fusion.trialfile import atomic_write_bytes
 class SmootherConfig:
     lag_s: float = math.inf  # longer than any trial: the full smoothing solution
     robust: bool = True
+
+    def to_json_dict(self) -> dict[str, Any]:
+        """``lag_s`` null for the whole trial (JSON has no infinity)."""
+        return {"lag_s": None if math.isinf(self.lag_s) else self.lag_s, "robust": self.robust}
 
 
 class TrialGraph:
@@ -133,22 +142,69 @@ def smooth(params: FusionParams, seq: TrialSequence, net: Prediction,
     return _prediction(means, covs)
 
 
+def run_smoothed(params: FusionParams, seq: TrialSequence, net: Prediction,
+                 config: SmootherConfig = SmootherConfig()) -> Prediction:
+    """The smoother over a logged trial, given the network's raw predictions of it; σ̂ is mapped
+    by ``params.network_map`` first, as :func:`fusion.fused.run_fused` does for the EKF."""
+    return smooth(params, seq, recalibrated(net, params.network_map), config)
+
+
 def smooth_network(seq: TrialSequence, *, model: Estimator, params: FusionParams,
                    config: SmootherConfig = SmootherConfig()) -> Prediction:
     """The whole offline pipeline for one trial: the network over it, its σ̂ recalibrated by the
     model's map, smoothed with the prior. Module-level so that worker processes and Ray tasks
     can run it (``pivot smooth --workers/--ray``)."""
-    return smooth(params, seq, recalibrated(predict(model, seq), params.network_map), config)
+    return run_smoothed(params, seq, predict(model, seq), config)
 
 
-def write_smoothed(path: Path, trial: Trial, pred: Prediction, *, meta: dict) -> Path:
+def output_map_for(recalibration: Recalibration | None,
+                   config: SmootherConfig) -> tuple[RecalibrationMap | None, str | None]:
+    """(the model's map of the smoother's output, None) when it was fitted on a smoother with
+    ``config``'s settings (``record["fusions"]["smoother"]``, as ``pivot calibrate`` writes it);
+    else (None, why not) — why is None when the model has no smoother map at all. A map fitted on
+    the batch solve does not describe a fixed-lag smoother's (wider) marginals, nor the reverse."""
+    if recalibration is None or recalibration.smoother is None:
+        return None, None
+    fitted = recalibration.record.get("fusions", {}).get(Estimate.SMOOTHER.value)
+    if fitted != config.to_json_dict():
+        return None, f"the model's smoother map was fitted with {fitted}, this run is {config.to_json_dict()}"
+    return recalibration.smoother, None
+
+
+# (output, unit) of the calibrated interval columns, in the maps' column order (α, ω)
+_INTERVAL_OUTPUTS = (("alpha", "deg"), ("omega", "deg_s"))
+
+
+def calibrated_intervals(pred: Prediction, output_map: RecalibrationMap) -> dict[str, np.ndarray]:
+    """The smoother output's calibrated central intervals of the probability of a Gaussian's ±1σ
+    and ±2σ (68.27 %, 95.45 %) under ``output_map`` (``Recalibration.smoother``), per step:
+    ``alpha_cal1_lo_deg``, ``alpha_cal1_hi_deg``, ``alpha_cal2_lo_deg``, …, ``omega_cal2_hi_deg_s``.
+    For an isotonic map they need not be centred on the mean, nor the ±2σ one twice as wide."""
+    mean = np.stack([pred.alpha_deg, pred.omega_deg_s], axis=1)
+    std = np.stack([pred.alpha_std_deg, pred.omega_std_deg_s], axis=1)
+    columns = {}
+    for n, level in enumerate(SIGMA_LEVELS, start=1):
+        lo, hi = output_map.interval(mean=mean, std=std, level=level)
+        for k, (name, unit) in enumerate(_INTERVAL_OUTPUTS):
+            columns[f"{name}_cal{n}_lo_{unit}"], columns[f"{name}_cal{n}_hi_{unit}"] = lo[:, k], hi[:, k]
+    return columns
+
+
+def write_smoothed(path: Path, trial: Trial, pred: Prediction, *, meta: dict,
+                   output_map: RecalibrationMap | None = None) -> Path:
     """The smoothed estimate as Parquet: t_s, alpha_deg, omega_deg_s, alpha_var_deg2,
-    omega_var_deg2_s2, alpha_omega_cov_deg2_s (deg units), metadata under ``pivot_fusion``."""
-    table = pa.table({
+    omega_var_deg2_s2, alpha_omega_cov_deg2_s (deg units; the smoother's own marginal covariance),
+    and with ``output_map`` (the model's smoother map) the calibrated intervals of
+    :func:`calibrated_intervals`; metadata under ``pivot_fusion``."""
+    columns = {
         "t_s": trial.t_s, "alpha_deg": pred.alpha_deg, "omega_deg_s": pred.omega_deg_s,
         "alpha_var_deg2": pred.alpha_std_deg**2, "omega_var_deg2_s2": pred.omega_std_deg_s**2,
         "alpha_omega_cov_deg2_s": pred.alpha_omega_cov,
-    }).replace_schema_metadata({b"pivot_fusion": json.dumps({"kind": "smoothed", **meta}).encode()})
+    }
+    if output_map is not None:
+        columns.update(calibrated_intervals(pred, output_map))
+    table = pa.table(columns).replace_schema_metadata(
+        {b"pivot_fusion": json.dumps({"kind": "smoothed", **meta}).encode()})
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink)
     path = Path(path)

@@ -20,11 +20,13 @@
 #
 # * `raw`: fed the network's σ̂ as predicted, with the estimator's own covariance;
 # * `input-mapped`: fed the recalibrated σ̂ (`Recalibration.network`), own covariance;
-# * `mapped-sigma` (EKF): input-mapped, its covariance scaled by the fused map's σ factors
-#   (P' = diag(f)·P·diag(f)) — the Gaussian reading of the fused map.
+# * `mapped-sigma`: input-mapped, its covariance scaled by its own output map's σ factors
+#   (`Recalibration.ekf` / `.smoother`, P' = diag(f)·P·diag(f)) — the Gaussian reading of that map.
+#   The isotonic maps calibrate the CDF, not the NEES: with heavy-tailed errors this Gaussian reading
+#   can be over-confident at 2σ where the map's own intervals are not.
 #
-# The map is the model's own (`pivot calibrate`) when it carries one, else an isotonic one fitted
-# here on the calibration trials.
+# The maps are the model's own (`pivot calibrate`) when it carries them, else isotonic ones fitted
+# here on the calibration trials (the smoother on each of them, about a second a trial).
 #
 # | variable | meaning | default |
 # | --- | --- | --- |
@@ -43,13 +45,12 @@ import numpy as np
 import torch
 from matplotlib.figure import Figure
 
-from calibration import MapKind, Recalibration, by_section, chi2_bounds, nees, share_in_bounds
-from calibration.pipeline import fit, held_out_part, run_split
+from calibration import Estimate, MapKind, Recalibration, by_section, chi2_bounds, nees, share_in_bounds
+from calibration.pipeline import EKF, fit, held_out_part, run_split, smoother_fusion
 from fusion.fused import FusionParams
 from fusion.learned import default_model_path, load, load_sequences
 from fusion.learned.evaluate import Prediction, consistency_reference, recalibrated
 from fusion.results import format_table
-from fusion.smoother import smooth
 from fusion.timing import DT_S
 
 torch.set_num_threads(1)  # small models run fastest on one thread
@@ -72,17 +73,17 @@ if info.recalibration is not None:
 else:
     recal, _ = fit(model, params, load_sequences(CAL_DATA)[:N_TRIALS], kind=MapKind.ISOTONIC)
     print(f"isotonic maps fitted here on {recal.record['n_trials']} trials of {CAL_DATA}")
-run = run_split(model, params, recal, test)
+ekf = run_split(model, params, recal, test, fusions=(EKF,)).fused[Estimate.EKF]
 smoothed = test[:N_SMOOTHED]
-estimates: dict[str, tuple[list, list[Prediction]]] = {
-    "EKF raw": (test, list(run.ekf_raw)),
-    "EKF input-mapped": (test, list(run.ekf_mapped)),
-    "smoother raw": (smoothed, [smooth(params, s, p) for s, p in zip(smoothed, run.network)]),
-    "smoother input-mapped": (smoothed, [smooth(params, s, recalibrated(p, recal.network))
-                                         for s, p in zip(smoothed, run.network)]),
-}
-if recal.fused is not None:
-    estimates["EKF mapped-sigma"] = (test, [recalibrated(p, recal.fused) for p in run.ekf_mapped])
+smoother = run_split(model, params, recal, smoothed, fusions=(smoother_fusion(raw=True),)).fused[Estimate.SMOOTHER]
+estimates: dict[str, tuple[list, list[Prediction]]] = {}
+for name, seqs, outputs, estimate in (("EKF", test, ekf, Estimate.EKF),
+                                      ("smoother", smoothed, smoother, Estimate.SMOOTHER)):
+    estimates[f"{name} raw"] = (seqs, list(outputs.raw))
+    estimates[f"{name} input-mapped"] = (seqs, list(outputs.input_mapped))
+    if recal.output_map(estimate) is not None:
+        estimates[f"{name} mapped-sigma"] = (seqs, [recalibrated(p, recal.output_map(estimate))
+                                                    for p in outputs.input_mapped])
 print(f"{len(test)} test trials of {TEST_DATA} ({test_split}), {len(smoothed)} of them smoothed")
 
 
@@ -149,7 +150,7 @@ print(OUT / "nees_over_time.png")
 # %%
 fig = Figure(figsize=(10, 4))
 ax = fig.subplots()
-for name, preds in (("EKF raw", run.ekf_raw), ("EKF input-mapped", run.ekf_mapped)):
+for name, preds in (("EKF raw", ekf.raw), ("EKF input-mapped", ekf.input_mapped)):
     values = [p.nis for p in preds]
     t, mean, _ = over_time(values)
     pooled = np.concatenate(values)

@@ -73,7 +73,8 @@ OBJECTS = os.environ.get("PIVOT_NB_OBJECTS") or (held_out if split_kind == "obje
 if info.recalibration is not None:
     recal = Recalibration.from_json_dict(info.recalibration)
 else:
-    recal, _ = fit(model, params, load_sequences(CAL_DATA)[:N_TRIALS], kind=MapKind.ISOTONIC)
+    # the controller reads the network's map only (the EKF's covariance drives the chance constraint as it is)
+    recal, _ = fit(model, None, load_sequences(CAL_DATA)[:N_TRIALS], kind=MapKind.ISOTONIC)
 fusions = {"as fitted": params, "recalibrated σ̂": dataclasses.replace(params, recalibration=recal)}
 pipeline = ClosePipeline.load(default_pipeline_path())
 specs = control_specs(select_objects(OBJECTS), goals=GOALS, approaches=(0.0,), repeats=REPEATS, seed=SEED)

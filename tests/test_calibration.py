@@ -330,12 +330,51 @@ def test_variance_scaling_cdf_is_the_scaled_normal_cdf_and_both_maps_expose_sigm
         np.testing.assert_allclose(m.apply(std=std), std * m.sigma_factors)
 
 
-def test_recalibration_round_trips_through_json_with_or_without_a_fused_map():
+def test_variance_scaling_quantiles_and_intervals_are_the_scaled_gaussians():
+    mean, std, _ = _draw(24, n=200, outputs=2)
+    scaling = VarianceScaling(factors=(2.0, 0.5))
+    for level in (0.6827, 0.9545, 0.3):
+        lo, hi = scaling.interval(mean=mean, std=std, level=level)
+        want_lo, want_hi = stats.norm.interval(level, loc=mean, scale=std * [2.0, 0.5])
+        np.testing.assert_allclose(lo, want_lo, rtol=1e-12)
+        np.testing.assert_allclose(hi, want_hi, rtol=1e-12)
+    np.testing.assert_allclose(scaling.quantile(mean=mean, std=std, level=0.3),
+                               stats.norm.ppf(0.3, loc=mean, scale=std * [2.0, 0.5]), rtol=1e-12)
+    with pytest.raises(ValueError, match="level must be in"):
+        scaling.interval(mean=mean, std=std, level=1.0)
+
+
+def _maps():
+    mean, std, truth = _draw(23, n=500, scale=np.array([1.5, 0.7]), outputs=2)
+    return (IsotonicRecalibration.fit(mean=mean, std=std, truth=truth, n_knots=11), VarianceScaling(factors=(2.0, 3.0)),
+            IsotonicRecalibration.fit(mean=mean, std=std, truth=mean + 0.4 * (truth - mean), n_knots=11))
+
+
+def test_recalibration_round_trips_through_json_with_any_of_the_fusion_maps():
+    from calibration import FUSIONS, Estimate, Recalibration
+
+    network, ekf, smoother = _maps()
+    full = Recalibration(network=network, ekf=ekf, smoother=smoother,
+                         record={"method": "isotonic", "n_trials": 3, "fusions": {"smoother": {"lag_s": None}}})
+    for recal in (Recalibration(network=network), Recalibration(network=network, ekf=ekf), full):
+        d = json.loads(json.dumps(recal.to_json_dict()))
+        assert set(d) == {"network", "ekf", "smoother", "record"}
+        assert Recalibration.from_json_dict(d) == recal
+    assert [full.output_map(e) for e in Estimate] == [network, ekf, smoother]
+    assert FUSIONS == (Estimate.EKF, Estimate.SMOOTHER)
+    assert full.network_only() == Recalibration(network=network, record=full.record)
+    with pytest.raises(ValueError, match="the smoother map must have 2 outputs"):
+        Recalibration(network=network, smoother=VarianceScaling(factors=(1.0,)))
+
+
+def test_a_recalibration_from_before_the_smoother_had_a_map_loads_its_ekf_map_from_fused():
+    """The older header: the EKF's map under ``fused``, no smoother key."""
     from calibration import Recalibration
 
-    mean, std, truth = _draw(23, n=500, scale=np.array([1.5, 0.7]), outputs=2)
-    network = IsotonicRecalibration.fit(mean=mean, std=std, truth=truth, n_knots=11)
-    both = Recalibration(network=network, fused=VarianceScaling(factors=(2.0, 3.0)),
-                         record={"method": "isotonic", "n_trials": 3})
-    for recal in (Recalibration(network=network), both):
-        assert Recalibration.from_json_dict(json.loads(json.dumps(recal.to_json_dict()))) == recal
+    network, ekf, _ = _maps()
+    old = {"network": network.to_json_dict(), "fused": ekf.to_json_dict(), "record": {"method": "isotonic"}}
+    loaded = Recalibration.from_json_dict(json.loads(json.dumps(old)))
+    assert loaded == Recalibration(network=network, ekf=ekf, record={"method": "isotonic"}) and loaded.smoother is None
+    assert Recalibration.from_json_dict({"network": network.to_json_dict(), "fused": None}).ekf is None
+    with pytest.raises(ValueError, match="needs the network's map"):
+        Recalibration.from_json_dict({"fused": ekf.to_json_dict()})

@@ -1,30 +1,43 @@
-"""A recalibration stored with the model and used by the EKF, and `pivot calibrate` end to end on a
-handful of simulated trials."""
+"""A recalibration stored with the model and used by the EKF; the fusions' output maps (EKF and
+smoother, one pipeline) fitted as by hand and undoing a known miscalibration; and `pivot calibrate`
+end to end on a handful of simulated trials, read back by `pivot evaluate`, `pivot smooth` and
+`pivot model fit-fusion`."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
+import io
 import json
 import math
 import shutil
+import zlib
 
 import numpy as np
 import pytest
 import torch
 from safetensors.torch import save_file
 
-from calibration import IsotonicRecalibration, Recalibration, VarianceScaling
+import pyarrow.parquet as pq
+from scipy import stats
+
+from calibration import Estimate, IsotonicRecalibration, MapKind, Recalibration, VarianceScaling, nees
+from calibration.metrics import SIGMA_LEVELS
+from calibration.pipeline import Fusion, fit, rows, run_split, smoother_fusion
 from fusion.channels import CHANNELS, N_CHANNELS
 from fusion.cli import main
 from fusion.cli_calibrate import add_parsers
 from fusion.dynamics import PriorParams
 from fusion.ekf import EkfConfig
 from fusion.fused import FusedEstimator, FusionParams, run_fused
-from fusion.learned import ModelConfig, ModelKind, TrialSequence, build, default_model_path, load, predict, save
+from fusion.learned import (ModelConfig, ModelKind, TrialSequence, build, default_model_path, load, load_sequences,
+                            predict, save)
 from fusion.learned.checkpoint import FORMAT, META_KEY, VERSION, read_info
 from fusion.learned.data import data_hash
-from fusion.learned.evaluate import recalibrated
+from fusion.learned.evaluate import Prediction, consistency_reference, recalibrated, score
+from fusion.parallel import Backend
+from fusion.smoother import smooth
 
 PARAMS = FusionParams(prior=PriorParams(kappa=40.0, beta=3.0, damping=2.0, kappa_std=10.0, beta_std=1.0,
                                         sigma_alpha=3e-3, sigma_omega=0.2, sigma_kappa_step=0.5, sigma_beta_step=0.1),
@@ -58,7 +71,9 @@ def _isotonic() -> IsotonicRecalibration:
 
 def test_checkpoint_round_trips_a_recalibration_and_an_older_one_loads_with_none(tmp_path):
     net = _network()
-    recal = Recalibration(network=VarianceScaling(factors=FACTORS), fused=_isotonic(), record={"method": "x"})
+    recal = Recalibration(network=VarianceScaling(factors=FACTORS), ekf=_isotonic(), smoother=VarianceScaling(
+        factors=(0.3, 0.2)), record={"method": "x",
+                                     "fusions": {"ekf": {}, "smoother": {"lag_s": None, "robust": True}}})
     path = save(net, tmp_path / "m.safetensors", training={"split": "random"}, fusion=PARAMS.to_json_dict(),
                 recalibration=json.loads(json.dumps(recal.to_json_dict())))
     model, info = load(path)
@@ -76,6 +91,14 @@ def test_checkpoint_round_trips_a_recalibration_and_an_older_one_loads_with_none
               metadata={META_KEY: json.dumps(header)})
     info = read_info(old)
     assert info.recalibration is None and FusionParams.from_checkpoint(info).network_map is None
+    # a header written before the smoother had a map: the EKF's under "fused"
+    older = tmp_path / "older.safetensors"
+    legacy = {"network": recal.network.to_json_dict(), "fused": recal.ekf.to_json_dict(), "record": {"method": "x"}}
+    save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(older),
+              metadata={META_KEY: json.dumps({**header, "recalibration": legacy})})
+    params = FusionParams.from_checkpoint(load(older)[1])
+    assert params.recalibration == Recalibration(network=recal.network, ekf=recal.ekf, record={"method": "x"})
+    assert params.recalibration.smoother is None and params.network_map == recal.network
 
 
 def test_recalibration_needs_two_outputs_per_map():
@@ -146,6 +169,133 @@ def test_recalibrated_prediction_is_diag_f_times_p_times_diag_f():
     assert recalibrated(fused, None) is fused
 
 
+# --- the fusions' output maps ---------------------------------------------------------------
+
+TRUE_SCALE = (2.5, 0.4)  # a stand-in fusion's error spread over its reported σ: α heavy-tailed (t₄), ω Gaussian
+T_DOF = 4
+
+
+def _miscalibrated(params: FusionParams, seq: TrialSequence, net: Prediction) -> Prediction:
+    """A stand-in fusion with a known miscalibration, whatever it is fed: heteroscedastic reported σ,
+    errors 2.5·σ·t₄ in α (over-confident, heavy tails) and 0.4·σ·N(0, 1) in ω (over-cautious)."""
+    rng = np.random.default_rng(zlib.crc32(seq.name.encode()))
+    n = len(seq.alpha_deg)
+    sa, sw = rng.lognormal(0.0, 0.4, n), rng.lognormal(1.0, 0.4, n)
+    return Prediction(alpha_deg=seq.alpha_true_deg + TRUE_SCALE[0] * sa * rng.standard_t(T_DOF, n),
+                      omega_deg_s=seq.omega_true_deg_s + TRUE_SCALE[1] * sw * rng.standard_normal(n),
+                      alpha_std_deg=sa, omega_std_deg_s=sw, alpha_omega_cov=np.zeros(n))
+
+
+def _synthetic(split: str, *, n_trials: int = 40, n: int = 500) -> list[TrialSequence]:
+    rng = np.random.default_rng(zlib.crc32(split.encode()))
+    out = []
+    for i in range(n_trials):
+        omega = np.abs(rng.normal(20.0, 10.0, n))
+        alpha = np.cumsum(omega) / 60
+        out.append(TrialSequence(name=f"{split}-{i}", object_name="x", shape="box",
+                                 frames=rng.standard_normal((n, N_CHANNELS)).astype(np.float32),
+                                 alpha_deg=alpha, omega_deg_s=omega, alpha_true_deg=alpha, omega_true_deg_s=omega))
+    return out
+
+
+def _tol(p: float, n: int) -> float:
+    """Four binomial standard errors of a share p, plus the isotonic map's knot spacing (1 %)."""
+    return 4 * math.sqrt(p * (1 - p) / n) + 0.01
+
+
+def test_the_smoother_map_undoes_a_known_miscalibration_on_a_fresh_split():
+    """Fitted by the pipeline on one split, it must bring a fresh split's coverage to nominal, and its
+    intervals must be the true error quantiles (scipy's t and normal), the reported coverages before
+    it the true error distribution's."""
+    stand_in = Fusion(Estimate.SMOOTHER, _miscalibrated, raw=False)
+    recal, _ = fit(_network(), PARAMS, _synthetic("cal"), kind=MapKind.ISOTONIC, fusions=(stand_in,))
+    assert recal.ekf is None and isinstance(recal.smoother, IsotonicRecalibration)
+    assert recal.record["fusions"] == {"smoother": {}}
+    # its intervals: at the true error distribution's quantiles, up to sampling and the knot spacing
+    true_cdf = (lambda x: stats.t.cdf(x / TRUE_SCALE[0], T_DOF), lambda x: stats.norm.cdf(x / TRUE_SCALE[1]))
+    n_cal = 40 * 500
+    for p in SIGMA_LEVELS:
+        lo, hi = recal.smoother.interval(mean=np.zeros(2), std=np.ones(2), level=p)
+        for k, cdf in enumerate(true_cdf):
+            assert cdf(lo[k]) == pytest.approx((1 - p) / 2, abs=_tol((1 - p) / 2, n_cal))
+            assert cdf(hi[k]) == pytest.approx((1 + p) / 2, abs=_tol((1 + p) / 2, n_cal))
+    for k, cdf in enumerate(true_cdf):  # the equivalent σ': ±σ' holds the Gaussian ±1σ probability
+        f = recal.smoother.sigma_factors[k]
+        assert cdf(f) - cdf(-f) == pytest.approx(SIGMA_LEVELS[0], abs=_tol(SIGMA_LEVELS[0], n_cal))
+
+    test = _synthetic("test")
+    run = run_split(_network(), PARAMS, recal, test, fusions=(stand_in,))
+    n_steps = sum(len(s.alpha_deg) for s in test)
+    row = {r["stage"]: r for r in rows(run, network_name="net", split="test")
+           if r["estimator"] == "smoother" and r["section"] == "all"}
+    assert set(row) == {"input-mapped", "mapped-sigma", "mapped-cdf"}
+    before = {"alpha": [2 * stats.t.cdf(k / TRUE_SCALE[0], T_DOF) - 1 for k in (1, 2)],
+              "omega": [2 * stats.norm.cdf(k / TRUE_SCALE[1]) - 1 for k in (1, 2)]}
+    for name in ("alpha", "omega"):
+        for k, p in enumerate(SIGMA_LEVELS, start=1):
+            assert row["input-mapped"][f"{name}_cov{k}"] == pytest.approx(before[name][k - 1],
+                                                                          abs=_tol(before[name][k - 1], n_steps))
+            assert row["mapped-cdf"][f"{name}_cov{k}"] == pytest.approx(p, abs=_tol(p, n_steps))
+    # a Gaussian with the equivalent σ' matches the 1σ probability but not the t's heavier tail: short at 2σ'
+    want_2sigma = 2 * stats.t.cdf(2 * stats.t.ppf(SIGMA_LEVELS[0] / 2 + 0.5, T_DOF), T_DOF) - 1
+    assert row["mapped-sigma"]["alpha_cov2"] == pytest.approx(want_2sigma, abs=_tol(want_2sigma, n_steps) + 0.01)
+
+    # pivot evaluate's scoring with the map: the same coverage off the map's CDF; the Gaussian metrics off σ'
+    preds = list(run.fused[Estimate.SMOOTHER].input_mapped)
+    scored = score(preds, test, estimator="smoother", split="test", output_map=recal.smoother)[0]
+    plain = score(preds, test, estimator="smoother", split="test")[0]
+    assert scored["recalibration"] == "isotonic" and plain["recalibration"] == "none"
+    _, alpha_ref, omega_ref = consistency_reference(test)
+    f = recal.smoother.sigma_factors
+    for k, (name, mean, std, ref) in enumerate((("alpha", "alpha_deg", "alpha_std_deg", alpha_ref),
+                                                ("omega", "omega_deg_s", "omega_std_deg_s", omega_ref))):
+        err = np.concatenate([getattr(p, mean) - r for p, r in zip(preds, ref)])
+        sig = np.concatenate([getattr(p, std) for p in preds])
+        for n_sigma in (1, 2):
+            assert scored[f"{name}_cov{n_sigma}"] == pytest.approx(row["mapped-cdf"][f"{name}_cov{n_sigma}"], abs=1e-12)
+            assert scored[f"{name}_cov{n_sigma}_sigma"] == pytest.approx(np.mean(np.abs(err) <= n_sigma * f[k] * sig))
+            assert plain[f"{name}_cov{n_sigma}"] == plain[f"{name}_cov{n_sigma}_sigma"] == pytest.approx(
+                np.mean(np.abs(err) <= n_sigma * sig))
+    assert scored["nll"] == pytest.approx(row["mapped-sigma"]["alpha_nll"] + row["mapped-sigma"]["omega_nll"])
+    cov = np.zeros((n_steps, 2, 2))
+    cov[:, 0, 0] = (f[0] * np.concatenate([p.alpha_std_deg for p in preds])) ** 2
+    cov[:, 1, 1] = (f[1] * np.concatenate([p.omega_std_deg_s for p in preds])) ** 2
+    error = np.stack([np.concatenate([p.alpha_deg - r for p, r in zip(preds, alpha_ref)]),
+                      np.concatenate([p.omega_deg_s - r for p, r in zip(preds, omega_ref)])], axis=1)
+    assert scored["nees_in_bounds"] == pytest.approx(np.mean(nees(error=error, cov=cov) <= stats.chi2.ppf(0.95, 2)))
+    for key in ("alpha_mae_deg_DR", "omega_mae_deg_s_SS"):
+        assert scored[key] == plain[key]
+
+
+def test_each_fusions_map_is_the_isotonic_fit_of_that_fusion_fed_the_mapped_sigma(data):
+    """By hand, with the lower-level functions: the network's map, then the EKF and the batch
+    smoother fed its σ̂, each fitted against the truth; the pipeline must give the same maps, and
+    the same again with the smoother in two worker processes."""
+    model, info = load(default_model_path())
+    params = FusionParams.from_json_dict(info.fusion)
+    seqs = load_sequences(data / "cal")[:3]
+    recal, run = fit(model, params, seqs, kind=MapKind.ISOTONIC)
+    _, alpha_ref, omega_ref = consistency_reference(seqs)
+    truth = np.concatenate([np.stack([a, w], axis=1) for a, w in zip(alpha_ref, omega_ref)])
+
+    def fitted(preds):
+        mean = np.concatenate([np.stack([p.alpha_deg, p.omega_deg_s], 1) for p in preds])
+        std = np.concatenate([np.stack([p.alpha_std_deg, p.omega_std_deg_s], 1) for p in preds])
+        return IsotonicRecalibration.fit(mean=mean, std=std, truth=truth)
+
+    net = [predict(model, s) for s in seqs]
+    network = fitted(net)
+    ekf = fitted([run_fused(_with_map(params, network), s, p) for s, p in zip(seqs, net)])
+    smoother = fitted([smooth(params, s, recalibrated(p, network)) for s, p in zip(seqs, net)])
+    assert (recal.network, recal.ekf, recal.smoother) == (network, ekf, smoother)
+    assert recal.record["fusions"] == {"ekf": {}, "smoother": {"lag_s": None, "robust": True}}
+    assert set(run.fused) == {Estimate.EKF, Estimate.SMOOTHER}
+    assert run.fused[Estimate.EKF].raw is not None and run.fused[Estimate.SMOOTHER].raw is None
+    in_workers, _ = fit(model, params, seqs, kind=MapKind.ISOTONIC, fusions=(smoother_fusion(),),
+                        backend=Backend(workers=2))
+    assert in_workers.smoother == smoother and in_workers.ekf is None
+
+
 # --- pivot calibrate --------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -166,39 +316,116 @@ def _calibrate(*argv: str) -> int:
     return args.func(args)
 
 
-def test_calibrate_end_to_end_writes_the_model_plots_and_rows(data, tmp_path, capsys):
-    model = shutil.copy(default_model_path(), tmp_path / "in.safetensors")
+STAGES = {("rse-lstm", "raw"), ("rse-lstm", "mapped-sigma"), ("rse-lstm", "mapped-cdf"), ("ekf", "raw"),
+          ("ekf", "input-mapped"), ("ekf", "mapped-sigma"), ("ekf", "mapped-cdf"), ("smoother", "input-mapped"),
+          ("smoother", "mapped-sigma"), ("smoother", "mapped-cdf")}
+
+
+@pytest.fixture(scope="module")
+def calibrated(data, tmp_path_factory):
+    """``pivot calibrate`` of a copy of the bundled model on the cal trials, tested on the test trials,
+    with two workers: (input model, its bytes before, output model, JSON, plots folder, stdout)."""
+    root = tmp_path_factory.mktemp("calibrated")
+    model = shutil.copy(default_model_path(), root / "in.safetensors")
     before = model.read_bytes()
-    out, js, plots = tmp_path / "out.safetensors", tmp_path / "cal.json", tmp_path / "plots"
-    assert _calibrate("--model", str(model), "--data", str(data / "cal"), "--test", str(data / "test"),
-                      "--out", str(out), "--json", str(js), "--plots", str(plots), "--no-progress") == 0
-    printed = capsys.readouterr().out
-    assert "in-sample" in printed and "test split: 8 trials" in printed
+    out, js, plots = root / "out.safetensors", root / "cal.json", root / "plots"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert _calibrate("--model", str(model), "--data", str(data / "cal"), "--test", str(data / "test"),
+                          "--out", str(out), "--json", str(js), "--plots", str(plots), "--workers", "2",
+                          "--no-progress") == 0
+    return model, before, out, js, plots, printed.getvalue()
+
+
+def test_calibrate_end_to_end_writes_the_model_plots_and_rows(data, calibrated):
+    model, before, out, js, plots, printed = calibrated
+    assert "in-sample" in printed and "test split: 8 trials" in printed and "smoother σ ×" in printed
     assert model.read_bytes() == before  # the input model is left alone
     _, info = load(out)
     recal = Recalibration.from_json_dict(info.recalibration)
-    assert isinstance(recal.network, IsotonicRecalibration) and isinstance(recal.fused, IsotonicRecalibration)
+    assert all(isinstance(recal.output_map(e), IsotonicRecalibration) for e in Estimate)
+    assert set(info.recalibration) == {"network", "ekf", "smoother", "record"}
     assert recal.record["data_hash"] == data_hash(data / "cal") and recal.record["n_trials"] == 8
     assert recal.record["consistency_reference"] == "truth" and recal.record["command"].startswith("pivot calibrate")
+    assert recal.record["fusions"] == {"ekf": {}, "smoother": {"lag_s": None, "robust": True}}
     assert info.fusion == read_info(model).fusion and info.training == read_info(model).training
     doc = json.loads(js.read_text())
     assert doc["kind"] == "calibrate" and doc["config"]["n_test_trials"] == 8
+    assert doc["config"]["smoother_sigma_factors"] == pytest.approx(list(recal.smoother.sigma_factors))
     rows = doc["rows"]
-    stages = {(r["estimator"], r["stage"]) for r in rows}
-    assert stages == {("rse-lstm", "raw"), ("rse-lstm", "mapped-sigma"), ("rse-lstm", "mapped-cdf"), ("ekf", "raw"),
-                      ("ekf", "input-mapped"), ("ekf", "mapped-sigma"), ("ekf", "mapped-cdf")}
+    assert {(r["estimator"], r["stage"]) for r in rows} == STAGES
     assert {r["split"] for r in rows} == {"calibration", "test"}
     assert {r["section"] for r in rows} == {"all", "IS", "DR", "SS"}
-    assert len(rows) == 2 * 7 * 4
+    assert len(rows) == 2 * len(STAGES) * 4
     row = {(r["split"], r["estimator"], r["stage"], r["section"]): r for r in rows}
-    for est in ("rse-lstm", "ekf"):
-        raw, cdf = row[("calibration", est, "raw", "all")], row[("calibration", est, "mapped-cdf", "all")]
+    for est, unmapped in (("rse-lstm", "raw"), ("ekf", "input-mapped"), ("smoother", "input-mapped")):
+        before_map, cdf = row[("calibration", est, unmapped, "all")], row[("calibration", est, "mapped-cdf", "all")]
         for out_name in ("alpha", "omega"):  # in-sample, the isotonic map is calibrated up to its knots
-            assert cdf[f"{out_name}_miscal_area"] < min(0.01, raw[f"{out_name}_miscal_area"])
+            assert cdf[f"{out_name}_miscal_area"] < min(0.01, before_map[f"{out_name}_miscal_area"])
             assert cdf[f"{out_name}_cov1"] == pytest.approx(0.6827, abs=0.02)
-        assert math.isnan(cdf["alpha_nll"]) and not math.isnan(raw["alpha_nll"])
-    for name in ("reliability_rse-lstm.png", "reliability_ekf.png"):
+        assert math.isnan(cdf["alpha_nll"]) and not math.isnan(before_map["alpha_nll"])
+    for name in ("reliability_rse-lstm.png", "reliability_ekf.png", "reliability_smoother.png"):
         assert (plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_evaluate_reports_each_estimator_through_its_own_map_as_calibrate_does(data, calibrated, tmp_path):
+    """`pivot evaluate` on the recalibrated model: every estimator's coverage is its map's (calibrate's
+    mapped-cdf rows on the same test trials), its NLL the mapped-sigma Gaussian's."""
+    _, _, out, js, _, _ = calibrated
+    cal = {(r["estimator"], r["stage"]): r for r in json.loads(js.read_text())["rows"]
+           if r["split"] == "test" and r["section"] == "all"}
+    ev = tmp_path / "ev.json"
+    assert main(["evaluate", "--model", str(out), "--data", str(data / "test"), "--fuse", "none,ekf,smoother",
+                 "--json", str(ev)]) == 0
+    got = {r["estimator"]: r for r in json.loads(ev.read_text())["rows"] if r["object"] == "all"}
+    assert set(got) == {"rse-lstm", "ekf", "smoother"}
+    for est, r in got.items():
+        assert r["recalibration"] == "isotonic"
+        for key in ("alpha_cov1", "alpha_cov2", "omega_cov1", "omega_cov2"):
+            assert r[key] == pytest.approx(cal[(est, "mapped-cdf")][key], abs=1e-12), (est, key)
+            assert r[f"{key}_sigma"] == pytest.approx(cal[(est, "mapped-sigma")][key], abs=1e-12)
+        gaussian = cal[(est, "mapped-sigma")]
+        assert r["nll"] == pytest.approx(gaussian["alpha_nll"] + gaussian["omega_nll"])
+    # the bundled model carries no map: its rows are the Gaussian ones, as before
+    plain = tmp_path / "plain.json"
+    assert main(["evaluate", "--data", str(data / "test"), "--fuse", "ekf", "--json", str(plain)]) == 0
+    r = next(r for r in json.loads(plain.read_text())["rows"] if r["object"] == "all")
+    assert r["recalibration"] == "none" and r["alpha_cov1"] == r["alpha_cov1_sigma"]
+    assert r["alpha_cov1"] == pytest.approx(cal[("ekf", "raw")]["alpha_cov1"], abs=1e-12)
+
+
+def test_smooth_writes_the_calibrated_intervals_of_a_matching_smoother_map(data, calibrated, tmp_path, capsys):
+    _, _, out, _, _, _ = calibrated
+    recal = Recalibration.from_json_dict(read_info(out).recalibration)
+    trial = sorted((data / "test").glob("*.parquet"))[0]
+    assert main(["smooth", str(trial), "--model", str(out), "--out", str(tmp_path / "cal")]) == 0
+    table = pq.read_table(tmp_path / "cal" / f"{trial.stem}.smoothed.parquet")
+    assert json.loads(table.schema.metadata[b"pivot_fusion"])["calibrated_intervals"] == "isotonic"
+    col = {name: table.column(name).to_numpy() for name in table.column_names}
+    mean = np.stack([col["alpha_deg"], col["omega_deg_s"]], axis=1)
+    std = np.sqrt(np.stack([col["alpha_var_deg2"], col["omega_var_deg2_s2"]], axis=1))
+    for n, level in ((1, 0.6827), (2, 0.9545)):
+        lo, hi = recal.smoother.interval(mean=mean, std=std, level=level)
+        np.testing.assert_allclose(col[f"alpha_cal{n}_lo_deg"], lo[:, 0], rtol=1e-3, atol=1e-6)
+        np.testing.assert_allclose(col[f"omega_cal{n}_hi_deg_s"], hi[:, 1], rtol=1e-3, atol=1e-6)
+        assert np.all(col[f"alpha_cal{n}_lo_deg"] <= col[f"alpha_cal{n}_hi_deg"])
+    width = {n: col[f"alpha_cal{n}_hi_deg"] - col[f"alpha_cal{n}_lo_deg"] for n in (1, 2)}
+    assert np.all(width[2] > width[1])
+    capsys.readouterr()
+    # a smoother other than the one the map was fitted on gets no calibrated columns, and says why
+    assert main(["smooth", str(trial), "--model", str(out), "--out", str(tmp_path / "plain"), "--no-robust"]) == 0
+    assert "no calibrated interval columns" in capsys.readouterr().out
+    names = pq.read_table(tmp_path / "plain" / f"{trial.stem}.smoothed.parquet").column_names
+    assert "alpha_var_deg2" in names and not any("_cal1_" in c for c in names)
+
+
+def test_refitting_the_fusion_drops_the_fusions_maps_and_keeps_the_networks(data, calibrated, tmp_path, capsys):
+    _, _, out, _, _, _ = calibrated
+    refit = tmp_path / "refit.safetensors"
+    assert main(["model", "fit-fusion", str(out), "--data", str(data / "test"), "--out", str(refit)]) == 0
+    assert "maps of the old EKF and smoother outputs are dropped" in capsys.readouterr().out
+    old, new = (Recalibration.from_json_dict(read_info(p).recalibration) for p in (out, refit))
+    assert new == old.network_only() and new.ekf is None and new.smoother is None
 
 
 def test_calibrate_by_scaling_without_a_test_split(data, tmp_path):
@@ -206,12 +433,12 @@ def test_calibrate_by_scaling_without_a_test_split(data, tmp_path):
     assert _calibrate("--data", str(data / "cal"), "--out", str(out), "--method", "scaling", "--objects", "pill",
                       "--json", str(js), "--no-progress") == 0
     recal = Recalibration.from_json_dict(read_info(out).recalibration)
-    assert isinstance(recal.network, VarianceScaling) and isinstance(recal.fused, VarianceScaling)
+    assert all(isinstance(recal.output_map(e), VarianceScaling) for e in Estimate)
     assert recal.record["objects"] == ["pill"] and recal.record["method"] == "variance_scaling"
     rows = json.loads(js.read_text())["rows"]
     assert {r["split"] for r in rows} == {"calibration"}
     row = {(r["estimator"], r["stage"], r["section"]): r for r in rows}
-    for est, unmapped in (("rse-lstm", "raw"), ("ekf", "input-mapped")):
+    for est, unmapped in (("rse-lstm", "raw"), ("ekf", "input-mapped"), ("smoother", "input-mapped")):
         for key in ("alpha_cov1", "alpha_cov2", "omega_cov1", "omega_miscal_area"):  # its CDF: the scaled Gaussian
             assert row[(est, "mapped-cdf", "all")][key] == pytest.approx(row[(est, "mapped-sigma", "all")][key])
         for key in ("alpha_nll", "omega_nll"):  # s² = mean z² minimises the NLL over s: in-sample it can only improve

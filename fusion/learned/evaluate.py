@@ -2,6 +2,10 @@
 how honest the predicted variance is (1σ/2σ coverage, Gaussian NLL, σ–|error| rank correlation,
 and a filter's NEES), measured against the noise-free truth where trials carry it (the simulator),
 else against the labels. MAE stays against the labels, as the paper measured it.
+
+An estimator whose model carries a recalibration map of its output (``pivot calibrate``) is scored
+as calibrated (:func:`score`'s ``output_map``): coverage is read off the map's recalibrated CDF, the
+other σ metrics off the Gaussian with the map's equivalent σ.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import numpy as np
 import torch
 from scipy.stats import chi2, spearmanr
 
+from calibration.metrics import SIGMA_LEVELS
 from calibration.recalibrate import RecalibrationMap
 from fusion.learned.config import Outputs
 from fusion.learned.data import TrialSequence
@@ -85,25 +90,43 @@ def consistency_reference(seqs: Sequence[TrialSequence]) -> tuple[str, list[np.n
     return "labels", [s.alpha_deg for s in seqs], [s.omega_deg_s for s in seqs]
 
 
-def _uncertainty(preds: Sequence[Prediction], seqs: Sequence[TrialSequence]) -> dict[str, Any]:
+_OUTPUTS = (("alpha", "alpha_deg", "alpha_std_deg"), ("omega", "omega_deg_s", "omega_std_deg_s"))  # map column order
+
+
+def _uncertainty(preds: Sequence[Prediction], seqs: Sequence[TrialSequence],
+                 output_map: RecalibrationMap | None = None) -> dict[str, Any]:
     reference, alpha_ref, omega_ref = consistency_reference(seqs)
-    row: dict[str, Any] = {"consistency_reference": reference}
+    row: dict[str, Any] = {"consistency_reference": reference,
+                           "recalibration": "none" if output_map is None else output_map.kind.value}
+    gaussian = [recalibrated(p, output_map) for p in preds]  # σ' = the map's equivalent σ
+    pits = None
+    if output_map is not None:  # the calibrated forecast: the map's CDF of the unmapped estimate
+        refs = [np.stack(r, axis=1) for r in zip(alpha_ref, omega_ref)]
+        pits = np.concatenate([output_map.cdf(mean=np.stack([getattr(p, o[1]) for o in _OUTPUTS], axis=1),
+                                              std=np.stack([getattr(p, o[2]) for o in _OUTPUTS], axis=1), x=r)
+                               for p, r in zip(preds, refs)])
     nll = []
-    for name, mean_key, std_key, ref in (("alpha", "alpha_deg", "alpha_std_deg", alpha_ref),
-                                         ("omega", "omega_deg_s", "omega_std_deg_s", omega_ref)):
-        err = np.concatenate([getattr(p, mean_key) - r for p, r in zip(preds, ref)])
-        std = np.concatenate([getattr(p, std_key) for p in preds])
+    for k, (name, mean_key, std_key) in enumerate(_OUTPUTS):
+        ref = (alpha_ref, omega_ref)[k]
+        err = np.concatenate([getattr(p, mean_key) - r for p, r in zip(gaussian, ref)])
+        std = np.concatenate([getattr(p, std_key) for p in gaussian])
         if np.isnan(std).all():
-            row.update({f"{name}_cov1": float("nan"), f"{name}_cov2": float("nan"), f"{name}_sigma_err_spearman": float("nan")})
+            row.update({f"{name}_{key}": float("nan") for key in ("cov1", "cov2", "cov1_sigma", "cov2_sigma",
+                                                                   "sigma_err_spearman")})
             continue
         z = np.abs(err) / std
-        row[f"{name}_cov1"] = float(np.mean(z <= 1.0))
-        row[f"{name}_cov2"] = float(np.mean(z <= 2.0))
+        row[f"{name}_cov1_sigma"] = float(np.mean(z <= 1.0))
+        row[f"{name}_cov2_sigma"] = float(np.mean(z <= 2.0))
+        if pits is None:
+            row[f"{name}_cov1"], row[f"{name}_cov2"] = row[f"{name}_cov1_sigma"], row[f"{name}_cov2_sigma"]
+        else:  # inside the central interval of probability p: |2u − 1| ≤ p (p = that of the Gaussian ±1σ, ±2σ)
+            central = np.abs(2 * pits[:, k] - 1)
+            row[f"{name}_cov1"], row[f"{name}_cov2"] = (float(np.mean(central <= p)) for p in SIGMA_LEVELS)
         row[f"{name}_sigma_err_spearman"] = float(spearmanr(std, np.abs(err)).statistic)
         nll.append(np.mean(0.5 * np.log(2 * np.pi * std**2) + 0.5 * z**2))
     row["nll"] = float(np.sum(nll)) if nll else float("nan")
     if preds[0].alpha_omega_cov is not None:
-        row["nees_in_bounds"] = _nees_in_bounds(preds, alpha_ref, omega_ref)
+        row["nees_in_bounds"] = _nees_in_bounds(gaussian, alpha_ref, omega_ref)
     return row
 
 
@@ -126,9 +149,18 @@ def evaluate(model: Estimator, seqs: Sequence[TrialSequence], *, estimator: str,
     return score([predict(model, s) for s in seqs], seqs, estimator=estimator, split=split)
 
 
-def score(preds: Sequence[Prediction], seqs: Sequence[TrialSequence], *, estimator: str,
-          split: str) -> list[dict[str, Any]]:
-    """The results rows for any estimator's predictions of ``seqs``."""
+def score(preds: Sequence[Prediction], seqs: Sequence[TrialSequence], *, estimator: str, split: str,
+          output_map: RecalibrationMap | None = None) -> list[dict[str, Any]]:
+    """The results rows for any estimator's predictions of ``seqs``.
+
+    With ``output_map`` (the model's map of this estimator's output; ``preds`` as the estimator
+    gives them, before that map) the estimator is scored as calibrated: ``*_cov1``/``*_cov2`` are
+    the shares of steps inside the map's recalibrated central intervals of the probability of a
+    Gaussian's ±1σ/±2σ (its CDF, as ``pivot calibrate``'s stage ``mapped-cdf``), while the NLL, the
+    σ–error rank correlation, ``nees_in_bounds`` and ``*_cov1_sigma``/``*_cov2_sigma`` (the shares
+    inside ±1σ'/±2σ') take the Gaussian with the map's equivalent σ' (P' = diag(f)·P·diag(f), stage
+    ``mapped-sigma``). Without a map the two coverages are the same. ``recalibration`` names the
+    map's kind (``none``). MAE does not depend on the map."""
     groups = {ALL: list(range(len(seqs)))}
     for i, s in enumerate(seqs):
         groups.setdefault(s.object_name, []).append(i)
@@ -138,7 +170,7 @@ def score(preds: Sequence[Prediction], seqs: Sequence[TrialSequence], *, estimat
         errs = [section_errors(preds[i], seqs[i]) for i in idx]
         row: dict[str, Any] = {"estimator": estimator, "object": name, "split": split, "n_trials": len(idx)}
         row.update({k: float(np.mean([e[k] for e in errs])) for k in errs[0]})
-        row.update(_uncertainty([preds[i] for i in idx], [seqs[i] for i in idx]))
+        row.update(_uncertainty([preds[i] for i in idx], [seqs[i] for i in idx], output_map))
         rows.append(row)
     return rows
 
