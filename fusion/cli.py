@@ -59,11 +59,41 @@ def _objects(args: argparse.Namespace):
     return select_objects(args.objects, extra=extra)
 
 
+def _simulate_objects(args: argparse.Namespace):
+    """The objects ``pivot simulate`` runs: ``--objects``/``--object-file`` plus ``--random-objects N``.
+
+    With random objects and neither names nor a file (``--objects all``), the random objects alone.
+    """
+    from fusion.sim.objects import load_objects, paper_objects, select_objects
+    from fusion.sim.random_objects import describe_draw, random_objects_report, write_objects_toml
+
+    if not args.random_objects:
+        if args.save_objects:
+            raise ValueError("--save-objects writes the random objects; give --random-objects N")
+        return _objects(args), None
+    extra = load_objects(args.object_file) if args.object_file else []
+    chosen = [] if args.objects == "all" and not extra else select_objects(args.objects, extra=extra)
+    library = {o.name: o for o in (*paper_objects(), *extra)}
+    names = [n.strip().lower() for n in args.random_exclude.split(",") if n.strip()]
+    if names == ["none"]:
+        names = []
+    unknown = [n for n in names if n not in library]
+    if unknown:
+        raise ValueError(f"--random-exclude: unknown object(s) {unknown}; known: {', '.join(library)}")
+    draw = random_objects_report(n=args.random_objects, seed=args.object_seed, exclude=[library[n] for n in names])
+    clash = sorted({o.name for o in draw.objects} & {o.name for o in chosen})
+    if clash:
+        raise ValueError(f"random object names {clash} are already taken by the chosen objects")
+    if args.save_objects:
+        write_objects_toml(draw.objects, args.save_objects, header=describe_draw(draw))
+    return [*chosen, *draw.objects], draw
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     from fusion.sim import SimConfig, collect, paper_grid, sampled_trials
     from fusion.sim.objects import describe
 
-    objects = _objects(args)
+    objects, draw = _simulate_objects(args)
     if args.list_objects:
         print(format_table([describe(o) for o in objects]))
         return 0
@@ -76,6 +106,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         specs = sampled_trials(objects, protocols, n_trials=args.trials, seed=args.seed)
     run_config = {"seed": args.seed, "objects": [o.name for o in objects], "protocols": [p.value for p in protocols],
                   "paper_grid": args.paper_grid, "n_requested": len(specs)}
+    if draw is not None:
+        run_config["random_objects"] = {"n": len(draw.objects), "object_seed": draw.seed, "excluded": list(draw.excluded),
+                                        "min_distance": draw.ranges.min_distance, "n_rejected": draw.n_rejected}
     start = time.perf_counter()
     report = collect(specs, args.out, config=SimConfig(), workers=args.workers, progress=not args.no_progress,
                      run_config=run_config, overwrite=args.overwrite)
@@ -417,6 +450,15 @@ def build_parser() -> argparse.ArgumentParser:
     how_many.add_argument("--trials", type=_positive, default=40, help="total trials, spread over objects and protocols (default: 40)")
     how_many.add_argument("--paper-grid", action="store_true", help="the paper's whole collection grid instead")
     p.add_argument("--list-objects", action="store_true", help="print the object library and exit")
+    p.add_argument("--random-objects", type=_positive, metavar="N",
+                   help="add N procedurally randomised objects (fusion/sim/random_objects.py) to those chosen by "
+                        "--objects/--object-file; with --objects all and no file, the random objects alone")
+    p.add_argument("--object-seed", type=int, default=0, help="seed of the random objects (default: 0)")
+    p.add_argument("--random-exclude", default="toothpaste,shampoo,spray1",
+                   help="keep random objects away from these objects (no near-copies; 'none' for no exclusion; "
+                        "default: toothpaste,shampoo,spray1, which the bundled models never saw)")
+    p.add_argument("--save-objects", type=Path, metavar="FILE",
+                   help="write the random objects as an object file (readable by --object-file)")
     p.add_argument("--overwrite", action="store_true", help="replace a data set already in --out")
     _add_json(p, "counts")
     _add_run(p)
