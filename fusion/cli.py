@@ -605,7 +605,7 @@ def main(argv: list[str] | None = None) -> int:
     args.argv = argv
     try:
         return args.func(args)
-    except (ValueError, OSError) as err:  # TrialFileError and DatasetError are ValueErrors
+    except (ValueError, OSError, ImportError) as err:  # TrialFileError and DatasetError are ValueErrors
         print(f"pivot: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

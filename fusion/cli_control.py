@@ -5,6 +5,7 @@ over :mod:`fusion.control` and :mod:`fusion.hw`; registered by :mod:`fusion.cli`
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 from pathlib import Path
 
@@ -121,6 +122,18 @@ def cmd_control(args: argparse.Namespace) -> int:
     return 0
 
 
+@contextlib.contextmanager
+def _device_errors():
+    """A device that cannot be reached or misbehaves ends the command with its message, not a traceback."""
+    from fusion.hw.robotiq import RobotiqError
+    from fusion.hw.ur5 import ArmError
+
+    try:
+        yield
+    except (RobotiqError, ArmError) as err:
+        raise OSError(f"{type(err).__name__}: {err}") from err
+
+
 def _control_rig(args: argparse.Namespace, estimators, policies) -> int:
     """One pivot on the physical rig, recorded as it happens; the trial file is written at the end."""
     import datetime
@@ -153,7 +166,7 @@ def _control_rig(args: argparse.Namespace, estimators, policies) -> int:
             input(f"Place the {plan.object_name} between the jaws, then press Enter to grip it at "
                   f"{plan.hold_counts} counts (Ctrl-C aborts) ")
 
-    with open_rig(config, ready=ready) as ports, TrialRecorder(recording, meta=meta) as recorder:
+    with _device_errors(), open_rig(config, ready=ready) as ports, TrialRecorder(recording, meta=meta) as recorder:
         loop, result = run_pivot(ports, make, goal_deg=goal, plan=plan, watchdogs=config.watchdogs,
                                  recorder=recorder, scale=config.gripper.scale)
     trial_path = recorder.finish()
@@ -181,7 +194,7 @@ def cmd_rig_calibrate_width(args: argparse.Namespace) -> int:
     if given is not None and len(given) != len(counts):
         raise ValueError(f"--widths-mm needs one opening per position: {len(counts)} positions, {len(given)} widths")
     measured, widths = [], []
-    with config.gripper.connect() as gripper:
+    with _device_errors(), config.gripper.connect() as gripper:
         gripper.activate()
         try:
             for i, c in enumerate(counts):

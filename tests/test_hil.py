@@ -182,3 +182,14 @@ def test_calibrate_width_over_modbus(tmp_path, capsys) -> None:
 def test_control_refuses_what_cannot_run(capsys, argv, message) -> None:
     assert main(["control", "--goal", "45", *argv]) != 0
     assert message in capsys.readouterr().err
+
+
+def test_calibrate_width_without_a_gripper_says_so(tmp_path, capsys) -> None:
+    """Nothing listening at the configured bridge: one line naming the link, not a traceback."""
+    rig = tmp_path / "rig.toml"
+    rig.write_text(open(EXAMPLE).read().replace('"/dev/ttyUSB0"', '"tcp://127.0.0.1:1"'))
+    assert main(["rig", "calibrate-width", "--config", str(rig), "--widths-mm", "85,68,52,35,19,9",
+                 "--out", str(tmp_path / "scale.json")]) == 2
+    err = capsys.readouterr().err
+    assert "RobotiqCommError" in err and "check the port" in err
+    assert not (tmp_path / "scale.json").exists()

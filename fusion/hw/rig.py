@@ -130,8 +130,11 @@ def open_rig(config: RigConfig, *, ready: Callable[[], None] = lambda: None) -> 
     """Connect and activate the gripper, connect the arm, subscribe to the sensors (ROS1); call
     ``ready`` (place the object), grip it at the plan's hold position, and yield the devices. On
     leaving — normally or not — the gripper is commanded closed and every link released."""
-    import rospy  # noqa: PLC0415 - the live sensors need ROS1; everything else here does not
-
+    try:
+        import rospy  # noqa: PLC0415 - the live sensors need ROS1; everything else here does not
+    except ImportError:
+        raise ImportError("the rig's PapillArray topics need ROS1 (rospy): source the ROS workspace with the "
+                          "papillarray_ros_v2 driver before `pivot control --rig`") from None
     with contextlib.ExitStack() as stack:
         gripper = stack.enter_context(config.gripper.connect())
         gripper.activate()
