@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from fusion.channels import N_CHANNELS
 from fusion.timing import DT_S
@@ -92,3 +93,14 @@ class ManualClock:
 
     def sleep(self, dt: float) -> None:
         self.t += dt
+
+
+@pytest.fixture(scope="session")
+def pill_earbud_data(tmp_path_factory):
+    """A small simulated data set (pill and earbud, 10 trials, seed 3), shared read-only by the CLI tests."""
+    from fusion.cli import main
+
+    d = tmp_path_factory.mktemp("pill-earbud") / "data"
+    assert main(["simulate", "--objects", "pill,earbud", "--trials", "10", "--seed", "3", "--out", str(d),
+                 "--no-progress"]) == 0
+    return d

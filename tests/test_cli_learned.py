@@ -16,11 +16,8 @@ DESIGN_KEYS = {"estimator", "object", "split", "n_trials", "alpha_mae_deg_IS", "
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    d = tmp_path_factory.mktemp("cli-learned") / "data"
-    assert main(["simulate", "--objects", "pill,earbud", "--trials", "10", "--seed", "3", "--out", str(d),
-                 "--no-progress"]) == 0
-    return d
+def data(pill_earbud_data):
+    return pill_earbud_data
 
 
 def test_train_then_evaluate_its_held_out_part(data, tmp_path, capsys):

@@ -23,11 +23,8 @@ GRID = [Experiment.UNSEEN_OBJECTS]  # LSTM and MLP, each holding out pill, then 
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    d = tmp_path_factory.mktemp("parallel") / "data"
-    assert main(["simulate", "--objects", "pill,earbud", "--trials", "10", "--seed", "3", "--out", str(d),
-                 "--no-progress"]) == 0
-    return d
+def data(pill_earbud_data):
+    return pill_earbud_data
 
 
 @pytest.fixture(scope="module")
