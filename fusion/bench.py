@@ -10,6 +10,7 @@ import torch
 
 from fusion.channels import N_CHANNELS
 from fusion.dynamics import grip_force
+from fusion.torque import pad_torque
 from fusion.learned.config import ModelKind, Preset, preset
 from fusion.learned.data import TrialSequence
 from fusion.learned.models import Estimator, build
@@ -75,7 +76,8 @@ def bench_fuse(network: Estimator, params, seqs: list[TrialSequence]) -> list[di
                 net = est.network.step(frame)
                 mid = time.perf_counter()
                 est.ekf.step(alpha_deg=net.alpha_deg, omega_deg_s=net.omega_deg_s, alpha_var=net.alpha_var,
-                             omega_var=net.omega_var, normal_n=float(grip_force(frame)), gripper_cmd=cmd)
+                             omega_var=net.omega_var, normal_n=float(grip_force(frame)), gripper_cmd=cmd,
+                             torque_nmm=float(pad_torque(frame)))
                 end = time.perf_counter()
                 net_s.append(mid - start)
                 ekf_s.append(end - mid)

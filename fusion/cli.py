@@ -380,7 +380,7 @@ def cmd_model_fit_fusion(args: argparse.Namespace) -> int:
         print(f"fitting on the model's own training part ({len(seqs)} trials)")
     else:
         print(f"fitting on all {len(seqs)} trials of {args.data} (not the model's training data)")
-    params = fit(model, seqs, correlation=Correlation(args.correlation))
+    params = fit(model, seqs, correlation=Correlation(args.correlation), torque=args.torque)
     recal = None
     if info.recalibration is not None:  # the network's map still holds; the fusions' described the old fusion
         from calibration import Recalibration
@@ -567,6 +567,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="write a new checkpoint instead of updating MODEL")
     p.add_argument("--correlation", choices=["inflation", "bias"], default="inflation",
                    help="how the EKF treats the network's time-correlated errors (default: inflation)")
+    p.add_argument("--torque", action="store_true",
+                   help="also fuse the pads' torque as a measurement of the angle (fusion.torque; the EKF only, "
+                        "the smoother does not have it yet)")
     p.set_defaults(func=cmd_model_fit_fusion)
     p = model.add_parser("import-paper", help="convert the paper's RegressionLSTM state_dict into a checkpoint")
     p.add_argument("state_dict", type=Path)

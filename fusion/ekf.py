@@ -30,8 +30,10 @@ from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
 from fusion.dynamics import PivotModel
+from fusion.torque import TorqueNoise, TorqueReference, torque_ratio
 
 GATE_PROBABILITY = 0.9999
+TORQUE_GATE_NIS = float(chi2.ppf(GATE_PROBABILITY, 1))
 CONSTRAINT_SIGMA_RAD_S = math.radians(1.0)
 MAX_INFLATION_LAG = 120
 BIAS_FIT_LAG = 10
@@ -57,6 +59,7 @@ class EkfConfig:
     gate_nis: float = float(chi2.ppf(GATE_PROBABILITY, 2))
     zero_velocity_sigma_deg_s: float = 0.5
     hold_samples: int = 15
+    torque: TorqueNoise | None = None  # the gravity-torque update's noise (None: not used)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,6 +121,9 @@ class PivotEkf:
         self.model, self.config, self.phi0 = model, config, phi0_rad
         self._bias = config.correlation is Correlation.BIAS
         rho = config.bias_rho if self._bias else ()
+        self._offset = None if config.torque is None else model.n + len(rho)  # the torque ratio's offset state
+        if config.torque is not None:
+            rho = (*rho, config.torque.rho)
         self.kf = _PriorEkf(model, rho)
         self.dim = self.kf.dim_x
         self.kf.x = np.zeros((self.dim, 1))
@@ -128,15 +134,18 @@ class PivotEkf:
         self.kf.Q[: model.n, : model.n] = model.process_noise()
         self._h = np.eye(2, self.dim)
         if self._bias:
-            self._h[:, model.n:] = np.eye(2)  # z = [α, ω] + b + v
+            self._h[:, model.n:model.n + 2] = np.eye(2)  # z = [α, ω] + b + v
         self._sigma = None  # the network's last finite σ̂ (rad, rad/s)
         self._hold = GripMonitor(config.hold_samples)
+        self._reference = TorqueReference(phi0_rad, config.hold_samples)
+        self._offset_live = False
         self._first = True
 
     def step(self, *, alpha_deg: float, omega_deg_s: float, alpha_var: float, omega_var: float,
-             normal_n: float, gripper_cmd: float) -> FusedEstimate:
+             normal_n: float, gripper_cmd: float, torque_nmm: float = float("nan")) -> FusedEstimate:
         """One frame: predict (except on the first), update, constrain. A non-finite network
-        estimate (a dropped frame) makes it a predict-only step."""
+        estimate (a dropped frame) makes it a predict-only step. ``torque_nmm``: the pads' torque
+        (:func:`fusion.torque.pad_torque`), for the gravity-torque update when configured."""
         self.kf.u = np.array([normal_n, self.phi0])
         z = np.radians([alpha_deg, omega_deg_s])
         sigma = np.radians(np.sqrt([alpha_var, omega_var]))
@@ -162,6 +171,9 @@ class PivotEkf:
                 self._update(z, self._h, r)
         if self._hold.update(gripper_cmd=gripper_cmd, normal_n=normal_n):
             self._pseudo(1, 0.0, math.radians(self.config.zero_velocity_sigma_deg_s))
+        ratio = self._reference.ratio(torque_nmm)
+        if self._offset is not None and math.isfinite(ratio):
+            self._gravity_torque(ratio, self.config.torque)
         self._constrain()
         n = self.model.n
         x, p = self.kf.x.ravel()[:n].copy(), self.kf.P[:n, :n].copy()
@@ -169,12 +181,35 @@ class PivotEkf:
         return FusedEstimate(alpha_deg=x[0] * scale, omega_deg_s=x[1] * scale, cov=p[:2, :2] * scale**2, nis=nis,
                              gated=gated, state=x, state_cov=p)
 
+    def _gravity_torque(self, ratio: float, noise: TorqueNoise) -> None:
+        """The measured torque ratio (:mod:`fusion.torque`) as a measurement of α and the ratio's
+        offset b, z = ratio(α) + b + v, linearised at the estimate, gated on its own NIS: a slip's
+        onset, a taped object or a struck stop carries torque the model has not got. The offset
+        starts at its stationary spread with the first ratio (the reference is then complete)."""
+        i = self._offset
+        if not self._offset_live:
+            self.kf.Q[i, i], self.kf.P[i, i] = noise.offset_step_variance, noise.offset_variance
+            self._offset_live = True
+        x = self.kf.x.ravel()
+        value, slope = torque_ratio(float(x[0]), self.phi0)
+        h = np.zeros((1, self.dim))
+        h[0, 0], h[0, i] = slope, 1.0
+        r = noise.white_variance(float(x[1]))
+        expected = value + x[i]
+        s = float((h @ self.kf.P @ h.T)[0, 0]) + r
+        if (ratio - expected) ** 2 / s > TORQUE_GATE_NIS:
+            return
+        self.kf.update(np.array([[ratio]]), HJacobian=lambda _: h, Hx=lambda _: np.array([[expected]]),
+                       R=np.array([[r]]))
+        self.kf.P = 0.5 * (self.kf.P + self.kf.P.T)
+
     def _set_bias_noise(self, sigma: np.ndarray) -> None:
         """Error states follow the network's current σ̂: stationary variance share·σ̂²."""
         n, share, rho = self.model.n, np.asarray(self.config.bias_share), np.asarray(self.config.bias_rho)
-        self.kf.Q[n:, n:] = np.diag((1.0 - rho**2) * share * sigma**2)
+        block = slice(n, n + 2)
+        self.kf.Q[block, block] = np.diag((1.0 - rho**2) * share * sigma**2)
         if self._first:
-            self.kf.P[n:, n:] = np.diag(share * sigma**2)
+            self.kf.P[block, block] = np.diag(share * sigma**2)
 
     def _update(self, z: np.ndarray, h: np.ndarray, r: np.ndarray) -> None:
         self.kf.update(z.reshape(-1, 1), HJacobian=lambda x: h, Hx=lambda x: h @ x, R=r)

@@ -25,6 +25,7 @@ from fusion.learned.data import TrialSequence
 from fusion.learned.evaluate import Prediction, predict, recalibrated, score
 from fusion.learned.models import Estimator
 from fusion.learned.streaming import NetworkEstimate, StreamingEstimator
+from fusion.torque import TorqueNoise, fit_noise, measured_ratios, pad_torque
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,12 +55,14 @@ class FusionParams:
     def to_json_dict(self) -> dict[str, Any]:
         ekf = {**dataclasses.asdict(self.ekf), "correlation": self.ekf.correlation.value}
         ekf.update({k: list(ekf[k]) for k in _PAIRS})
+        ekf["torque"] = None if self.ekf.torque is None else self.ekf.torque.to_json_dict()
         return {"prior": self.prior.to_json_dict(), "ekf": ekf, "augmented": self.augmented}
 
     @classmethod
     def from_json_dict(cls, d: dict[str, Any]) -> FusionParams:
         ekf = {**d["ekf"], "correlation": Correlation(d["ekf"]["correlation"])}
         ekf.update({k: tuple(ekf[k]) for k in _PAIRS})
+        ekf["torque"] = None if ekf.get("torque") is None else TorqueNoise.from_json_dict(ekf["torque"])
         return cls(prior=PriorParams.from_json_dict(d["prior"]), ekf=EkfConfig(**ekf), augmented=d["augmented"])
 
 
@@ -72,9 +75,10 @@ MIN_NEES_IN_BOUNDS = 0.9
 
 
 def fit(network: Estimator, seqs: Sequence[TrialSequence], *,
-        correlation: Correlation = Correlation.INFLATION) -> FusionParams:
+        correlation: Correlation = Correlation.INFLATION, torque: bool = False) -> FusionParams:
     """Identify the prior and measure the network's error correlation on (training) trials; both
-    treatments' numbers are stored, ``correlation`` picks the EKF's. Then the process-noise
+    treatments' numbers are stored, ``correlation`` picks the EKF's. With ``torque``, the noise of
+    the gravity-torque measurement too (:func:`fit_torque_noise`). Then the process-noise
     scale: of ``NOISE_SCALES``, the one whose EKF has the lowest α MAE over DR and SS on (up to
     ``NOISE_SCALE_TRIALS`` of) the trials, among those whose NEES stays inside its 95 % bound on
     at least ``MIN_NEES_IN_BOUNDS`` of the steps (the smallest scale if none does)."""
@@ -89,8 +93,18 @@ def fit(network: Estimator, seqs: Sequence[TrialSequence], *,
         rho.append(r)
         share.append(sh)
     ekf = EkfConfig(correlation=correlation, r_inflation=tuple(inflation), bias_rho=tuple(rho), bias_share=tuple(share))
+    if torque:
+        ekf = dataclasses.replace(ekf, torque=fit_torque_noise(seqs, ekf.hold_samples))
     params = FusionParams(prior=prior, ekf=ekf)
     return _choose_noise_scale(params, seqs[:NOISE_SCALE_TRIALS], preds[:NOISE_SCALE_TRIALS])
+
+
+def fit_torque_noise(seqs: Sequence[TrialSequence], reference_samples: int) -> TorqueNoise:
+    """The torque ratio's noise against the trials' labels (:func:`fusion.torque.fit_noise`)."""
+    seqs = [s for s in seqs if s.phi0_rad is not None]
+    ratios = [measured_ratios(s.frames.astype(np.float64), s.phi0_rad, reference_samples) for s in seqs]
+    return fit_noise(ratios, [np.radians(s.alpha_deg) for s in seqs], [np.radians(s.omega_deg_s) for s in seqs],
+                     [s.phi0_rad for s in seqs])
 
 
 def _choose_noise_scale(params: FusionParams, seqs: Sequence[TrialSequence],
@@ -117,10 +131,11 @@ def run_fused(params: FusionParams, seq: TrialSequence, net: Prediction) -> Pred
         raise ValueError(f"trial {seq.name} lacks φ0 or the gripper command; the EKF needs both")
     ekf = _filter(params, seq.phi0_rad)
     net = recalibrated(net, params.network_map)
-    force = grip_force(seq.frames.astype(np.float64))
-    out = [ekf.step(alpha_deg=a, omega_deg_s=w, alpha_var=sa**2, omega_var=sw**2, normal_n=n, gripper_cmd=c)
-           for a, w, sa, sw, n, c in zip(net.alpha_deg, net.omega_deg_s, net.alpha_std_deg, net.omega_std_deg_s,
-                                         force, seq.gripper_cmd)]
+    frames = seq.frames.astype(np.float64)
+    out = [ekf.step(alpha_deg=a, omega_deg_s=w, alpha_var=sa**2, omega_var=sw**2, normal_n=n, gripper_cmd=c,
+                    torque_nmm=tq)
+           for a, w, sa, sw, n, c, tq in zip(net.alpha_deg, net.omega_deg_s, net.alpha_std_deg, net.omega_std_deg_s,
+                                             grip_force(frames), seq.gripper_cmd, pad_torque(frames))]
     cov = np.array([e.cov for e in out])
     return Prediction(alpha_deg=np.array([e.alpha_deg for e in out]), omega_deg_s=np.array([e.omega_deg_s for e in out]),
                       alpha_std_deg=np.sqrt(cov[:, 0, 0]), omega_std_deg_s=np.sqrt(cov[:, 1, 1]),
@@ -153,5 +168,6 @@ class FusedEstimator:
         net = net.scaled(self._sigma_factors)
         self._last_force = float(grip_force(frame))
         fused = self.ekf.step(alpha_deg=net.alpha_deg, omega_deg_s=net.omega_deg_s, alpha_var=net.alpha_var,
-                              omega_var=net.omega_var, normal_n=self._last_force, gripper_cmd=gripper_cmd)
+                              omega_var=net.omega_var, normal_n=self._last_force, gripper_cmd=gripper_cmd,
+                              torque_nmm=float(pad_torque(frame)))
         return fused, net

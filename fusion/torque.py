@@ -1,0 +1,138 @@
+"""The pads' torque as a measurement of the angle: what the gravity torque says about α.
+
+The pads hold the object by friction, so the torque they carry about the grip axis balances its
+gravity torque m·g·r·cos(φ0 + α) — exactly while they hold it still, and nearly while it slides
+slowly (then the difference is the inertial term I·ω̇, small at the slow slides of a controlled
+pivot). Against the torque carried while held at α = 0 at the trial's start (the reference), the
+ratio
+
+    τ/τ_ref = cos(φ0 + α)/cos(φ0)
+
+no longer depends on the object's mass or grip point: an absolute angle from tactile data and φ0
+alone, which the network (which sees no φ0) cannot form, and whose error does not grow with the
+distance travelled; and since the object slides slowly, how the ratio changes says how fast it
+turns. Its error (ratio units) is mostly one slow offset per trial (the sensors' tare and drift,
+the pressure centroid's share of the weight) plus white noise that grows with the speed; the
+filter carries the offset as a Gauss-Markov state, z = ratio(α) + b + v, with b's correlation ρ
+and its share of the variance at rest measured as the network's are (:func:`fit_noise`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from fusion.channels import global_index
+
+_GTZ = [global_index(0, "gtZ"), global_index(1, "gtZ")]
+MIN_COS_PHI0 = 0.2  # the reference torque vanishes near a vertical start: no ratio below this cos φ0
+MIN_REFERENCE_NMM = 1.0  # a reference torque below this (N·mm) is noise: no ratio
+OUTLIER_MADS = 5.0  # residuals further out than this many (scaled) MADs are left out of the noise fit
+
+
+def pad_torque(tactile: np.ndarray) -> np.ndarray:
+    """Torque the object puts on the pads about the grip axis (N·mm) from tactile frames
+    (..., 142): sensor 0's gtZ minus sensor 1's (sensor 1's frame is mirrored)."""
+    t = np.asarray(tactile)
+    return t[..., _GTZ[0]] - t[..., _GTZ[1]]
+
+
+def torque_ratio(alpha_rad: float, phi0_rad: float) -> tuple[float, float]:
+    """cos(φ0 + α)/cos φ0 and its derivative in α (per rad): the measurement model and its Jacobian."""
+    c = math.cos(phi0_rad)
+    return math.cos(phi0_rad + alpha_rad) / c, -math.sin(phi0_rad + alpha_rad) / c
+
+
+def usable_start(phi0_rad: float) -> bool:
+    """Whether a trial starting at φ0 has a reference torque worth dividing by."""
+    return abs(math.cos(phi0_rad)) >= MIN_COS_PHI0
+
+
+@dataclasses.dataclass(frozen=True)
+class TorqueNoise:
+    """The ratio's error (ratio units): std σ₀ at rest, growing by σ₁ per rad/s of speed; ``share``
+    of the variance at rest is the offset b, an AR(1) with per-sample correlation ``rho``."""
+
+    sigma_rest: float
+    sigma_per_rad_s: float
+    rho: float
+    share: float
+
+    @property
+    def offset_variance(self) -> float:
+        """The offset's stationary variance (its prior at the reference)."""
+        return self.share * self.sigma_rest**2
+
+    @property
+    def offset_step_variance(self) -> float:
+        """The offset's process noise per sample."""
+        return (1.0 - self.rho**2) * self.offset_variance
+
+    def white_variance(self, omega_rad_s: float) -> float:
+        """The measurement variance R of the white part at speed ω."""
+        return (1.0 - self.share) * self.sigma_rest**2 + (self.sigma_per_rad_s * omega_rad_s) ** 2
+
+    def to_json_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json_dict(cls, d: dict[str, Any]) -> TorqueNoise:
+        return cls(**d)
+
+
+class TorqueReference:
+    """The torque held at α = 0: the mean over a trial's first ``samples`` frames (the grip holds
+    the object still before anything moves), then the measured ratio of each frame."""
+
+    def __init__(self, phi0_rad: float, samples: int) -> None:
+        self.samples = samples
+        self._usable = usable_start(phi0_rad)
+        self._sum, self._n = 0.0, 0
+
+    def ratio(self, torque_nmm: float) -> float:
+        """τ/τ_ref for this frame's pad torque; nan while the reference is being taken, for a
+        non-finite frame, and for a trial without a usable reference."""
+        if not (self._usable and math.isfinite(torque_nmm)):
+            return float("nan")
+        if self._n < self.samples:
+            self._sum, self._n = self._sum + torque_nmm, self._n + 1
+            return float("nan")
+        reference = self._sum / self._n
+        return torque_nmm / reference if abs(reference) >= MIN_REFERENCE_NMM else float("nan")
+
+
+def measured_ratios(tactile: np.ndarray, phi0_rad: float, samples: int) -> np.ndarray:
+    """The measured ratio of each frame of a logged trial (nan where there is none)."""
+    reference = TorqueReference(phi0_rad, samples)
+    return np.array([reference.ratio(float(t)) for t in pad_torque(tactile)])
+
+
+def fit_noise(ratios: Sequence[np.ndarray], alphas_rad: Sequence[np.ndarray], omegas_rad_s: Sequence[np.ndarray],
+              phi0s_rad: Sequence[float]) -> TorqueNoise:
+    """σ₀, σ₁ by least squares of the squared residual on [1, ω²] (gross outliers left out: a taped
+    object or a struck stop carries torque the model has not got, which the filter's gate rejects
+    too), then the offset's ρ and share from the residuals normalised by σ(ω), as the network's."""
+    from fusion.ekf import measure_bias  # the network's error model, measured the same way
+
+    res, om = [], []
+    for ratio, alpha, omega, phi0 in zip(ratios, alphas_rad, omegas_rad_s, phi0s_rad):
+        keep = np.isfinite(ratio)
+        res.append(ratio[keep] - np.cos(phi0 + alpha[keep]) / math.cos(phi0))
+        om.append(np.asarray(omega)[keep])
+    pooled = np.concatenate(res)
+    if len(pooled) < 10:
+        raise ValueError("fitting the torque ratio's noise needs labelled frames after the reference hold; "
+                         f"got {len(pooled)}")
+    mad = 1.4826 * float(np.median(np.abs(pooled - np.median(pooled))))
+    inlier = [np.abs(r) <= OUTLIER_MADS * mad for r in res]
+    r2 = np.concatenate([r[k] ** 2 for r, k in zip(res, inlier)])
+    w2 = np.concatenate([o[k] ** 2 for o, k in zip(om, inlier)])
+    coef, *_ = np.linalg.lstsq(np.stack([np.ones_like(w2), w2], axis=1), r2, rcond=None)
+    s0, s1 = math.sqrt(max(coef[0], 1e-8)), math.sqrt(max(coef[1], 0.0))
+    sigmas = [np.sqrt(s0**2 + (s1 * o[k]) ** 2) for o, k in zip(om, inlier)]
+    rho, share = measure_bias([r[k] for r, k in zip(res, inlier)], sigmas)
+    return TorqueNoise(sigma_rest=s0, sigma_per_rad_s=s1, rho=rho, share=share)

@@ -1,0 +1,129 @@
+"""The pads' torque as a measurement of the angle: the model against the simulator's physics, the
+noise fit against known parameters, and the EKF update against the truth."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from fusion.ekf import PivotEkf
+from fusion.dynamics import PivotModel, grip_force
+from fusion.fused import FusionParams
+from fusion.learned import load
+from fusion.learned.checkpoint import default_model_path
+from fusion.sim import select_objects, simulate_trial
+from fusion.sim.protocols import TrialSpec
+from fusion.torque import TorqueNoise, TorqueReference, fit_noise, measured_ratios, pad_torque, torque_ratio
+from fusion.trial import Protocol
+
+REFERENCE = 15
+
+
+@pytest.fixture(scope="module")
+def angle_goal_trials():
+    """Angle-Goal pivots of two objects from three approaches (φ0 below, at and above horizontal)."""
+    specs = [TrialSpec(obj=o, protocol=Protocol.ANGLE_GOAL, approach_deg=a, perturb_deg=0.0, taped=False, seed=s, goal_deg=60.0)
+             for s, (o, a) in enumerate([(o, a) for o in select_objects("shampoo,earbud") for a in (-30.0, 0.0, 30.0)])]
+    return [simulate_trial(s).trial for s in specs]
+
+
+def test_ratio_and_its_derivative():
+    for alpha, phi0 in [(0.3, 0.2), (1.0, -0.5), (0.0, 0.0)]:
+        value, slope = torque_ratio(alpha, phi0)
+        assert value == pytest.approx(math.cos(phi0 + alpha) / math.cos(phi0))
+        step = 1e-6
+        numeric = (torque_ratio(alpha + step, phi0)[0] - torque_ratio(alpha - step, phi0)[0]) / (2 * step)
+        assert slope == pytest.approx(numeric, rel=1e-6, abs=1e-9)
+
+
+def test_measured_ratio_follows_the_gravity_torque_of_the_simulated_pivot(angle_goal_trials):
+    """Against the physics' α: the ratio is cos(φ0 + α)/cos φ0 up to the sensor's noise, at rest
+    and while the object slides (slowly, as an Angle-Goal pivot does)."""
+    for trial in angle_goal_trials:
+        phi0 = math.radians(trial.meta.phi0_deg)
+        ratio = measured_ratios(trial.tactile, phi0, REFERENCE)
+        assert np.isnan(ratio[:REFERENCE]).all() and np.isfinite(ratio[REFERENCE:]).all()
+        truth = np.cos(phi0 + np.radians(trial.alpha_true_deg)) / math.cos(phi0)
+        assert trial.alpha_true_deg.max() > 20.0  # it did pivot
+        error = np.median(np.abs(ratio - truth)[REFERENCE:])
+        assert error < 0.06 and error < 0.3 * np.ptp(truth)  # a light earbud's torque is the noisiest
+        if trial.meta.object_name == "shampoo":
+            assert error < 0.02
+
+
+def test_reference_refuses_what_it_cannot_divide_by():
+    assert math.isnan(TorqueReference(math.radians(85.0), 2).ratio(10.0))  # nearly vertical: no reference
+    tiny = TorqueReference(0.0, 2)
+    assert [tiny.ratio(0.1), tiny.ratio(0.1), tiny.ratio(0.1)] == pytest.approx([math.nan] * 3, nan_ok=True)
+    ref = TorqueReference(0.0, 2)
+    assert math.isnan(ref.ratio(10.0)) and math.isnan(ref.ratio(12.0)) and math.isnan(ref.ratio(math.nan))
+    assert ref.ratio(5.5) == pytest.approx(0.5)
+    assert pad_torque(np.eye(142)[[0]]).shape == (1,)
+
+
+def test_noise_fit_recovers_known_parameters():
+    """Residuals made of an AR(1) offset (ρ, share of σ₀²) and white noise growing with ω."""
+    rng = np.random.default_rng(3)
+    s0, s1, rho, share = 0.04, 0.02, 0.97, 0.6
+    ratios, alphas, omegas, phi0s = [], [], [], []
+    for _ in range(80):
+        n = 600
+        omega = np.abs(rng.normal(0.0, 1.5, n))
+        b = np.zeros(n)
+        for k in range(1, n):
+            b[k] = rho * b[k - 1] + rng.normal(0.0, math.sqrt((1 - rho**2) * share) * s0)
+        white = rng.normal(0.0, 1.0, n) * np.sqrt((1 - share) * s0**2 + (s1 * omega) ** 2)
+        alpha, phi0 = np.linspace(0.0, 1.0, n), 0.3
+        ratios.append(np.cos(phi0 + alpha) / math.cos(phi0) + b + white)
+        alphas.append(alpha), omegas.append(omega), phi0s.append(phi0)
+    got = fit_noise(ratios, alphas, omegas, phi0s)
+    assert got.sigma_rest == pytest.approx(s0, rel=0.1)
+    assert got.sigma_per_rad_s == pytest.approx(s1, rel=0.1)
+    # the offset's share is of the speed-dependent σ(ω)², so it reads lower than at rest alone
+    assert 0.3 < got.share < share + 0.05
+    assert got.rho == pytest.approx(rho, abs=0.02)
+
+
+def _bundled_params() -> FusionParams:
+    _, info = load(default_model_path())
+    return FusionParams.from_checkpoint(info)
+
+
+def _run(params: FusionParams, trial, network_gain: float, *, torque: bool) -> np.ndarray:
+    """The EKF over a simulated trial with a stand-in network that sees only ``network_gain`` of
+    the motion (as the network lags on an object it never saw); α estimates, deg."""
+    phi0 = math.radians(trial.meta.phi0_deg)
+    ekf = PivotEkf(PivotModel(params.prior, augmented=True), params.ekf, phi0_rad=phi0)
+    force, torque_nmm = grip_force(trial.tactile), pad_torque(trial.tactile)
+    omega = np.gradient(trial.alpha_true_deg, trial.t_s)
+    out = []
+    for k in range(len(trial.t_s)):
+        est = ekf.step(alpha_deg=network_gain * trial.alpha_true_deg[k], omega_deg_s=network_gain * omega[k],
+                       alpha_var=9.0, omega_var=25.0, normal_n=float(force[k]), gripper_cmd=float(trial.gripper_cmd[k]),
+                       torque_nmm=float(torque_nmm[k]) if torque else math.nan)
+        out.append(est.alpha_deg)
+    return np.array(out)
+
+
+def test_torque_update_pulls_a_lagging_network_to_the_true_angle(angle_goal_trials):
+    base = _bundled_params()
+    noise = TorqueNoise(sigma_rest=0.05, sigma_per_rad_s=0.015, rho=0.96, share=0.7)
+    params = dataclasses.replace(base, ekf=dataclasses.replace(base.ekf, torque=noise))
+    trial = next(t for t in angle_goal_trials if t.meta.approach_deg == 30.0)
+    truth = trial.alpha_true_deg
+    without = np.abs(_run(params, trial, 0.6, torque=False) - truth)[-30:].mean()
+    with_torque = np.abs(_run(params, trial, 0.6, torque=True) - truth)[-30:].mean()
+    network = np.abs(0.6 * truth - truth)[-30:].mean()
+    assert with_torque < 0.5 * without
+    assert with_torque < 0.3 * network
+
+
+def test_fusion_params_keep_the_torque_noise_through_json():
+    base = _bundled_params()
+    noise = TorqueNoise(sigma_rest=0.05, sigma_per_rad_s=0.015, rho=0.96, share=0.7)
+    params = dataclasses.replace(base, ekf=dataclasses.replace(base.ekf, torque=noise), recalibration=None)
+    assert FusionParams.from_json_dict(params.to_json_dict()) == params
+    assert FusionParams.from_json_dict(base.to_json_dict()).ekf.torque is None
