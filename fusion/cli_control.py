@@ -23,6 +23,13 @@ def _choices(enum_cls, text: str) -> list:
     return [enum_cls(v) for v in values]
 
 
+def _probability(text: str) -> float:
+    value = float(text)
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"a probability strictly between 0 and 1, got {text}")
+    return value
+
+
 def _floats(text: str) -> list[float]:
     try:
         return [float(v) for v in text.split(",") if v.strip()]
@@ -36,6 +43,7 @@ def _setup(args: argparse.Namespace):
 
     from fusion.control.close_pipeline import ClosePipeline, default_pipeline_path
     from fusion.control.experiment import ControlSetup
+    from fusion.control.risk_aware import RiskAwareParams
     from fusion.fused import FusionParams
     from fusion.learned import default_model_path, load
     from fusion.learned.checkpoint import default_mlp_path
@@ -46,7 +54,8 @@ def _setup(args: argparse.Namespace):
     mlp, _ = load(args.mlp_model or default_mlp_path())
     params = FusionParams.from_checkpoint(info) if info.fusion is not None else None
     pipeline = ClosePipeline.load(args.close_pipeline or default_pipeline_path())
-    return ControlSetup(network=network, params=params, mlp=mlp, pipeline=pipeline), info, path
+    risk = RiskAwareParams(overshoot_risk=args.overshoot_risk)
+    return ControlSetup(network=network, params=params, mlp=mlp, pipeline=pipeline, risk=risk), info, path
 
 
 def _progress(items, desc: str, enabled: bool = True):
@@ -277,6 +286,9 @@ def _add_models(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mlp-model", type=Path, help="window MLP for --estimator mlp (default: the bundled one)")
     p.add_argument("--close-pipeline", type=Path,
                    help="close pipeline JSON from `pivot measure-close` (default: the simulator's, bundled)")
+    p.add_argument("--overshoot-risk", type=_probability, default=0.1,
+                   help="risk-aware: the chance of stopping beyond goal + ε it accepts (default 0.1; 0.5 stops on the "
+                        "predicted mean, which suits a model fitted with `fit-fusion --torque`)")
     p.add_argument("--seed", type=int, default=0, help="same seed, same trials (default: 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
