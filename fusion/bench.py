@@ -10,12 +10,12 @@ import torch
 
 from fusion.channels import N_CHANNELS
 from fusion.dynamics import grip_force
-from fusion.torque import pad_torque
 from fusion.learned.config import ModelKind, Preset, preset
 from fusion.learned.data import TrialSequence
 from fusion.learned.models import Estimator, build
 from fusion.learned.streaming import StreamingEstimator
 from fusion.timing import DT_S
+from fusion.torque import pad_torque
 
 WARMUP_FRAMES = 20
 

@@ -132,13 +132,15 @@ class PivotEkf:
         self.kf.P[: model.n, : model.n] = model.initial_covariance()
         self.kf.Q = np.zeros((self.dim, self.dim))
         self.kf.Q[: model.n, : model.n] = model.process_noise()
+        if config.torque is not None:  # unobserved (and uncorrelated) until the reference is taken
+            i = self._offset
+            self.kf.Q[i, i], self.kf.P[i, i] = config.torque.offset_step_variance, config.torque.offset_variance
         self._h = np.eye(2, self.dim)
         if self._bias:
             self._h[:, model.n:model.n + 2] = np.eye(2)  # z = [α, ω] + b + v
         self._sigma = None  # the network's last finite σ̂ (rad, rad/s)
         self._hold = GripMonitor(config.hold_samples)
         self._reference = TorqueReference(phi0_rad, config.hold_samples)
-        self._offset_live = False
         self._first = True
 
     def step(self, *, alpha_deg: float, omega_deg_s: float, alpha_var: float, omega_var: float,
@@ -184,12 +186,8 @@ class PivotEkf:
     def _gravity_torque(self, ratio: float, noise: TorqueNoise) -> None:
         """The measured torque ratio (:mod:`fusion.torque`) as a measurement of α and the ratio's
         offset b, z = ratio(α) + b + v, linearised at the estimate, gated on its own NIS: a slip's
-        onset, a taped object or a struck stop carries torque the model has not got. The offset
-        starts at its stationary spread with the first ratio (the reference is then complete)."""
+        onset, a taped object or a struck stop carries torque the model has not got."""
         i = self._offset
-        if not self._offset_live:
-            self.kf.Q[i, i], self.kf.P[i, i] = noise.offset_step_variance, noise.offset_variance
-            self._offset_live = True
         x = self.kf.x.ravel()
         value, slope = torque_ratio(float(x[0]), self.phi0)
         h = np.zeros((1, self.dim))

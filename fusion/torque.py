@@ -47,11 +47,6 @@ def torque_ratio(alpha_rad: float, phi0_rad: float) -> tuple[float, float]:
     return math.cos(phi0_rad + alpha_rad) / c, -math.sin(phi0_rad + alpha_rad) / c
 
 
-def usable_start(phi0_rad: float) -> bool:
-    """Whether a trial starting at φ0 has a reference torque worth dividing by."""
-    return abs(math.cos(phi0_rad)) >= MIN_COS_PHI0
-
-
 @dataclasses.dataclass(frozen=True)
 class TorqueNoise:
     """The ratio's error (ratio units): std σ₀ at rest, growing by σ₁ per rad/s of speed; ``share``
@@ -90,7 +85,7 @@ class TorqueReference:
 
     def __init__(self, phi0_rad: float, samples: int) -> None:
         self.samples = samples
-        self._usable = usable_start(phi0_rad)
+        self._usable = abs(math.cos(phi0_rad)) >= MIN_COS_PHI0
         self._sum, self._n = 0.0, 0
 
     def ratio(self, torque_nmm: float) -> float:
