@@ -79,18 +79,25 @@ class FusedEstimate:
 
 class _PriorEkf(ExtendedKalmanFilter):
     """filterpy's EKF with the prior's nonlinear propagation (filterpy's own predict is linear),
-    and, after the prior's states, the network-error states decaying by ``rho`` per sample."""
+    and, after the prior's states, the network-error states decaying by ``rho`` per sample.
+
+    The mean follows the prior as it is (ω clipped at 0: the object only falls); the covariance
+    follows the Jacobian of the unclipped step. At rest the clip's derivative is zero, which would
+    cut ω and the gains off from every measurement — ω could not rise when the object starts to
+    slide, nor κ, β learn from it. ω ≥ 0 is then enforced as the soft constraint of the update."""
 
     def __init__(self, model: PivotModel, rho: tuple[float, ...]) -> None:
         super().__init__(dim_x=model.n + len(rho), dim_z=2)
         self.model = model
+        self.unclipped = PivotModel(dataclasses.replace(model.params, falls_only=False), augmented=model.augmented)
         self.rho = np.asarray(rho)
         self.u = np.zeros(2)
 
     def predict_x(self, u=0) -> None:
         n = self.model.n
         x = self.x.ravel()
-        x_next, f = self.model.step_jacobian(x[:n], self.u)
+        x_next = self.model.step(x[:n], self.u)
+        _, f = self.unclipped.step_jacobian(x[:n], self.u)
         self.F = np.eye(self.dim_x)
         self.F[:n, :n] = f
         self.F[n:, n:] = np.diag(self.rho)

@@ -3,6 +3,7 @@ measured R inflation, and the streaming fused estimator against the logged-trial
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -69,6 +70,27 @@ def test_constraints_keep_the_object_falling_and_in_range():
     for k in range(60):
         est = ekf.step(alpha_deg=-5.0, omega_deg_s=-30.0, alpha_var=1.0, omega_var=25.0, normal_n=1, gripper_cmd=-k)
     assert est.omega_deg_s > -2.0 and est.alpha_deg > -0.5
+
+
+def test_a_slide_the_prior_says_friction_holds_still_reaches_omega_and_the_gains():
+    """The prior clips ω at 0, where its derivative is 0; the covariance must follow the unclipped
+    step (central differences here), or the network's ω could never raise the estimate."""
+    holding = PriorParams(kappa=5.0, beta=10.0, damping=0.5, kappa_std=2.0, beta_std=4.0, sigma_alpha=1e-3,
+                          sigma_omega=0.02, sigma_kappa_step=0.01, sigma_beta_step=0.01)
+    model = PivotModel(holding, augmented=True)
+    free = PivotModel(dataclasses.replace(holding, falls_only=False), augmented=True)
+    ekf = PivotEkf(model, EkfConfig(), phi0_rad=0.0)
+    omega = 0.2  # rad/s, while the prior's own gains say the object is held (κ − β·N < 0)
+    for k in range(60):
+        x, p = ekf.kf.x.ravel().copy(), ekf.kf.P.copy()
+        est = ekf.step(alpha_deg=math.degrees(omega * k / 60), omega_deg_s=math.degrees(omega), alpha_var=0.25,
+                       omega_var=4.0, normal_n=1.0, gripper_cmd=100.0 - k)
+        if k == 1:
+            u, h = [1.0, 0.0], 1e-6
+            f = np.column_stack([(free.step(x + h * e, u) - free.step(x - h * e, u)) / (2 * h) for e in np.eye(4)])
+            np.testing.assert_allclose(ekf.kf.P_prior, f @ p @ f.T + model.process_noise(), rtol=1e-5, atol=1e-12)
+    assert est.omega_deg_s > 0.5 * math.degrees(omega)
+    assert est.state[3] < holding.beta - holding.beta_std  # the slide says friction is weaker than the prior's
 
 
 def test_zero_velocity_update_while_the_grip_holds():
