@@ -54,7 +54,7 @@ def _setup(args: argparse.Namespace):
     mlp, _ = load(args.mlp_model or default_mlp_path())
     params = FusionParams.from_checkpoint(info) if info.fusion is not None else None
     pipeline = ClosePipeline.load(args.close_pipeline or default_pipeline_path())
-    risk = RiskAwareParams(overshoot_risk=args.overshoot_risk)
+    risk = RiskAwareParams() if args.overshoot_risk is None else RiskAwareParams(overshoot_risk=args.overshoot_risk)
     return ControlSetup(network=network, params=params, mlp=mlp, pipeline=pipeline, risk=risk), info, path
 
 
@@ -286,9 +286,9 @@ def _add_models(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mlp-model", type=Path, help="window MLP for --estimator mlp (default: the bundled one)")
     p.add_argument("--close-pipeline", type=Path,
                    help="close pipeline JSON from `pivot measure-close` (default: the simulator's, bundled)")
-    p.add_argument("--overshoot-risk", type=_probability, default=0.1,
-                   help="risk-aware: the chance of stopping beyond goal + ε it accepts (default 0.1; 0.5 stops on the "
-                        "predicted mean, which suits a model fitted with `fit-fusion --torque`)")
+    p.add_argument("--overshoot-risk", type=_probability,
+                   help="risk-aware: the chance of stopping beyond goal + ε it accepts (default: stop on the "
+                        "predicted median; the prediction's spread is wider than its errors, see README)")
     p.add_argument("--seed", type=int, default=0, help="same seed, same trials (default: 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 

@@ -91,12 +91,32 @@ def test_chance_constraint_stops_at_the_tick_the_closed_form_says():
     assert all(a is GripAction.HOLD for a in actions[:first])  # fast: never opens
 
 
+def test_a_slide_slower_than_omega_min_is_predicted_once_it_has_moved():
+    """At 10 °/s (below ω_min) the paper's rule never counts the slide; once the estimate has moved
+    ``arm_travel_deg`` the rest prediction does, and the close comes the closed-form travel before
+    the goal instead of at it."""
+    goal, omega = 20.0, 10.0
+    travel = math.degrees(_ramp_rest(0.0, math.radians(omega))[0])
+    alphas = np.arange(0.0, goal + 5.0, omega / 60.0)
+    closes = {}
+    for arm in (RiskAwareParams().arm_travel_deg, math.inf):
+        params = RiskAwareParams(arm_travel_deg=arm)
+        c = RiskAwareController(goal_deg=goal, start_s=0.0, params=params,
+                                predictor=RestPredictor(RAMP_ONLY, PIPELINE, phi0_rad=0.0, still_deg_s=params.still_deg_s))
+        actions = [c.decide(t_s=k / 60.0, estimate=_estimate(a, omega, sd_alpha_deg=0.5, sd_omega_deg_s=1.0), normal_n=0.0)
+                   for k, a in enumerate(alphas)]
+        closes[arm] = alphas[actions.index(GripAction.CLOSE)]
+    step = omega / 60.0
+    assert goal + 1.0 - travel <= closes[RiskAwareParams().arm_travel_deg] < goal + 1.0 - travel + step + 0.3
+    assert goal + 1.0 <= closes[math.inf] < goal + 1.0 + step
+
+
 def test_creep_only_when_the_gap_is_worth_a_slide():
     """After a stop below the goal the controller re-opens only if a new slide (at the first
     slide's speed, for the dead time) would not carry it past the goal by more than ε. An uncertain
     estimate (σ 12°) makes it stop well short, so it waits to see where the object rests; a
     confident one that expects to land near the goal finishes with the close."""
-    params = RiskAwareParams()
+    params = RiskAwareParams(overshoot_risk=0.1)  # the upper quantile: σ decides how short it stops
     predictor = RestPredictor(RAMP_ONLY, PIPELINE, phi0_rad=0.0, still_deg_s=params.still_deg_s)
     decisions = {}
     for gap in (3.0, 15.0):

@@ -19,9 +19,13 @@ goal, it re-opens to where it last slid and stops again — but only if that cre
 the goal: a re-started slide runs at about the speed of the first one for the dead time before
 the grip acts, so the creep is taken only when the gap is at least that travel less ε.
 Opening follows the paper's rule (one count when slower than ω_min for t_wait), and so does what
-counts as sliding: until the estimate has once reached ω_min, the rest prediction is the current
-angle — a network's estimate briefly shows motion when the grip changes on an object it never saw,
-and a prediction from that phantom slide would stop the object before it has moved.
+counts as sliding: until the estimate has once reached ω_min, or moved ``arm_travel_deg`` from
+where control began (a slide slower than ω_min), the rest prediction is the current angle — a
+network's estimate briefly shows motion when the grip changes on an object it never saw, and a
+prediction from that phantom slide would stop the object before it has moved.
+
+The default risk is the median (0.5), measured: the prediction's spread, from the gains' spread
+over the training objects, is wider than its errors, and any z > 0 stops early (README).
 """
 
 from __future__ import annotations
@@ -48,7 +52,7 @@ SLIDE_SAMPLES = 20  # the first slide's speed: the median estimate over its firs
 
 @dataclasses.dataclass(frozen=True)
 class RiskAwareParams:
-    overshoot_risk: float = 0.1  # P(rest > goal + ε) allowed when stopping
+    overshoot_risk: float = 0.5  # P(rest > goal + ε) allowed when stopping
     epsilon_deg: float = 1.0
     omega_min_deg_s: float = 20.0  # the paper's opening rule
     t_wait_s: float = 0.75
@@ -57,6 +61,7 @@ class RiskAwareParams:
     settle_s: float = 0.25  # ... for this long, at least the close → rest time after a stop
     max_creeps: int = 1
     still_deg_s: float = 5.0  # estimated slower than this, the object is held: a close cannot move it
+    arm_travel_deg: float = 3.0  # a slide slower than ω_min counts once the estimate has moved this far
 
 
 class RestPredictor:
@@ -117,6 +122,7 @@ class RiskAwareController:
         self._omegas: collections.deque[tuple[float, float]] = collections.deque(maxlen=ACCEL_WINDOW + 1)
         self._slide_deg_s: list[float] = []
         self._armed = False
+        self._start_deg: float | None = None
 
     def decide(self, *, t_s: float, estimate: StateEstimate, normal_n: float) -> GripAction:
         p = self.params
@@ -124,7 +130,9 @@ class RiskAwareController:
         if self.finished:
             return GripAction.HOLD
         if self._phase is _Phase.OPENING:
-            self._armed |= estimate.omega_deg_s >= p.omega_min_deg_s
+            self._start_deg = estimate.alpha_deg if self._start_deg is None else self._start_deg
+            self._armed |= (estimate.omega_deg_s >= p.omega_min_deg_s
+                            or estimate.alpha_deg - self._start_deg >= p.arm_travel_deg)
             if self._armed and self.creeps == 0 and len(self._slide_deg_s) < SLIDE_SAMPLES:
                 self._slide_deg_s.append(estimate.omega_deg_s)
             if self._armed:
