@@ -406,8 +406,9 @@ def test_smooth_writes_the_calibrated_intervals_of_a_matching_smoother_map(data,
     std = np.sqrt(np.stack([col["alpha_var_deg2"], col["omega_var_deg2_s2"]], axis=1))
     for n, level in ((1, 0.6827), (2, 0.9545)):
         lo, hi = recal.smoother.interval(mean=mean, std=std, level=level)
-        np.testing.assert_allclose(col[f"alpha_cal{n}_lo_deg"], lo[:, 0], rtol=1e-3, atol=1e-6)
-        np.testing.assert_allclose(col[f"omega_cal{n}_hi_deg_s"], hi[:, 1], rtol=1e-3, atol=1e-6)
+        # 1e-3 (deg, deg/s) absolute too: a bound near zero makes a relative tolerance meaningless
+        np.testing.assert_allclose(col[f"alpha_cal{n}_lo_deg"], lo[:, 0], rtol=1e-3, atol=1e-3)
+        np.testing.assert_allclose(col[f"omega_cal{n}_hi_deg_s"], hi[:, 1], rtol=1e-3, atol=1e-3)
         assert np.all(col[f"alpha_cal{n}_lo_deg"] <= col[f"alpha_cal{n}_hi_deg"])
     width = {n: col[f"alpha_cal{n}_hi_deg"] - col[f"alpha_cal{n}_lo_deg"] for n in (1, 2)}
     assert np.all(width[2] > width[1])

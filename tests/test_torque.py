@@ -126,4 +126,5 @@ def test_fusion_params_keep_the_torque_noise_through_json():
     noise = TorqueNoise(sigma_rest=0.05, sigma_per_rad_s=0.015, rho=0.96, share=0.7)
     params = dataclasses.replace(base, ekf=dataclasses.replace(base.ekf, torque=noise), recalibration=None)
     assert FusionParams.from_json_dict(params.to_json_dict()) == params
-    assert FusionParams.from_json_dict(base.to_json_dict()).ekf.torque is None
+    without = dataclasses.replace(params, ekf=dataclasses.replace(base.ekf, torque=None))
+    assert FusionParams.from_json_dict(without.to_json_dict()).ekf.torque is None
