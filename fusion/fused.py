@@ -70,6 +70,10 @@ _PAIRS = ("r_inflation", "bias_rho", "bias_share")
 
 
 NOISE_SCALES = (1.0, 2.0, 4.0, 8.0, 16.0)
+# the torque ratio's growth with speed (per rad/s), chosen as the process-noise scale is: the
+# residuals' spread by speed is not σ₀² + σ₁²ω² (flat up to ~0.6 rad/s, then several times larger,
+# and correlated along a slide: the inertial term), so the least-squares σ₁ is only a candidate
+TORQUE_SPEED_SIGMAS = (0.1, 0.2, 0.4, 0.8)
 NOISE_SCALE_TRIALS = 150
 MIN_NEES_IN_BOUNDS = 0.9
 
@@ -79,7 +83,8 @@ def fit(network: Estimator, seqs: Sequence[TrialSequence], *,
     """Identify the prior and measure the network's error correlation on (training) trials; both
     treatments' numbers are stored, ``correlation`` picks the EKF's. With ``torque``, the noise of
     the gravity-torque measurement too (:func:`fit_torque_noise`). Then the process-noise
-    scale: of ``NOISE_SCALES``, the one whose EKF has the lowest α MAE over DR and SS on (up to
+    scale (and with ``torque`` the ratio's σ₁, the fitted one or one of ``TORQUE_SPEED_SIGMAS``):
+    of ``NOISE_SCALES``, the one whose EKF has the lowest α MAE over DR and SS on (up to
     ``NOISE_SCALE_TRIALS`` of) the trials, among those whose NEES stays inside its 95 % bound on
     at least ``MIN_NEES_IN_BOUNDS`` of the steps (the smallest scale if none does)."""
     prior = identify([s.pivot_record() for s in seqs])
@@ -109,14 +114,19 @@ def fit_torque_noise(seqs: Sequence[TrialSequence], reference_samples: int) -> T
 
 def _choose_noise_scale(params: FusionParams, seqs: Sequence[TrialSequence],
                         preds: Sequence[Prediction]) -> FusionParams:
+    torque = params.ekf.torque
+    torques = [None] if torque is None else [dataclasses.replace(torque, sigma_per_rad_s=s)
+                                             for s in (torque.sigma_per_rad_s, *TORQUE_SPEED_SIGMAS)]
+    candidates = [dataclasses.replace(params, prior=dataclasses.replace(params.prior, noise_scale=scale),
+                                      ekf=dataclasses.replace(params.ekf, torque=t))
+                  for t in torques for scale in NOISE_SCALES]
     best, best_error = None, float("inf")
-    for scale in NOISE_SCALES:
-        candidate = dataclasses.replace(params, prior=dataclasses.replace(params.prior, noise_scale=scale))
+    for candidate in candidates:
         row = score([run_fused(candidate, s, p) for s, p in zip(seqs, preds)], seqs, estimator="ekf", split="fit")[0]
         error = row["alpha_mae_deg_DR"] + row["alpha_mae_deg_SS"]
         if row["nees_in_bounds"] >= MIN_NEES_IN_BOUNDS and error < best_error:
             best, best_error = candidate, error
-    return best or dataclasses.replace(params, prior=dataclasses.replace(params.prior, noise_scale=NOISE_SCALES[0]))
+    return best or candidates[0]
 
 
 def _filter(params: FusionParams, phi0_rad: float) -> PivotEkf:
