@@ -2,6 +2,13 @@
 one factor graph (``fusion.factors``), solved either whole (Levenberg–Marquardt, the reference) or
 by gtsam's ``BatchFixedLagSmoother`` with a configurable lag (what a fixed delay allows online).
 
+With ``params.ekf.torque`` the pads' torque ratio (:mod:`fusion.torque`) joins the graph as the
+EKF takes it: one factor per frame with a ratio, on the state and the ratio's offset b, a 1-vector
+per step (key :func:`offset_key`) chained by its Gauss-Markov step from its stationary prior at the
+first ratio. States are keyed by the plain step index k; gtsam's symbol keys lie above 2⁵⁶, so the
+offsets' never collide with them. Where the EKF gates a ratio on its NIS, the robust smoother
+gives it Tukey's loss (no weight for gross outliers; ``fusion.factors.torque_factor``).
+
 We use the batch fixed-lag smoother: it re-solves the window each step, which is exact and
 stable; the incremental one (iSAM2) is faster per update but users report crashes and
 marginalisation failures with it (gtsam#1795, #1935, #2478). Each step's output is its estimate
@@ -27,12 +34,14 @@ from calibration.metrics import SIGMA_LEVELS
 from calibration.recalibrate import Estimate, Recalibration, RecalibrationMap
 from fusion.dynamics import PivotModel, grip_force
 from fusion.ekf import GripMonitor
-from fusion.factors import dynamics_factor, measurement_factor, prior_factor, zero_velocity_factor
+from fusion.factors import (dynamics_factor, measurement_factor, offset_factor, prior_factor, torque_factor,
+                            zero_velocity_factor)
 from fusion.fused import FusionParams
 from fusion.learned.data import TrialSequence
 from fusion.learned.evaluate import Prediction, predict, recalibrated
 from fusion.learned.models import Estimator
 from fusion.timing import DT_S
+from fusion.torque import TorqueNoise, measured_ratios
 from fusion.trial import Trial
 from fusion.trialfile import atomic_write_bytes
 
@@ -47,20 +56,27 @@ class SmootherConfig:
         return {"lag_s": None if math.isinf(self.lag_s) else self.lag_s, "robust": self.robust}
 
 
+def offset_key(k: int) -> int:
+    """The gtsam key of the torque ratio's offset at step k (the state's is k itself)."""
+    return gtsam.symbol("b", k)
+
+
 class TrialGraph:
-    """The factors of one trial, step by step (built once, used by both solvers)."""
+    """The factors of one trial, step by step (built once, used by both solvers): ``steps[k]`` the
+    factors that step k adds, ``variables[k]`` the (key, initial guess) of the variables it adds."""
 
     def __init__(self, params: FusionParams, net: Prediction, seq: TrialSequence, *, robust: bool) -> None:
         if seq.phi0_rad is None or seq.gripper_cmd is None:
             raise ValueError(f"trial {seq.name} lacks φ0 or the gripper command; the smoother needs both")
         self.model = model = PivotModel(params.prior, augmented=params.augmented)
         inflation = np.asarray(params.ekf.r_inflation)
-        force = grip_force(seq.frames.astype(np.float64))
+        frames = seq.frames.astype(np.float64)
+        force = grip_force(frames)
         hold = GripMonitor(params.ekf.hold_samples)
         q = gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(np.diag(model.process_noise())))
         zero_sigma = math.radians(params.ekf.zero_velocity_sigma_deg_s)
         self.steps: list[list] = []
-        self.guess: list[np.ndarray] = []
+        self.variables: list[list[tuple[int, np.ndarray]]] = []
         for k in range(len(force)):
             factors = []
             if k == 0:
@@ -73,11 +89,47 @@ class TrialGraph:
                 factors.append(measurement_factor(k, z, sigmas, n=model.n, robust=robust))
             if hold.update(gripper_cmd=seq.gripper_cmd[k], normal_n=force[k]):
                 factors.append(zero_velocity_factor(k, zero_sigma, n=model.n))
-            self.steps.append(factors)
             guess = model.initial_state()
             if np.isfinite(z).all():
                 guess[:2] = z[0], max(z[1], 0.0)
-            self.guess.append(guess)
+            self.steps.append(factors)
+            self.variables.append([(k, guess)])
+        if params.ekf.torque is not None:
+            self._add_torque(params.ekf.torque, measured_ratios(frames, seq.phi0_rad, params.ekf.hold_samples),
+                             seq.phi0_rad, robust=robust)
+
+    def _add_torque(self, noise: TorqueNoise, ratios: np.ndarray, phi0_rad: float, *, robust: bool) -> None:
+        """The ratio's offset from the first frame with a ratio on, and a factor per finite ratio."""
+        if noise.offset_variance <= 0.0:
+            raise ValueError(f"the smoother needs a torque ratio offset with a variance; got {noise}")
+        finite = np.flatnonzero(np.isfinite(ratios))
+        if not finite.size:
+            return
+        first = int(finite[0])
+        for k in range(first, len(ratios)):
+            b = offset_key(k)
+            self.variables[k].append((b, np.zeros(1)))
+            if k == first:
+                self.steps[k].append(prior_factor(b, np.zeros(1), np.array([[noise.offset_variance]])))
+            else:
+                step_sigma = math.sqrt(noise.offset_step_variance)
+                self.steps[k].append(offset_factor(offset_key(k - 1), b, noise.rho, step_sigma))
+            if math.isfinite(ratios[k]):
+                # R grows with the speed; a fixed noise model cannot follow the state's ω as the
+                # EKF's update does, so it takes the network's (the state's guess: ω̂ clipped at 0)
+                omega = float(self.variables[k][0][1][1])
+                self.steps[k].append(torque_factor(k, b, float(ratios[k]), phi0_rad,
+                                                   math.sqrt(noise.white_variance(omega)), n=self.model.n,
+                                                   robust=robust))
+
+    def additions(self, k: int) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """Step k's new factors, and its new variables at their initial guesses."""
+        factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for f in self.steps[k]:
+            factors.add(f)
+        for key, guess in self.variables[k]:
+            values.insert(key, guess)
+        return factors, values
 
 
 def _lm_params() -> gtsam.LevenbergMarquardtParams:
@@ -97,12 +149,12 @@ def _prediction(means: np.ndarray, covs: np.ndarray) -> Prediction:
 
 
 def solve_batch(graph: TrialGraph) -> tuple[np.ndarray, np.ndarray]:
-    """Every step at once: (means (T, n), marginal covariances (T, n, n))."""
+    """Every step at once: the states' (means (T, n), marginal covariances (T, n, n))."""
     g, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    for k, factors in enumerate(graph.steps):
-        for f in factors:
-            g.add(f)
-        values.insert(k, graph.guess[k])
+    for k in range(len(graph.steps)):
+        factors, new = graph.additions(k)
+        g.push_back(factors)
+        values.insert(new)
     result = gtsam.LevenbergMarquardtOptimizer(g, values, _lm_params()).optimize()
     marginals = gtsam.Marginals(g, result)
     keys = range(len(graph.steps))
@@ -116,14 +168,12 @@ def solve_fixed_lag(graph: TrialGraph, lag_s: float) -> tuple[np.ndarray, np.nda
     # A state is marginalised once it is lag_s older than the newest; take it one step before that.
     lag_steps = n_steps if math.isinf(lag_s) else max(int(round(lag_s / DT_S)) - 1, 0)
     means, covs = [None] * n_steps, [None] * n_steps
-    for k, factors in enumerate(graph.steps):
-        new = gtsam.NonlinearFactorGraph()
-        for f in factors:
-            new.add(f)
-        values, stamps = gtsam.Values(), gtsam.FixedLagSmootherKeyTimestampMap()
-        values.insert(k, graph.guess[k])
-        stamps.insert((k, k * DT_S))
-        smoother.update(new, values, stamps)
+    for k in range(n_steps):
+        factors, values = graph.additions(k)
+        stamps = gtsam.FixedLagSmootherKeyTimestampMap()
+        for key in values.keys():
+            stamps.insert((key, k * DT_S))
+        smoother.update(factors, values, stamps)
         done = k - lag_steps
         if done >= 0 or k == n_steps - 1:
             estimate = smoother.calculateEstimate()

@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from fusion.dynamics import PivotModel, PriorParams
-from fusion.factors import dynamics_factor, measurement_factor, prior_factor, zero_velocity_factor
+from fusion.factors import (dynamics_factor, measurement_factor, offset_factor, prior_factor, torque_factor,
+                            zero_velocity_factor)
+from fusion.smoother import offset_key
 
 PARAMS = PriorParams(kappa=50.0, beta=4.0, damping=2.0, kappa_std=10.0, beta_std=1.0, sigma_alpha=1e-3,
                      sigma_omega=0.05, sigma_kappa_step=0.5, sigma_beta_step=0.1)
@@ -74,3 +76,38 @@ def test_zero_velocity_and_prior_factors():
     _check_jacobians(z, values)
     p = prior_factor(3, np.zeros(2), np.diag([1e-2, 4e-2]))
     assert p.error(values) == pytest.approx(0.5 * (0.2**2 / 1e-2 + 0.05**2 / 4e-2))
+
+
+@pytest.mark.parametrize("alpha, phi0", [(0.4, 0.3), (1.2, -0.5)])
+def test_torque_factor_jacobians_and_error(alpha, phi0):
+    values = gtsam.Values()
+    values.insert(5, np.array([alpha, 0.8, 40.0, 3.0]))
+    values.insert(offset_key(5), np.array([0.03]))
+    ratio = np.cos(phi0 + alpha) / np.cos(phi0) + 0.01
+    f = torque_factor(5, offset_key(5), ratio, phi0, 0.05, n=4)
+    np.testing.assert_allclose(f.unwhitenedError(values), [0.02])
+    _check_jacobians(f, values)
+
+
+def test_robust_torque_factor_gives_gross_outliers_no_weight():
+    """As the EKF's gate rejects them: beyond Tukey's threshold the cost is flat, the gradient zero."""
+    values = gtsam.Values()
+    values.insert(5, np.array([0.4, 0.8]))
+    values.insert(offset_key(5), np.array([0.0]))
+    expected = np.cos(0.7) / np.cos(0.3)
+
+    def robust(sigmas_off):
+        return torque_factor(5, offset_key(5), expected - 0.05 * sigmas_off, 0.3, 0.05, n=2, robust=True)
+
+    assert robust(6.0).error(values) == pytest.approx(robust(20.0).error(values))
+    np.testing.assert_allclose(robust(6.0).linearize(values).jacobian()[0], 0.0, atol=1e-12)
+    assert np.abs(robust(2.0).linearize(values).jacobian()[0]).max() > 0.1
+
+
+def test_offset_factor_jacobians_and_error():
+    values = gtsam.Values()
+    values.insert(offset_key(3), np.array([0.05]))
+    values.insert(offset_key(4), np.array([0.02]))
+    f = offset_factor(offset_key(3), offset_key(4), 0.9, 0.01)
+    np.testing.assert_allclose(f.unwhitenedError(values), [0.02 - 0.9 * 0.05])
+    _check_jacobians(f, values)
