@@ -568,8 +568,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--correlation", choices=["inflation", "bias"], default="inflation",
                    help="how the EKF treats the network's time-correlated errors (default: inflation)")
     p.add_argument("--torque", action="store_true",
-                   help="also fuse the pads' torque as a measurement of the angle (fusion.torque; the EKF only, "
-                        "the smoother does not have it yet)")
+                   help="also fuse the pads' torque as a measurement of the angle (fusion.torque; EKF and smoother)")
     p.set_defaults(func=cmd_model_fit_fusion)
     p = model.add_parser("import-paper", help="convert the paper's RegressionLSTM state_dict into a checkpoint")
     p.add_argument("state_dict", type=Path)
