@@ -2,8 +2,8 @@
 (NLL, CRPS, coverage, calibration curve, ENCE, sharpness, PIT, NEES/NIS with χ² bounds, per-section
 splits, a results-row summary) and recalibration maps fitted on a calibration split (variance
 scaling, Kuleshov isotonic), serialisable to JSON, and a model's set of them (``Recalibration``:
-one per ``Estimate``, the network's σ̂ and each fusion's output). Pure numpy/scipy;
-``calibration.pipeline`` (the network, EKF and smoother recalibration ``pivot calibrate`` runs)
+one per ``EstimateSource``, the network's σ̂ and each fusion's output). Pure numpy/scipy;
+``fusion.studies.calibration`` (the network, EKF and smoother recalibration ``pivot calibrate`` runs)
 and ``calibration.plots`` (matplotlib) are imported on their own.
 """
 
@@ -22,15 +22,15 @@ from calibration.metrics import (
     pit,
     pit_coverage,
     pit_histogram,
-    sharpness,
     share_in_bounds,
+    sharpness,
     sigma_coverage,
     summarize,
     summarize_pit,
 )
 from calibration.recalibrate import (
     FUSIONS,
-    Estimate,
+    EstimateSource,
     IsotonicRecalibration,
     MapKind,
     Recalibration,
@@ -41,7 +41,7 @@ from calibration.recalibrate import (
 )
 
 __all__ = [
-    "FUSIONS", "CalibrationSummary", "Estimate", "IsotonicRecalibration", "MapKind", "Recalibration",
+    "FUSIONS", "CalibrationSummary", "EstimateSource", "IsotonicRecalibration", "MapKind", "Recalibration",
     "RecalibrationMap", "VarianceScaling", "by_section", "calibration_curve", "chi2_bounds", "ence", "fit_map",
     "gaussian_crps", "gaussian_nll", "interval_coverage", "load_map", "miscalibration_area", "nees", "nis", "pit",
     "pit_coverage", "pit_histogram", "sharpness", "share_in_bounds", "sigma_coverage", "summarize", "summarize_pit",

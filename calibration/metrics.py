@@ -20,7 +20,7 @@ from scipy.special import ndtr
 from scipy.stats import chi2
 
 from calibration._checks import gaussian_arrays, unit_interval
-from fusion.timing import Section, section_slices
+from fusion.data.timing import Section, section_slices
 
 N_LEVELS = 100  # calibration-curve grid, as uncertainty-toolbox's default
 N_BINS_ENCE = 10
@@ -168,7 +168,7 @@ def share_in_bounds(values: ArrayLike, *, dof: int, probability: float = 0.95) -
 
 
 def by_section(metric: Callable[..., R], /, **trials: Sequence[np.ndarray]) -> dict[Section, R]:
-    """``metric(**arrays)`` within each of the paper's sections IS/DR/SS (:func:`fusion.timing.section_slices`).
+    """``metric(**arrays)`` within each of the paper's sections IS/DR/SS (:func:`fusion.data.timing.section_slices`).
 
     Each keyword is a sequence of per-trial arrays, steps along axis 0 (one trial: ``[array]``); the
     sections are cut per trial and a section's steps pooled over trials, then ``metric`` is called with

@@ -6,7 +6,7 @@ step's (K,) works too, and maps a NaN σ (an output not predicted) to NaN. Every
 ``to_json_dict`` (a ``kind`` key) and comes back through :func:`load_map`. Both kinds expose
 ``sigma_factors`` (σ'/σ per output), ``cdf`` (the recalibrated CDF), ``quantile`` and ``interval``
 (its quantiles and central intervals). :class:`Recalibration` is a model's maps as stored in its
-checkpoint: one per :class:`Estimate` (the network's σ̂, the EKF's output, the smoother's output).
+checkpoint: one per :class:`EstimateSource` (the network's σ̂, the EKF's output, the smoother's output).
 """
 
 from __future__ import annotations
@@ -243,7 +243,7 @@ def load_map(d: dict[str, Any]) -> RecalibrationMap:
     return _MAP_TYPES[kind].from_json_dict(d)
 
 
-class Estimate(enum.Enum):
+class EstimateSource(enum.Enum):
     """Whose Gaussian (α, ω) a :class:`Recalibration` map reads: the network's σ̂, or the output
     covariance of one of the fusions of the network with the dynamics prior (the EKF online, the
     smoother offline). The values are the ``estimator`` names of the results rows (the network's
@@ -254,15 +254,15 @@ class Estimate(enum.Enum):
     SMOOTHER = "smoother"
 
 
-FUSIONS = (Estimate.EKF, Estimate.SMOOTHER)
+FUSIONS = (EstimateSource.EKF, EstimateSource.SMOOTHER)
 # header keys that older checkpoints used: the EKF's map was the only fused one, ``fused``
-_LEGACY_KEYS = {Estimate.EKF: "fused"}
+_LEGACY_KEYS = {EstimateSource.EKF: "fused"}
 
 
 @dataclasses.dataclass(frozen=True)
 class Recalibration:
     """A model's recalibration, as ``pivot calibrate`` stores it (checkpoint header key
-    ``recalibration``): one map per :class:`Estimate`, each acting on the two outputs (α, ω).
+    ``recalibration``): one map per :class:`EstimateSource`, each acting on the two outputs (α, ω).
 
     ``network`` maps the network's σ̂: the EKF and the smoother build their measurement noise from
     the mapped σ̂ (``sigma_factors``, so R' = diag(f)·R·diag(f)), and the network's reported σ is the
@@ -281,12 +281,12 @@ class Recalibration:
     record: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for estimate in Estimate:
+        for estimate in EstimateSource:
             m = self.output_map(estimate)
             if m is not None and m.n_outputs != 2:
                 raise ValueError(f"the {estimate.value} map must have 2 outputs (α, ω), got {m.n_outputs}")
 
-    def output_map(self, estimate: Estimate) -> RecalibrationMap | None:
+    def output_map(self, estimate: EstimateSource) -> RecalibrationMap | None:
         """The map of ``estimate``'s output (None: not fitted)."""
         return getattr(self, estimate.value)
 
@@ -296,14 +296,14 @@ class Recalibration:
         return dataclasses.replace(self, **{e.value: None for e in FUSIONS})
 
     def to_json_dict(self) -> dict[str, Any]:
-        maps = {e.value: None if (m := self.output_map(e)) is None else m.to_json_dict() for e in Estimate}
+        maps = {e.value: None if (m := self.output_map(e)) is None else m.to_json_dict() for e in EstimateSource}
         return {**maps, "record": dict(self.record)}
 
     @classmethod
     def from_json_dict(cls, d: dict[str, Any]) -> Recalibration:
         """Also reads the older header, whose EKF map is under ``fused`` and that has no smoother map."""
         maps = {}
-        for e in Estimate:
+        for e in EstimateSource:
             value = d.get(e.value, d.get(_LEGACY_KEYS.get(e, e.value)))
             maps[e.value] = None if value is None else load_map(value)
         if maps["network"] is None:

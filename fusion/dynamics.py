@@ -30,9 +30,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from fusion.channels import global_index
-from fusion.timing import DT_S
-from fusion.trial import Trial
+from fusion.data.channels import global_index
+from fusion.data.sequences import TrialSequence
+from fusion.data.timing import DT_S
+from fusion.data.trial import Trial
 
 RK_STEPS = 2  # RK4 sub-steps per 60 Hz sample
 MOVING_RAD_S = math.radians(5.0)  # identification fits samples faster than this
@@ -190,6 +191,14 @@ class PivotRecord:
         alpha, omega = trial.relative_labels()
         return cls(alpha_rad=np.radians(alpha), omega_rad_s=np.radians(omega), normal_n=grip_force(trial.tactile),
                    phi0_rad=math.radians(trial.meta.phi0_deg))
+
+    @classmethod
+    def from_sequence(cls, seq: TrialSequence) -> PivotRecord:
+        """A loaded sequence (labels already relative, in degrees) as identification sees it."""
+        if seq.phi0_rad is None:
+            raise ValueError(f"trial {seq.name} has no initial tilt φ0; the dynamics prior cannot use it")
+        return cls(alpha_rad=np.radians(seq.alpha_deg), omega_rad_s=np.radians(seq.omega_deg_s),
+                   normal_n=grip_force(seq.frames.astype(np.float64)), phi0_rad=seq.phi0_rad)
 
     @property
     def inputs(self) -> np.ndarray:

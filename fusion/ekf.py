@@ -8,10 +8,10 @@ the object. The network's errors are strongly correlated in time; two treatments
 on training trials rather than guessed:
 
 * ``Correlation.INFLATION`` (default): R = diag(σ̂²) times the errors' integrated autocorrelation
-  (:func:`measure_inflation`): a frame carries less than a frame's worth of information.
+  (:func:`fusion.noise.measure_inflation`): a frame carries less than a frame's worth of information.
 * ``Correlation.BIAS``: each measured component gets a Gauss-Markov error state,
   z = x + b + v, b_{k+1} = ρ·b_k + w, carrying ``share`` of the network's variance; ρ and the share
-  come from the errors' autocorrelation (:func:`measure_bias`). The filter then still uses the
+  come from the errors' autocorrelation (:func:`fusion.noise.measure_bias`). The filter then still uses the
   network's fast information while the slow error is estimated, not averaged away. Measured on
   the bundled model it is more accurate but less consistent than INFLATION (README), hence not
   the default.
@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
-from collections.abc import Sequence
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -35,10 +34,6 @@ from fusion.torque import TorqueNoise, TorqueReference, torque_ratio
 GATE_PROBABILITY = 0.9999
 TORQUE_GATE_NIS = float(chi2.ppf(GATE_PROBABILITY, 1))
 CONSTRAINT_SIGMA_RAD_S = math.radians(1.0)
-MAX_INFLATION_LAG = 120
-BIAS_FIT_LAG = 10
-MAX_BIAS_RHO = 0.999
-MAX_BIAS_SHARE = 0.95
 
 
 class Correlation(enum.Enum):
@@ -235,39 +230,3 @@ class PivotEkf:
             self._pseudo(0, 0.0, CONSTRAINT_SIGMA_RAD_S * 0.1)
         elif x[0] > math.pi:
             self._pseudo(0, math.pi, CONSTRAINT_SIGMA_RAD_S * 0.1)
-
-
-def _autocorrelation(errors: Sequence[np.ndarray], sigmas: Sequence[np.ndarray]):
-    """r(lag) of the normalised errors e/σ, pooled over trials; None where no trial is long enough."""
-    z = [np.asarray(e) / np.asarray(s) for e, s in zip(errors, sigmas)]
-    var = float(np.mean(np.concatenate(z) ** 2))
-
-    def r(lag: int) -> float | None:
-        pairs = [a[:-lag] * a[lag:] for a in z if len(a) > lag]
-        return float(np.mean(np.concatenate(pairs))) / var if pairs else None
-
-    return r
-
-
-def measure_bias(errors: Sequence[np.ndarray], sigmas: Sequence[np.ndarray]) -> tuple[float, float]:
-    """(ρ, share) of an AR(1)-plus-white model of the normalised errors e/σ: with a share s of
-    AR(1) with coefficient ρ, the autocorrelation is s·ρ^k for k ≥ 1, so ρ = (r₁₀/r₁)^(1/9), s = r₁/ρ."""
-    r = _autocorrelation(errors, sigmas)
-    r1, r10 = r(1), r(BIAS_FIT_LAG)
-    if r1 is None or r10 is None or r1 <= 0 or r10 <= 0:
-        return 0.0, 0.0  # no usable correlation: white errors
-    rho = min((r10 / r1) ** (1.0 / (BIAS_FIT_LAG - 1)), MAX_BIAS_RHO)
-    return rho, min(r1 / rho, MAX_BIAS_SHARE)
-
-
-def measure_inflation(errors: Sequence[np.ndarray], sigmas: Sequence[np.ndarray]) -> float:
-    """Integrated autocorrelation 1 + 2·Σρ_k of the normalised network errors e/σ (pooled over
-    trials, lags while ρ stays positive): how many frames one independent error spans."""
-    r = _autocorrelation(errors, sigmas)
-    total = 1.0
-    for lag in range(1, MAX_INFLATION_LAG):
-        rho = r(lag)
-        if rho is None or rho <= 0:
-            break
-        total += 2.0 * rho
-    return total

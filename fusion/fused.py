@@ -17,15 +17,16 @@ from typing import Any
 import numpy as np
 
 from calibration.recalibrate import Recalibration, RecalibrationMap
-from fusion.channels import N_CHANNELS
-from fusion.dynamics import PivotModel, PriorParams, grip_force, identify
-from fusion.ekf import Correlation, EkfConfig, FusedEstimate, PivotEkf, measure_bias, measure_inflation
+from fusion.data.channels import N_CHANNELS
+from fusion.data.sequences import TrialSequence
+from fusion.dynamics import PivotModel, PivotRecord, PriorParams, grip_force, identify
+from fusion.ekf import Correlation, EkfConfig, FusedEstimate, PivotEkf
 from fusion.learned.checkpoint import CheckpointInfo
-from fusion.learned.data import TrialSequence
 from fusion.learned.evaluate import Prediction, predict, recalibrated, score
 from fusion.learned.models import Estimator
 from fusion.learned.streaming import NetworkEstimate, StreamingEstimator
-from fusion.torque import TorqueNoise, fit_noise, measured_ratios, pad_torque
+from fusion.noise import fit_ratio_noise, measure_bias, measure_inflation
+from fusion.torque import TorqueNoise, measured_ratios, pad_torque
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,7 +88,7 @@ def fit(network: Estimator, seqs: Sequence[TrialSequence], *,
     of ``NOISE_SCALES``, the one whose EKF has the lowest α MAE over DR and SS on (up to
     ``NOISE_SCALE_TRIALS`` of) the trials, among those whose NEES stays inside its 95 % bound on
     at least ``MIN_NEES_IN_BOUNDS`` of the steps (the smallest scale if none does)."""
-    prior = identify([s.pivot_record() for s in seqs])
+    prior = identify([PivotRecord.from_sequence(s) for s in seqs])
     preds = [predict(network, s) for s in seqs]
     inflation, rho, share = [], [], []
     for mean, std, label in (("alpha_deg", "alpha_std_deg", "alpha_deg"), ("omega_deg_s", "omega_std_deg_s", "omega_deg_s")):
@@ -105,10 +106,10 @@ def fit(network: Estimator, seqs: Sequence[TrialSequence], *,
 
 
 def fit_torque_noise(seqs: Sequence[TrialSequence], reference_samples: int) -> TorqueNoise:
-    """The torque ratio's noise against the trials' labels (:func:`fusion.torque.fit_noise`)."""
+    """The torque ratio's noise against the trials' labels (:func:`fusion.noise.fit_ratio_noise`)."""
     seqs = [s for s in seqs if s.phi0_rad is not None]
     ratios = [measured_ratios(s.frames.astype(np.float64), s.phi0_rad, reference_samples) for s in seqs]
-    return fit_noise(ratios, [np.radians(s.alpha_deg) for s in seqs], [np.radians(s.omega_deg_s) for s in seqs],
+    return fit_ratio_noise(ratios, [np.radians(s.alpha_deg) for s in seqs], [np.radians(s.omega_deg_s) for s in seqs],
                      [s.phi0_rad for s in seqs])
 
 

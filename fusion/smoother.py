@@ -31,19 +31,25 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from calibration.metrics import SIGMA_LEVELS
-from calibration.recalibrate import Estimate, Recalibration, RecalibrationMap
+from calibration.recalibrate import EstimateSource, Recalibration, RecalibrationMap
+from fusion.data.sequences import TrialSequence
+from fusion.data.timing import DT_S
+from fusion.data.trial import Trial
+from fusion.data.trialfile import atomic_write_bytes
 from fusion.dynamics import PivotModel, grip_force
 from fusion.ekf import GripMonitor
-from fusion.factors import (dynamics_factor, measurement_factor, offset_factor, prior_factor, torque_factor,
-                            zero_velocity_factor)
+from fusion.factors import (
+    dynamics_factor,
+    measurement_factor,
+    offset_factor,
+    prior_factor,
+    torque_factor,
+    zero_velocity_factor,
+)
 from fusion.fused import FusionParams
-from fusion.learned.data import TrialSequence
 from fusion.learned.evaluate import Prediction, predict, recalibrated
 from fusion.learned.models import Estimator
-from fusion.timing import DT_S
 from fusion.torque import TorqueNoise, measured_ratios
-from fusion.trial import Trial
-from fusion.trialfile import atomic_write_bytes
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,7 +221,7 @@ def output_map_for(recalibration: Recalibration | None,
     the batch solve does not describe a fixed-lag smoother's (wider) marginals, nor the reverse."""
     if recalibration is None or recalibration.smoother is None:
         return None, None
-    fitted = recalibration.record.get("fusions", {}).get(Estimate.SMOOTHER.value)
+    fitted = recalibration.record.get("fusions", {}).get(EstimateSource.SMOOTHER.value)
     if fitted != config.to_json_dict():
         return None, f"the model's smoother map was fitted with {fitted}, this run is {config.to_json_dict()}"
     return recalibration.smoother, None

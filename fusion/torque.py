@@ -14,24 +14,22 @@ distance travelled; and since the object slides slowly, how the ratio changes sa
 turns. Its error (ratio units) is mostly one slow offset per trial (the sensors' tare and drift,
 the pressure centroid's share of the weight) plus white noise that grows with the speed; the
 filter carries the offset as a Gauss-Markov state, z = ratio(α) + b + v, with b's correlation ρ
-and its share of the variance at rest measured as the network's are (:func:`fit_noise`).
+and its share of the variance at rest measured as the network's are (:func:`fusion.noise.fit_ratio_noise`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from fusion.channels import global_index
+from fusion.data.channels import global_index
 
 _GTZ = [global_index(0, "gtZ"), global_index(1, "gtZ")]
 MIN_COS_PHI0 = 0.2  # the reference torque vanishes near a vertical start: no ratio below this cos φ0
 MIN_REFERENCE_NMM = 1.0  # a reference torque below this (N·mm) is noise: no ratio
-OUTLIER_MADS = 5.0  # residuals further out than this many (scaled) MADs are left out of the noise fit
 
 
 def pad_torque(tactile: np.ndarray) -> np.ndarray:
@@ -104,30 +102,3 @@ def measured_ratios(tactile: np.ndarray, phi0_rad: float, samples: int) -> np.nd
     """The measured ratio of each frame of a logged trial (nan where there is none)."""
     reference = TorqueReference(phi0_rad, samples)
     return np.array([reference.ratio(float(t)) for t in pad_torque(tactile)])
-
-
-def fit_noise(ratios: Sequence[np.ndarray], alphas_rad: Sequence[np.ndarray], omegas_rad_s: Sequence[np.ndarray],
-              phi0s_rad: Sequence[float]) -> TorqueNoise:
-    """σ₀, σ₁ by least squares of the squared residual on [1, ω²] (gross outliers left out: a taped
-    object or a struck stop carries torque the model has not got, which the filter's gate rejects
-    too), then the offset's ρ and share from the residuals normalised by σ(ω), as the network's."""
-    from fusion.ekf import measure_bias  # the network's error model, measured the same way
-
-    res, om = [], []
-    for ratio, alpha, omega, phi0 in zip(ratios, alphas_rad, omegas_rad_s, phi0s_rad):
-        keep = np.isfinite(ratio)
-        res.append(ratio[keep] - np.cos(phi0 + alpha[keep]) / math.cos(phi0))
-        om.append(np.asarray(omega)[keep])
-    pooled = np.concatenate(res)
-    if len(pooled) < 10:
-        raise ValueError("fitting the torque ratio's noise needs labelled frames after the reference hold; "
-                         f"got {len(pooled)}")
-    mad = 1.4826 * float(np.median(np.abs(pooled - np.median(pooled))))
-    inlier = [np.abs(r) <= OUTLIER_MADS * mad for r in res]
-    r2 = np.concatenate([r[k] ** 2 for r, k in zip(res, inlier)])
-    w2 = np.concatenate([o[k] ** 2 for o, k in zip(om, inlier)])
-    coef, *_ = np.linalg.lstsq(np.stack([np.ones_like(w2), w2], axis=1), r2, rcond=None)
-    s0, s1 = math.sqrt(max(coef[0], 1e-8)), math.sqrt(max(coef[1], 0.0))
-    sigmas = [np.sqrt(s0**2 + (s1 * o[k]) ** 2) for o, k in zip(om, inlier)]
-    rho, share = measure_bias([r[k] for r, k in zip(res, inlier)], sigmas)
-    return TorqueNoise(sigma_rest=s0, sigma_per_rad_s=s1, rho=rho, share=share)

@@ -45,13 +45,14 @@ import numpy as np
 import torch
 from matplotlib.figure import Figure
 
-from calibration import Estimate, MapKind, Recalibration, by_section, chi2_bounds, nees, share_in_bounds
-from calibration.pipeline import EKF, fit, held_out_part, run_split, smoother_fusion
+from calibration import EstimateSource, MapKind, Recalibration, by_section, chi2_bounds, nees, share_in_bounds
+from fusion.data.sequences import load_sequences
+from fusion.data.timing import DT_S
 from fusion.fused import FusionParams
-from fusion.learned import default_model_path, load, load_sequences
+from fusion.learned import default_model_path, load
 from fusion.learned.evaluate import Prediction, consistency_reference, recalibrated
-from fusion.results import format_table
-from fusion.timing import DT_S
+from fusion.studies.calibration import EKF, fit, run_split, smoother_fusion
+from fusion.studies.results import format_table
 
 torch.set_num_threads(1)  # small models run fastest on one thread
 MODEL = Path(os.environ.get("PIVOT_MODEL") or default_model_path())
@@ -65,7 +66,7 @@ OUT.mkdir(parents=True, exist_ok=True)
 # %%
 model, info = load(MODEL)
 params = FusionParams.from_json_dict(info.fusion)  # as fitted: no map; the variants below add them
-test, test_split = held_out_part(info, TEST_DATA, load_sequences(TEST_DATA))
+test, test_split = info.test_part(TEST_DATA, load_sequences(TEST_DATA))
 test = test[:N_TRIALS]
 if info.recalibration is not None:
     recal = Recalibration.from_json_dict(info.recalibration)
@@ -73,12 +74,12 @@ if info.recalibration is not None:
 else:
     recal, _ = fit(model, params, load_sequences(CAL_DATA)[:N_TRIALS], kind=MapKind.ISOTONIC)
     print(f"isotonic maps fitted here on {recal.record['n_trials']} trials of {CAL_DATA}")
-ekf = run_split(model, params, recal, test, fusions=(EKF,)).fused[Estimate.EKF]
+ekf = run_split(model, params, recal, test, fusions=(EKF,)).fused[EstimateSource.EKF]
 smoothed = test[:N_SMOOTHED]
-smoother = run_split(model, params, recal, smoothed, fusions=(smoother_fusion(raw=True),)).fused[Estimate.SMOOTHER]
+smoother = run_split(model, params, recal, smoothed, fusions=(smoother_fusion(raw=True),)).fused[EstimateSource.SMOOTHER]
 estimates: dict[str, tuple[list, list[Prediction]]] = {}
-for name, seqs, outputs, estimate in (("EKF", test, ekf, Estimate.EKF),
-                                      ("smoother", smoothed, smoother, Estimate.SMOOTHER)):
+for name, seqs, outputs, estimate in (("EKF", test, ekf, EstimateSource.EKF),
+                                      ("smoother", smoothed, smoother, EstimateSource.SMOOTHER)):
     estimates[f"{name} raw"] = (seqs, list(outputs.raw))
     estimates[f"{name} input-mapped"] = (seqs, list(outputs.input_mapped))
     if recal.output_map(estimate) is not None:

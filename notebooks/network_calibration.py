@@ -15,7 +15,7 @@
 #
 # How honest is the network's predicted σ̂ for α and ω, per section (IS / DR / SS) and per object,
 # and what does a recalibration map fitted on a separate calibration split do to it on a test split?
-# The stages (`calibration.pipeline.Stage`): `raw` is σ̂ as predicted; `mapped-sigma` the Gaussian
+# The stages (`fusion.studies.calibration.Stage`): `raw` is σ̂ as predicted; `mapped-sigma` the Gaussian
 # with the map's σ' (what the EKF is fed); `mapped-cdf` the map's recalibrated CDF (for the isotonic
 # map not Gaussian; its coverage is that of its central intervals).
 #
@@ -39,11 +39,12 @@ import torch
 from matplotlib.figure import Figure
 
 from calibration import MapKind, Recalibration, pit_histogram
-from calibration.pipeline import OUTPUTS, Stage, fit, held_out_part, pit_values, rows, run_split, variants
 from calibration.plots import reliability_figure
-from fusion.learned import default_model_path, load, load_sequences
+from fusion.data.sequences import load_sequences
+from fusion.learned import default_model_path, load
 from fusion.learned.evaluate import consistency_reference
-from fusion.results import format_table
+from fusion.studies.calibration import OUTPUTS, Stage, fit, pit_values, rows, run_split, variants
+from fusion.studies.results import format_table
 
 torch.set_num_threads(1)  # small models run fastest on one thread
 MODEL = Path(os.environ.get("PIVOT_MODEL") or default_model_path())
@@ -56,7 +57,7 @@ OUT.mkdir(parents=True, exist_ok=True)
 # %%
 model, info = load(MODEL)
 network = model.config.kind.value
-test, test_split = held_out_part(info, TEST_DATA, load_sequences(TEST_DATA))
+test, test_split = info.test_part(TEST_DATA, load_sequences(TEST_DATA))
 test = test[:N_TRIALS]
 if info.recalibration is not None:
     recal = Recalibration.from_json_dict(info.recalibration)

@@ -43,16 +43,17 @@ import torch
 from matplotlib.figure import Figure
 
 from calibration import MapKind, Recalibration
-from calibration.pipeline import fit
 from fusion.control.close_pipeline import ClosePipeline, default_pipeline_path
 from fusion.control.estimators import EstimatorKind
-from fusion.control.experiment import ControlSetup, control_specs, run_pair, score
 from fusion.control.loop import PolicyKind
 from fusion.control.risk_aware import RiskAwareParams
+from fusion.data.sequences import load_sequences
 from fusion.fused import FusionParams
-from fusion.learned import default_model_path, load, load_sequences
-from fusion.results import format_table
+from fusion.learned import default_model_path, load
 from fusion.sim.objects import select_objects
+from fusion.studies.calibration import fit
+from fusion.studies.control import ControlSetup, control_specs, run_pair, score
+from fusion.studies.results import format_table
 
 torch.set_num_threads(1)  # small models run fastest on one thread
 MODEL = Path(os.environ.get("PIVOT_MODEL") or default_model_path())
@@ -68,8 +69,7 @@ OUT.mkdir(parents=True, exist_ok=True)
 # %%
 model, info = load(MODEL)
 params = FusionParams.from_json_dict(info.fusion)  # as fitted: no map
-split_kind, _, held_out = info.training.get("split", "").partition(":")
-OBJECTS = os.environ.get("PIVOT_NB_OBJECTS") or (held_out if split_kind == "object" else "toothpaste")
+OBJECTS = os.environ.get("PIVOT_NB_OBJECTS") or ",".join(info.unseen_objects() or ("toothpaste",))
 if info.recalibration is not None:
     recal = Recalibration.from_json_dict(info.recalibration)
 else:

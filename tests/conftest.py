@@ -10,9 +10,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fusion.channels import N_CHANNELS
-from fusion.timing import DT_S
-from fusion.trial import Protocol, Trial, TrialMeta
+from fusion.data.channels import N_CHANNELS
+from fusion.data.timing import DT_S
+from fusion.data.trial import Protocol, Trial, TrialMeta
 
 _TRIAL_FIELDS = {f.name for f in dataclasses.fields(Trial)}
 _META_FIELDS = {f.name for f in dataclasses.fields(TrialMeta)}
@@ -98,7 +98,7 @@ class ManualClock:
 @pytest.fixture(scope="session")
 def pill_earbud_data(tmp_path_factory):
     """A small simulated data set (pill and earbud, 10 trials, seed 3), shared read-only by the CLI tests."""
-    from fusion.cli import main
+    from fusion.cli.main import main
 
     d = tmp_path_factory.mktemp("pill-earbud") / "data"
     assert main(["simulate", "--objects", "pill,earbud", "--trials", "10", "--seed", "3", "--out", str(d),

@@ -19,6 +19,7 @@ from calibration import (
     calibration_curve,
     chi2_bounds,
     ence,
+    fit_map,
     gaussian_crps,
     gaussian_nll,
     interval_coverage,
@@ -26,18 +27,17 @@ from calibration import (
     miscalibration_area,
     nees,
     nis,
-    fit_map,
     pit,
     pit_coverage,
     pit_histogram,
-    sharpness,
     share_in_bounds,
+    sharpness,
     sigma_coverage,
     summarize,
     summarize_pit,
 )
 from calibration.recalibrate import MapKind
-from fusion.timing import Section
+from fusion.data.timing import Section
 
 N = 20_000
 
@@ -351,7 +351,7 @@ def _maps():
 
 
 def test_recalibration_round_trips_through_json_with_any_of_the_fusion_maps():
-    from calibration import FUSIONS, Estimate, Recalibration
+    from calibration import FUSIONS, EstimateSource, Recalibration
 
     network, ekf, smoother = _maps()
     full = Recalibration(network=network, ekf=ekf, smoother=smoother,
@@ -360,8 +360,8 @@ def test_recalibration_round_trips_through_json_with_any_of_the_fusion_maps():
         d = json.loads(json.dumps(recal.to_json_dict()))
         assert set(d) == {"network", "ekf", "smoother", "record"}
         assert Recalibration.from_json_dict(d) == recal
-    assert [full.output_map(e) for e in Estimate] == [network, ekf, smoother]
-    assert FUSIONS == (Estimate.EKF, Estimate.SMOOTHER)
+    assert [full.output_map(e) for e in EstimateSource] == [network, ekf, smoother]
+    assert FUSIONS == (EstimateSource.EKF, EstimateSource.SMOOTHER)
     assert full.network_only() == Recalibration(network=network, record=full.record)
     with pytest.raises(ValueError, match="the smoother map must have 2 outputs"):
         Recalibration(network=network, smoother=VarianceScaling(factors=(1.0,)))

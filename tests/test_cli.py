@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from fusion.cli import main
-from fusion.dataset import MANIFEST_NAME, read_manifest
-from fusion.trialfile import read_trial
+from fusion.cli.main import main
+from fusion.data.dataset import MANIFEST_NAME, read_manifest
+from fusion.data.trialfile import read_trial
 
 PAPER_NAMES = ["toothpaste", "earbud", "breadboard", "magnet", "deodorant", "spray2", "shampoo", "spray1",
                "pill", "toothbrush"]

@@ -15,29 +15,27 @@ import shutil
 import zlib
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 import torch
 from safetensors.torch import save_file
-
-import pyarrow.parquet as pq
 from scipy import stats
 
-from calibration import Estimate, IsotonicRecalibration, MapKind, Recalibration, VarianceScaling, nees
+from calibration import EstimateSource, IsotonicRecalibration, MapKind, Recalibration, VarianceScaling, nees
 from calibration.metrics import SIGMA_LEVELS
-from calibration.pipeline import Fusion, fit, rows, run_split, smoother_fusion
-from fusion.channels import CHANNELS, N_CHANNELS
-from fusion.cli import main
-from fusion.cli_calibrate import add_parsers
+from fusion.cli.calibrate import add_parsers
+from fusion.cli.main import main
+from fusion.data.channels import CHANNELS, N_CHANNELS
+from fusion.data.sequences import TrialSequence, data_hash, load_sequences
 from fusion.dynamics import PriorParams
 from fusion.ekf import EkfConfig
 from fusion.fused import FusedEstimator, FusionParams, run_fused
-from fusion.learned import (ModelConfig, ModelKind, TrialSequence, build, default_model_path, load, load_sequences,
-                            predict, save)
+from fusion.learned import ModelConfig, ModelKind, build, default_model_path, load, predict, save
 from fusion.learned.checkpoint import FORMAT, META_KEY, VERSION, read_info
-from fusion.learned.data import data_hash
 from fusion.learned.evaluate import Prediction, consistency_reference, recalibrated, score
-from fusion.parallel import Backend
 from fusion.smoother import smooth
+from fusion.studies.calibration import Fusion, fit, rows, run_split, smoother_fusion
+from fusion.studies.parallel import Backend
 
 PARAMS = FusionParams(prior=PriorParams(kappa=40.0, beta=3.0, damping=2.0, kappa_std=10.0, beta_std=1.0,
                                         sigma_alpha=3e-3, sigma_omega=0.2, sigma_kappa_step=0.5, sigma_beta_step=0.1),
@@ -207,7 +205,7 @@ def test_the_smoother_map_undoes_a_known_miscalibration_on_a_fresh_split():
     """Fitted by the pipeline on one split, it must bring a fresh split's coverage to nominal, and its
     intervals must be the true error quantiles (scipy's t and normal), the reported coverages before
     it the true error distribution's."""
-    stand_in = Fusion(Estimate.SMOOTHER, _miscalibrated, raw=False)
+    stand_in = Fusion(EstimateSource.SMOOTHER, _miscalibrated, raw=False)
     recal, _ = fit(_network(), PARAMS, _synthetic("cal"), kind=MapKind.ISOTONIC, fusions=(stand_in,))
     assert recal.ekf is None and isinstance(recal.smoother, IsotonicRecalibration)
     assert recal.record["fusions"] == {"smoother": {}}
@@ -241,7 +239,7 @@ def test_the_smoother_map_undoes_a_known_miscalibration_on_a_fresh_split():
     assert row["mapped-sigma"]["alpha_cov2"] == pytest.approx(want_2sigma, abs=_tol(want_2sigma, n_steps) + 0.01)
 
     # pivot evaluate's scoring with the map: the same coverage off the map's CDF; the Gaussian metrics off σ'
-    preds = list(run.fused[Estimate.SMOOTHER].input_mapped)
+    preds = list(run.fused[EstimateSource.SMOOTHER].input_mapped)
     scored = score(preds, test, estimator="smoother", split="test", output_map=recal.smoother)[0]
     plain = score(preds, test, estimator="smoother", split="test")[0]
     assert scored["recalibration"] == "isotonic" and plain["recalibration"] == "none"
@@ -289,8 +287,8 @@ def test_each_fusions_map_is_the_isotonic_fit_of_that_fusion_fed_the_mapped_sigm
     smoother = fitted([smooth(params, s, recalibrated(p, network)) for s, p in zip(seqs, net)])
     assert (recal.network, recal.ekf, recal.smoother) == (network, ekf, smoother)
     assert recal.record["fusions"] == {"ekf": {}, "smoother": {"lag_s": None, "robust": True}}
-    assert set(run.fused) == {Estimate.EKF, Estimate.SMOOTHER}
-    assert run.fused[Estimate.EKF].raw is not None and run.fused[Estimate.SMOOTHER].raw is None
+    assert set(run.fused) == {EstimateSource.EKF, EstimateSource.SMOOTHER}
+    assert run.fused[EstimateSource.EKF].raw is not None and run.fused[EstimateSource.SMOOTHER].raw is None
     in_workers, _ = fit(model, params, seqs, kind=MapKind.ISOTONIC, fusions=(smoother_fusion(),),
                         backend=Backend(workers=2))
     assert in_workers.smoother == smoother and in_workers.ekf is None
@@ -343,7 +341,7 @@ def test_calibrate_end_to_end_writes_the_model_plots_and_rows(data, calibrated):
     assert model.read_bytes() == before  # the input model is left alone
     _, info = load(out)
     recal = Recalibration.from_json_dict(info.recalibration)
-    assert all(isinstance(recal.output_map(e), IsotonicRecalibration) for e in Estimate)
+    assert all(isinstance(recal.output_map(e), IsotonicRecalibration) for e in EstimateSource)
     assert set(info.recalibration) == {"network", "ekf", "smoother", "record"}
     assert recal.record["data_hash"] == data_hash(data / "cal") and recal.record["n_trials"] == 8
     assert recal.record["consistency_reference"] == "truth" and recal.record["command"].startswith("pivot calibrate")
@@ -434,7 +432,7 @@ def test_calibrate_by_scaling_without_a_test_split(data, tmp_path):
     assert _calibrate("--data", str(data / "cal"), "--out", str(out), "--method", "scaling", "--objects", "pill",
                       "--json", str(js), "--no-progress") == 0
     recal = Recalibration.from_json_dict(read_info(out).recalibration)
-    assert all(isinstance(recal.output_map(e), VarianceScaling) for e in Estimate)
+    assert all(isinstance(recal.output_map(e), VarianceScaling) for e in EstimateSource)
     assert recal.record["objects"] == ["pill"] and recal.record["method"] == "variance_scaling"
     rows = json.loads(js.read_text())["rows"]
     assert {r["split"] for r in rows} == {"calibration"}

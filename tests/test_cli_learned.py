@@ -8,7 +8,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from fusion.cli import main
+from fusion.cli.main import main
 
 DESIGN_KEYS = {"estimator", "object", "split", "n_trials", "alpha_mae_deg_IS", "alpha_mae_deg_DR", "alpha_mae_deg_SS",
                "omega_mae_deg_s_IS", "omega_mae_deg_s_DR", "omega_mae_deg_s_SS", "alpha_cov1", "alpha_cov2",

@@ -11,17 +11,17 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from fusion.cli import main
+from fusion.cli.main import main
 from fusion.control import GripAction, PaperController, PaperControllerParams
 from fusion.control.close_pipeline import ClosePipeline, measure
 from fusion.control.estimators import EstimatorKind, StateEstimate
-from fusion.control.experiment import ControlSetup, control_specs, run_pair, score
 from fusion.control.loop import PolicyKind
 from fusion.control.risk_aware import RestPredictor, RiskAwareController, RiskAwareParams
+from fusion.data.trial import Protocol
 from fusion.dynamics import PivotModel, PriorParams
 from fusion.sim import SimConfig, sampled_trials, select_objects, simulate_trial
 from fusion.sim.tactile import TactileSensorModel
-from fusion.trial import Protocol
+from fusion.studies.control import ControlSetup, control_specs, run_pair, score
 
 PIPELINE = ClosePipeline(dead_time_s=0.5, force_rate_n_s=4.0, close_to_rest_s=0.8)
 # Pure friction from the force ramp: ω̇ = −β·N(t), N = 0 until the dead time, then rising at r.

@@ -10,21 +10,21 @@ import numpy as np
 import pytest
 from conftest import assert_trials_equal, make_trial
 
-from fusion.channels import CHANNELS, N_CHANNELS
-from fusion.dataset import (
+from fusion.data.channels import CHANNELS, N_CHANNELS
+from fusion.data.csv_import import import_csv
+from fusion.data.dataset import (
     MANIFEST_NAME,
     DatasetError,
     ManifestEntry,
-    import_csv,
     iter_trials,
     read_manifest,
     summarize,
     trial_paths,
     write_manifest,
 )
-from fusion.timing import SAMPLE_RATE_HZ
-from fusion.trial import Protocol
-from fusion.trialfile import TrialFileError, read_trial, write_trial
+from fusion.data.timing import SAMPLE_RATE_HZ
+from fusion.data.trial import Protocol
+from fusion.data.trialfile import TrialFileError, read_trial, write_trial
 
 N_LABELS = 7
 

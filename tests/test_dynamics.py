@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from fusion.data.timing import DT_S
 from fusion.dynamics import PivotModel, PivotRecord, PriorParams, identify
-from fusion.timing import DT_S
 
 PARAMS = PriorParams(kappa=60.0, beta=4.0, damping=1.5, kappa_std=10.0, beta_std=1.0, sigma_alpha=1e-3,
                      sigma_omega=0.05, sigma_kappa_step=0.5, sigma_beta_step=0.1)

@@ -9,11 +9,12 @@ import re
 import numpy as np
 import pytest
 
-from fusion.channels import N_CHANNELS
-from fusion.learned import ModelConfig, Outputs, Preset, TrialSequence, preset
+from fusion.data.channels import N_CHANNELS
+from fusion.data.sequences import TrialSequence
+from fusion.learned import ModelConfig, Outputs, Preset, preset
 from fusion.learned.config import ModelKind
 from fusion.learned.evaluate import SECTION_COLUMNS
-from fusion.learned.experiments import PAPER, Experiment, jobs, markdown, run, table
+from fusion.studies.experiments import PAPER, Experiment, jobs, markdown, run, table
 
 OBJECTS = ["earbud", "pill"]
 
@@ -124,7 +125,7 @@ def test_finished_only_tabulates_without_training(tmp_path):
 def test_the_example_sweep_file_reads_into_its_configs():
     from pathlib import Path
 
-    from fusion.learned.sweep import Distribution, SweepConfig
+    from fusion.studies.sweep import Distribution, SweepConfig
 
     config = SweepConfig.from_toml(Path(__file__).parent.parent / "examples" / "sweep.toml", data=Path("d"))
     assert config.name == "lstm-small" and config.data == Path("d") and config.kind is ModelKind.RSE_LSTM
@@ -146,7 +147,7 @@ def test_the_example_sweep_file_reads_into_its_configs():
     ('[sweep]\ndata = "d"\n', "nothing to sweep"),
 ])
 def test_a_bad_sweep_file_is_refused_with_the_reason(tmp_path, text, message):
-    from fusion.learned.sweep import SweepConfig
+    from fusion.studies.sweep import SweepConfig
 
     (tmp_path / "s.toml").write_text(text)
     with pytest.raises(ValueError, match=re.escape(message)):

@@ -7,8 +7,14 @@ import numpy as np
 import pytest
 
 from fusion.dynamics import PivotModel, PriorParams
-from fusion.factors import (dynamics_factor, measurement_factor, offset_factor, prior_factor, torque_factor,
-                            zero_velocity_factor)
+from fusion.factors import (
+    dynamics_factor,
+    measurement_factor,
+    offset_factor,
+    prior_factor,
+    torque_factor,
+    zero_velocity_factor,
+)
 from fusion.smoother import offset_key
 
 PARAMS = PriorParams(kappa=50.0, beta=4.0, damping=2.0, kappa_std=10.0, beta_std=1.0, sigma_alpha=1e-3,

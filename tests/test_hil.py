@@ -15,14 +15,13 @@ from conftest import ManualClock
 
 pytest.importorskip("pymodbus", reason="the HIL path needs the rig extra (pymodbus)")
 
-from fusion import channels  # noqa: E402
-from fusion.cli import main  # noqa: E402
+from fusion.cli.main import main  # noqa: E402
 from fusion.control.close_pipeline import ClosePipeline, default_pipeline_path  # noqa: E402
 from fusion.control.estimators import EstimatorKind  # noqa: E402
-from fusion.control.experiment import ControlSetup, control_specs  # noqa: E402
 from fusion.control.loop import PolicyKind  # noqa: E402
+from fusion.data import channels  # noqa: E402
+from fusion.data.gripper_counts import MAX_COUNT, CountsScale  # noqa: E402
 from fusion.fused import FusionParams  # noqa: E402
-from fusion.gripper_counts import MAX_COUNT, CountsScale  # noqa: E402
 from fusion.hw.hil import HilConfig, arm_at, run_hil_trial  # noqa: E402
 from fusion.hw.papillarray import TactileMessageError, frame_values, sensor_states  # noqa: E402
 from fusion.hw.rig import RigConfig, RigConfigError  # noqa: E402
@@ -30,6 +29,7 @@ from fusion.hw.robotiq_sim import RobotiqSimServer, SimRobotiq, SimRobotiqConfig
 from fusion.learned import default_model_path, load  # noqa: E402
 from fusion.sim.closed_loop import simulate_closed_loop  # noqa: E402
 from fusion.sim.objects import select_objects  # noqa: E402
+from fusion.studies.control import ControlSetup, control_specs  # noqa: E402
 
 EXAMPLE = "examples/rig.toml"
 SHIFT_FRAMES = 3  # how far the rig loop's commands may drift from the simulated loop's (frames)

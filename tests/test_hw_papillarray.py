@@ -18,10 +18,11 @@ pytest.importorskip("rosbags", reason="bag import needs rosbags")
 
 from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
 from rosbags.rosbag2 import Writer as Writer2  # noqa: E402
-from rosbags.typesys import Stores, get_typestore, get_types_from_msg  # noqa: E402
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: E402
 
-from fusion import channels  # noqa: E402
-from fusion.dataset import ManifestEntry, read_manifest, write_manifest  # noqa: E402
+from fusion.data import channels  # noqa: E402
+from fusion.data.dataset import ManifestEntry, read_manifest, write_manifest  # noqa: E402
+from fusion.data.trialfile import read_trial  # noqa: E402
 from fusion.hw.papillarray import (  # noqa: E402
     BagImportError,
     BagTopics,
@@ -31,7 +32,6 @@ from fusion.hw.papillarray import (  # noqa: E402
     import_bag,
     subscribe_ros1,
 )
-from fusion.trialfile import read_trial  # noqa: E402
 
 PILLAR_MSG = """Header header
 int32 id
@@ -279,7 +279,7 @@ def test_live_subscription_explains_that_it_needs_ros():
 
 
 def test_pivot_dataset_import_bag_cli(bag, tmp_path, capsys):
-    from fusion.cli import main
+    from fusion.cli.main import main
 
     assert main(["dataset", "import-bag", str(bag[0]), "--out", str(tmp_path)]) == 0
     assert read_trial(tmp_path / "trial_007.parquet").n_samples > 0

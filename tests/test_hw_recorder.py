@@ -17,11 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fusion.channels import N_CHANNELS
+from fusion.data.channels import N_CHANNELS
+from fusion.data.labels import label_angles
+from fusion.data.trial import Protocol, TrialMeta
+from fusion.data.trialfile import read_trial
 from fusion.hw.recorder import RecordingError, RecordKind, TrialRecorder, read_recording, recover
-from fusion.labels import label_angles
-from fusion.trial import Protocol, TrialMeta
-from fusion.trialfile import read_trial
 
 META = TrialMeta(object_name="pill", protocol=Protocol.ANGLE_GOAL, source="rig", goal_deg=30.0, seed=5,
                  config={"rig": {"gripper": "2F-85"}})
@@ -159,7 +159,7 @@ def test_sigkill_mid_trial_loses_no_written_frame(tmp_path):
     n = recording.of_kind(RecordKind.FRAME).num_rows
     assert n >= reported
     _assert_frames(read_trial(recover(path)), n)
-    from fusion.cli import main  # the same through the command line, to a chosen file
+    from fusion.cli.main import main  # the same through the command line, to a chosen file
 
     assert main(["dataset", "recover", str(path), "--out", str(tmp_path / "again.parquet")]) == 0
     _assert_frames(read_trial(tmp_path / "again.parquet"), n)

@@ -15,12 +15,12 @@ pytest.importorskip("pymodbus", reason="the Robotiq driver needs pymodbus")
 
 from fusion.control.estimators import StateEstimate, StateEstimator  # noqa: E402
 from fusion.control.loop import ControlLoop, PaperPolicy  # noqa: E402
+from fusion.data.trial import Protocol, TrialMeta  # noqa: E402
 from fusion.hw.papillarray import TactileFrame  # noqa: E402
 from fusion.hw.recorder import RecordKind, TrialRecorder, read_recording  # noqa: E402
 from fusion.hw.rig_loop import RigLoop, Watchdog, WatchdogConfig  # noqa: E402
 from fusion.hw.robotiq import FaultCode, RobotiqConfig, RobotiqGripper  # noqa: E402
 from fusion.hw.robotiq_sim import RobotiqSimServer, SimRobotiq, SimRobotiqConfig  # noqa: E402
-from fusion.trial import Protocol, TrialMeta  # noqa: E402
 
 RATE = 60.0
 GOAL = 30.0

@@ -17,6 +17,7 @@ pytest.importorskip("serial", reason="the serial link needs pyserial")
 from pymodbus import FramerType  # noqa: E402
 from pymodbus.client import ModbusTcpClient  # noqa: E402
 
+from fusion.data.gripper_counts import counts_of  # noqa: E402
 from fusion.hw.robotiq import (  # noqa: E402
     ActivationState,
     FaultCode,
@@ -30,8 +31,13 @@ from fusion.hw.robotiq import (  # noqa: E402
     RobotiqGripper,
     RobotiqTimeout,
 )
-from fusion.gripper_counts import counts_of  # noqa: E402
-from fusion.hw.robotiq_sim import CURRENT_COUNTS_PER_N, RobotiqSimServer, SimRobotiq, SimRobotiqConfig, VirtualSerialCable  # noqa: E402
+from fusion.hw.robotiq_sim import (  # noqa: E402
+    CURRENT_COUNTS_PER_N,
+    RobotiqSimServer,
+    SimRobotiq,
+    SimRobotiqConfig,
+    VirtualSerialCable,
+)
 from fusion.sim.gripper import GripperConfig  # noqa: E402
 
 # The bare device, as the manual describes it: moves settle in tens of ms.

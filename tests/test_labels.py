@@ -1,4 +1,4 @@
-"""The paper's label filter (fusion/labels.py) against independent references.
+"""The paper's label filter (fusion/data/labels.py) against independent references.
 
 The Kalman filter is checked against filterpy's ``KalmanFilter`` configured straight from the paper's
 table (supplementary, "Kalman filter parameters"); the rate smoothing against a hand-built
@@ -12,10 +12,10 @@ import pytest
 from filterpy.kalman import KalmanFilter
 from scipy.signal.windows import triang
 
-from fusion.labels import PAPER_LABEL_FILTER, LabelKalman, filter_angle, label_angles, smooth_rate
+from fusion.data.labels import PAPER_LABEL_FILTER, LabelKalman, filter_angle, label_angles, smooth_rate
 
 FS_HZ = 60.0
-# The paper's table, written out here rather than taken from fusion.labels.
+# The paper's table, written out here rather than taken from fusion.data.labels.
 PAPER_A = np.array([[1.0, 1.0 / 60.0], [0.0, 1.0]])
 PAPER_C = np.array([[1.0, 0.0]])
 PAPER_Q = np.array([[3.25e-6, 6.5e-5], [6.5e-5, 1.3e-3]])

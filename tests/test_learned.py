@@ -11,15 +11,26 @@ import torch
 from safetensors.torch import save_file
 from torch import nn
 
-from fusion.channels import CHANNELS, N_CHANNELS
+from fusion.data.channels import CHANNELS, N_CHANNELS
+from fusion.data.sequences import Split, TrialSequence
+from fusion.data.timing import DT_S, IS_SAMPLES, SS_SAMPLES
 from fusion.learned import (
-    CheckpointError, ModelConfig, ModelKind, Outputs, Split, StreamingEstimator, TrainConfig, TrialSequence, build,
-    import_paper, load, predict, save, train,
+    CheckpointError,
+    ModelConfig,
+    ModelKind,
+    Outputs,
+    StreamingEstimator,
+    TrainConfig,
+    build,
+    import_paper,
+    load,
+    predict,
+    save,
+    train,
 )
 from fusion.learned.checkpoint import META_KEY, check_layout, read_info
 from fusion.learned.data import crop_collate, input_statistics
 from fusion.learned.evaluate import section_errors
-from fusion.timing import DT_S, IS_SAMPLES, SS_SAMPLES
 
 
 def tiny(kind: ModelKind, **kw) -> ModelConfig:

@@ -14,10 +14,11 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from fusion.cli import main
-from fusion.learned import Preset, load_sequences
-from fusion.learned.experiments import Experiment, run, run_job
-from fusion.parallel import Backend, JobsFailed
+from fusion.cli.main import main
+from fusion.data.sequences import load_sequences
+from fusion.learned import Preset
+from fusion.studies.experiments import Experiment, run, run_job
+from fusion.studies.parallel import Backend, JobsFailed
 
 GRID = [Experiment.UNSEEN_OBJECTS]  # LSTM and MLP, each holding out pill, then earbud: four jobs
 

@@ -10,14 +10,20 @@ import math
 import numpy as np
 import pytest
 
-from fusion.cli import main
-from fusion.dataset import read_manifest
+from fusion.cli.main import main
+from fusion.data.dataset import read_manifest
+from fusion.data.trialfile import read_trial
 from fusion.sim.objects import ObjectSpec, Shape, load_objects, paper_objects
 from fusion.sim.random_objects import (
-    DEFAULT_RANGES, HELD_OUT_OBJECTS, RandomObjectRanges, object_distance, objects_toml, random_objects,
-    random_objects_report, write_objects_toml,
+    DEFAULT_RANGES,
+    HELD_OUT_OBJECTS,
+    RandomObjectRanges,
+    object_distance,
+    objects_toml,
+    random_objects,
+    random_objects_report,
+    write_objects_toml,
 )
-from fusion.trialfile import read_trial
 
 PAPER = {o.name: o for o in paper_objects()}
 HELD_OUT = [PAPER[n] for n in HELD_OUT_OBJECTS]

@@ -19,18 +19,25 @@ import numpy as np
 import pytest
 from conftest import assert_trials_equal
 
-from fusion.channels import CHANNELS, N_CHANNELS, N_PILLARS, N_SENSORS, global_index, pillar_index
+from fusion.data.channels import CHANNELS, N_CHANNELS, N_PILLARS, N_SENSORS, global_index, pillar_index
+from fusion.data.gripper_counts import MAX_COUNT, MM_PER_COUNT, OPEN_WIDTH_MM, counts_of, width_of
+from fusion.data.timing import DT_S, IS_SAMPLES, SAMPLE_RATE_HZ, SS_SAMPLES
+from fusion.data.trial import Protocol, TrialMeta
+from fusion.data.trialfile import read_trial, write_trial
 from fusion.sim import (
-    SimConfig, collect, experiment_grid, load_objects, paper_grid, paper_objects, sampled_trials,
-    select_objects, simulate_trial,
+    SimConfig,
+    collect,
+    experiment_grid,
+    load_objects,
+    paper_grid,
+    paper_objects,
+    sampled_trials,
+    select_objects,
+    simulate_trial,
 )
-from fusion.gripper_counts import MAX_COUNT, MM_PER_COUNT, OPEN_WIDTH_MM, counts_of, width_of
 from fusion.sim.gripper import RIGID_STIFFNESS_N_PER_MM, GripperConfig, PressModel, SimGripper
 from fusion.sim.objects import G_M_S2, ObjectSpec, Shape
 from fusion.sim.tactile import PILLAR_XY_MM, PITCH_MM, TactileConfig
-from fusion.timing import DT_S, IS_SAMPLES, SAMPLE_RATE_HZ, SS_SAMPLES
-from fusion.trial import Protocol, TrialMeta
-from fusion.trialfile import read_trial, write_trial
 
 RTS, AG = Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL
 NOISE_FREE = SimConfig(tactile=dataclasses.replace(TactileConfig(), white=0.0, tare=0.0, drift_per_sqrt_s=0.0,

@@ -9,18 +9,18 @@ import math
 import numpy as np
 from filterpy.kalman import KalmanFilter, rts_smoother
 
-from fusion.channels import N_CHANNELS, global_index
+from fusion.data.channels import N_CHANNELS, global_index
+from fusion.data.sequences import TrialSequence
+from fusion.data.timing import DT_S
+from fusion.data.trial import Protocol
 from fusion.dynamics import PivotModel, PriorParams
 from fusion.ekf import EkfConfig
 from fusion.fused import FusionParams
-from fusion.learned import TrialSequence
 from fusion.learned.evaluate import Prediction
 from fusion.sim import select_objects, simulate_trial
 from fusion.sim.protocols import TrialSpec
 from fusion.smoother import TrialGraph, solve_batch, solve_fixed_lag
-from fusion.timing import DT_S
 from fusion.torque import TorqueNoise
-from fusion.trial import Protocol
 
 LINEAR = PriorParams(kappa=0.0, beta=0.0, damping=0.8, kappa_std=0, beta_std=0, sigma_alpha=2e-3, sigma_omega=0.05,
                      sigma_kappa_step=0, sigma_beta_step=0, falls_only=False)

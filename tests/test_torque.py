@@ -9,15 +9,16 @@ import math
 import numpy as np
 import pytest
 
-from fusion.ekf import PivotEkf
+from fusion.data.trial import Protocol
 from fusion.dynamics import PivotModel, grip_force
+from fusion.ekf import PivotEkf
 from fusion.fused import FusionParams
 from fusion.learned import load
 from fusion.learned.checkpoint import default_model_path
+from fusion.noise import fit_ratio_noise
 from fusion.sim import select_objects, simulate_trial
 from fusion.sim.protocols import TrialSpec
-from fusion.torque import TorqueNoise, TorqueReference, fit_noise, measured_ratios, pad_torque, torque_ratio
-from fusion.trial import Protocol
+from fusion.torque import TorqueNoise, TorqueReference, measured_ratios, pad_torque, torque_ratio
 
 REFERENCE = 15
 
@@ -81,7 +82,7 @@ def test_noise_fit_recovers_known_parameters():
         alpha, phi0 = np.linspace(0.0, 1.0, n), 0.3
         ratios.append(np.cos(phi0 + alpha) / math.cos(phi0) + b + white)
         alphas.append(alpha), omegas.append(omega), phi0s.append(phi0)
-    got = fit_noise(ratios, alphas, omegas, phi0s)
+    got = fit_ratio_noise(ratios, alphas, omegas, phi0s)
     assert got.sigma_rest == pytest.approx(s0, rel=0.1)
     assert got.sigma_per_rad_s == pytest.approx(s1, rel=0.1)
     # the offset's share is of the speed-dependent σ(ω)², so it reads lower than at rest alone

@@ -12,10 +12,10 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import assert_trials_equal, make_trial
 
-from fusion import channels, trialfile
-from fusion.channels import CHANNELS, N_CHANNELS
-from fusion.trial import SCHEMA_VERSION, Protocol, TrialMeta
-from fusion.trialfile import META_KEY, TrialFileError, atomic_write_bytes, read_trial, write_trial
+from fusion.data import channels, trialfile
+from fusion.data.channels import CHANNELS, N_CHANNELS
+from fusion.data.trial import SCHEMA_VERSION, Protocol, TrialMeta
+from fusion.data.trialfile import META_KEY, TrialFileError, atomic_write_bytes, read_trial, write_trial
 
 
 def _columns(trial) -> dict[str, np.ndarray]:

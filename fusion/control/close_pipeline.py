@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 
+from fusion.data.timing import DT_S
+from fusion.data.trial import Trial
 from fusion.dynamics import grip_force
-from fusion.timing import DT_S
-from fusion.trial import Trial
 
 RISE_THRESHOLD_N = 0.3  # the force has risen once it is this far above its level at the command
 PRE_COMMAND_SAMPLES = 6  # the force level at the command: the median of this many samples before it

@@ -11,6 +11,7 @@ import abc
 import dataclasses
 import enum
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -18,8 +19,8 @@ from fusion.control.close_pipeline import ClosePipeline
 from fusion.control.estimators import StateEstimate, StateEstimator
 from fusion.control.paper_policy import GripAction, PaperController, PaperControllerParams
 from fusion.control.risk_aware import RestPredictor, RiskAwareController, RiskAwareParams
+from fusion.data.gripper_counts import MAX_COUNT
 from fusion.dynamics import PriorParams, grip_force
-from fusion.gripper_counts import MAX_COUNT
 
 FORCE_SMOOTHING = 0.3  # exponential smoothing of the measured grip force for the rest prediction
 
@@ -127,3 +128,7 @@ class ControlLoop:
         if action is GripAction.REOPEN:
             return self._open_counts
         return None
+
+
+# make_loop(phi0_rad as the arm knows it, goal_deg, control start s) → the trial's loop (simulated or rig)
+LoopFactory = Callable[[float, float, float], ControlLoop]

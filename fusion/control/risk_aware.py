@@ -42,8 +42,8 @@ from scipy.stats import norm
 from fusion.control.close_pipeline import ClosePipeline
 from fusion.control.estimators import StateEstimate
 from fusion.control.paper_policy import GripAction
+from fusion.data.timing import DT_S
 from fusion.dynamics import PivotModel, PriorParams
-from fusion.timing import DT_S
 
 ACCEL_WINDOW = 15  # frames over which the acceleration is differenced (0.25 s)
 ACCEL_MODEL_STD = 1.0  # rad/s²: how far the prior's ω̇ may be off at a known state

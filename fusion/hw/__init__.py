@@ -13,7 +13,15 @@
 ROS and ur_rtde are optional and imported only where they are used.
 """
 
-from fusion.hw.papillarray import BagImportError, BagTopics, SensorPairer, TactileFrame, frame_values, import_bag, subscribe_ros1
+from fusion.hw.papillarray import (
+    BagImportError,
+    BagTopics,
+    SensorPairer,
+    TactileFrame,
+    frame_values,
+    import_bag,
+    subscribe_ros1,
+)
 from fusion.hw.recorder import Recording, RecordingError, RecordKind, TrialRecorder, read_recording, recover
 from fusion.hw.rig_loop import RigLoop, RigResult, Watchdog, WatchdogConfig
 from fusion.hw.robotiq import (

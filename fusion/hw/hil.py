@@ -21,17 +21,18 @@ from collections.abc import Callable, Iterator
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from fusion.control.loop import LoopFactory
+from fusion.data.trial import Protocol
 from fusion.hw.papillarray import SensorPairer, TactileFrame, sensor_states
 from fusion.hw.rig import RigPorts, TrialPlan, run_pivot
 from fusion.hw.rig_loop import WatchdogConfig
 from fusion.hw.robotiq import RobotiqConfig, RobotiqGripper
 from fusion.hw.robotiq_sim import RobotiqSimServer, SimRobotiq, SimRobotiqConfig, VirtualSerialCable, settings_for
 from fusion.hw.ur5 import SimArm, TcpPose
-from fusion.sim.closed_loop import ClosedLoopOutcome, LoopFactory, tick_series
+from fusion.sim.closed_loop import ClosedLoopOutcome, tick_series
 from fusion.sim.config import SimConfig
 from fusion.sim.protocols import TrialSpec
 from fusion.sim.realtime import RealtimeWorld
-from fusion.trial import Protocol
 
 TRANSPORTS = ("tcp", "serial")
 WORLD_PERIOD_S = 0.001  # how often the world thread brings the simulation up to the clock

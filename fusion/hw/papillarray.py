@@ -4,7 +4,7 @@ The sensor driver (Contactile's ``papillarray_ros_v2``) publishes one ``SensorSt
 and sample on ``/hub_0/sensor_0`` and ``/hub_0/sensor_1``: global forces and torques, the friction
 estimate, the target grip force, flags, and nine ``PillarState`` (displacements, forces,
 ``in_contact``, slip state). :func:`frame_values` puts the fields the paper's model uses into
-:mod:`fusion.channels` order, by name; the flags and slip states are not channels.
+:mod:`fusion.data.channels` order, by name; the flags and slip states are not channels.
 
 The two sensors publish separately, so a frame is a *pair* of messages: :class:`SensorPairer`
 keeps a short history per sensor and pairs the newest messages that lie within ``max_skew_s`` of
@@ -28,13 +28,21 @@ from typing import Any
 
 import numpy as np
 
-from fusion.channels import GLOBAL_FIELDS, N_CHANNELS, N_PILLARS, N_SENSORS, PILLAR_FIELDS, global_index, pillar_index
-from fusion.dataset import MANIFEST_NAME, TRIAL_SUFFIX, ManifestEntry, read_manifest, write_manifest
-from fusion.labels import label_angles
-from fusion.gripper_counts import width_of
-from fusion.timing import SAMPLE_RATE_HZ
-from fusion.trial import Protocol, Trial, TrialMeta
-from fusion.trialfile import write_trial
+from fusion.data.channels import (
+    GLOBAL_FIELDS,
+    N_CHANNELS,
+    N_PILLARS,
+    N_SENSORS,
+    PILLAR_FIELDS,
+    global_index,
+    pillar_index,
+)
+from fusion.data.dataset import MANIFEST_NAME, TRIAL_SUFFIX, ManifestEntry, read_manifest, write_manifest
+from fusion.data.gripper_counts import width_of
+from fusion.data.labels import label_angles
+from fusion.data.timing import SAMPLE_RATE_HZ
+from fusion.data.trial import Protocol, Trial, TrialMeta
+from fusion.data.trialfile import write_trial
 
 SENSOR_TOPICS = ("/hub_0/sensor_0", "/hub_0/sensor_1")
 SENSOR_STATE_TYPE = "papillarray_ros_v2/msg/SensorState"
@@ -80,7 +88,7 @@ class BagImportError(ValueError):
 
 
 def sensor_values(msg: Any) -> np.ndarray:
-    """One sensor's channels, shape (71,), in :mod:`fusion.channels` order (sensor 0's slots).
+    """One sensor's channels, shape (71,), in :mod:`fusion.data.channels` order (sensor 0's slots).
 
     ``msg`` is any object with the SensorState fields: a rospy message, a message deserialized by
     rosbags, or a stand-in. Pillars are placed by their ``id`` (0..8), each exactly once.
@@ -234,7 +242,7 @@ def import_bag(
 def _read_streams(bag_path: Path, topics: BagTopics) -> dict[str, list[tuple[float, Any]]]:
     """Each wanted topic's (time s, message), in time order."""
     from rosbags.highlevel import AnyReader, AnyReaderError  # noqa: PLC0415 - only imports need rosbags
-    from rosbags.typesys import Stores, get_typestore, get_types_from_msg  # noqa: PLC0415
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: PLC0415
 
     if not bag_path.exists():
         raise BagImportError(f"{bag_path}: no such bag (a ROS1 bag is a .bag file, a ROS2 bag a folder)")

@@ -1,7 +1,7 @@
 """Crash-safe trial recording: every record goes to disk as it happens, and a crashed recording is recovered.
 
 A recording is one Arrow IPC *stream* file (``.arrows``), append-only: the schema first, carrying
-the trial's :class:`~fusion.trial.TrialMeta` as JSON, then one single-row record batch per record,
+the trial's :class:`~fusion.data.trial.TrialMeta` as JSON, then one single-row record batch per record,
 written straight to the file descriptor (no user-space buffer), so a process that dies — even by
 SIGKILL — leaves every record it had written on disk; ``sync_every_s`` bounds what a power loss
 can take by fsync-ing at most that long after a write. Records are of four kinds
@@ -33,10 +33,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from fusion.channels import N_CHANNELS
-from fusion.labels import label_angles
-from fusion.trial import Trial, TrialMeta
-from fusion.trialfile import META_KEY, write_trial
+from fusion.data.channels import N_CHANNELS
+from fusion.data.labels import label_angles
+from fusion.data.trial import Trial, TrialMeta
+from fusion.data.trialfile import META_KEY, write_trial
 
 RECORDING_KEY = b"pivot_fusion_recording"
 RECORDING_VERSION = 1

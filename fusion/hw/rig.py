@@ -18,14 +18,13 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from fusion.control.loop import ControlLoop
-from fusion.gripper_counts import DATASHEET, CountsScale
+from fusion.control.loop import ControlLoop, LoopFactory
+from fusion.data.gripper_counts import DATASHEET, CountsScale
 from fusion.hw.papillarray import SENSOR_TOPICS, SensorPairer, subscribe_ros1
 from fusion.hw.recorder import TrialRecorder
 from fusion.hw.rig_loop import GripperPort, RigLoop, RigResult, TactilePort, WatchdogConfig
 from fusion.hw.robotiq import DEFAULT_BAUDRATE, DEFAULT_DEVICE_ID, RobotiqConfig, RobotiqGripper
 from fusion.hw.ur5 import Arm, UrConfig, UrRtdeArm
-from fusion.sim.closed_loop import LoopFactory
 
 TCP_PREFIX = "tcp://"
 

@@ -22,7 +22,7 @@ from typing import Protocol
 import numpy as np
 
 from fusion.control.loop import ControlLoop
-from fusion.gripper_counts import DATASHEET, CountsScale
+from fusion.data.gripper_counts import DATASHEET, CountsScale
 from fusion.hw.papillarray import TactileFrame
 from fusion.hw.recorder import TrialRecorder
 from fusion.hw.robotiq import GripperFault, GripperStatus

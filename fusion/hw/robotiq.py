@@ -36,7 +36,7 @@ from pymodbus import FramerType, ModbusException
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusIOException
 
-from fusion.gripper_counts import MAX_COUNT, width_of
+from fusion.data.gripper_counts import MAX_COUNT, width_of
 
 OUTPUT_REGISTER = 0x03E8
 INPUT_REGISTER = 0x07D0

@@ -31,6 +31,7 @@ from pymodbus import FramerType
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
+from fusion.data.gripper_counts import MAX_COUNT
 from fusion.hw.robotiq import (
     DEFAULT_DEVICE_ID,
     INPUT_REGISTER,
@@ -44,7 +45,6 @@ from fusion.hw.robotiq import (
     ObjectState,
     describe_fault,
 )
-from fusion.gripper_counts import MAX_COUNT
 from fusion.sim.gripper import GripperConfig, PressModel, SimGripper
 from fusion.sim.realtime import RealtimeWorld
 

@@ -3,14 +3,13 @@ evaluation, checkpoints and streaming inference."""
 
 from fusion.learned.checkpoint import CheckpointError, default_model_path, import_paper, load, save
 from fusion.learned.config import ModelConfig, ModelKind, Outputs, Preset, preset
-from fusion.learned.data import Split, TrialSequence, load_sequences
 from fusion.learned.evaluate import evaluate, predict
 from fusion.learned.models import Estimator, build
 from fusion.learned.streaming import NetworkEstimate, StreamingEstimator
 from fusion.learned.train import TrainConfig, VarianceLoss, train
 
 __all__ = [
-    "CheckpointError", "Estimator", "ModelConfig", "ModelKind", "NetworkEstimate", "Outputs", "Preset", "Split",
-    "StreamingEstimator", "TrainConfig", "TrialSequence", "VarianceLoss", "build", "default_model_path", "evaluate",
-    "import_paper", "load", "load_sequences", "predict", "preset", "save", "train",
+    "CheckpointError", "Estimator", "ModelConfig", "ModelKind", "NetworkEstimate", "Outputs", "Preset",
+    "StreamingEstimator", "TrainConfig", "VarianceLoss", "build", "default_model_path", "evaluate",
+    "import_paper", "load", "predict", "preset", "save", "train",
 ]

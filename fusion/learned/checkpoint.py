@@ -13,16 +13,17 @@ from __future__ import annotations
 import dataclasses
 import json
 import subprocess
+from collections.abc import Sequence
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
-from safetensors import safe_open
 
-from fusion.channels import CHANNELS
+from fusion.data.channels import CHANNELS
+from fusion.data.sequences import Split, TrialSequence, data_hash
 from fusion.learned.config import ModelConfig, ModelKind
 from fusion.learned.models import Estimator, build
 
@@ -48,6 +49,31 @@ class CheckpointInfo:
     training: dict[str, Any]
     fusion: dict[str, Any] | None = None
     recalibration: dict[str, Any] | None = None
+
+    def trained_on(self, directory: Path) -> bool:
+        """Is ``directory`` the data set this model was trained on (same data hash)?"""
+        return self.training.get("data_hash") == data_hash(directory)
+
+    def own_parts(self, directory: Path, seqs: Sequence[TrialSequence],
+                  split: str | None = None) -> tuple[list[TrialSequence], list[TrialSequence], str] | None:
+        """(train, test, split spec) of ``seqs``, the trials of ``directory``: split by ``split`` when
+        given, else by the model's own split when ``directory`` is its training data; None otherwise
+        (the whole of ``directory`` is new to the model). The one place this rule lives."""
+        spec = split if split is not None else self.training.get("split") if self.trained_on(directory) else None
+        if spec is None:
+            return None
+        return (*Split(spec).parts(seqs, seed=self.training.get("seed", 0)), spec)
+
+    def unseen_objects(self) -> tuple[str, ...] | None:
+        """The objects held out of training (an ``object:`` split), or None for any other split."""
+        split = Split(self.training["split"]) if self.training.get("split") else None
+        return split.names if split is not None and split.kind == "object" else None
+
+    def test_part(self, directory: Path, seqs: Sequence[TrialSequence],
+                  split: str | None = None) -> tuple[list[TrialSequence], str]:
+        """(trials to test on, split name): the held-out part of :meth:`own_parts`, else every trial (``all``)."""
+        own = self.own_parts(directory, seqs, split)
+        return (list(seqs), "all") if own is None else (own[1], own[2])
 
 
 def default_model_path() -> Path:

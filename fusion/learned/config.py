@@ -10,7 +10,7 @@ import dataclasses
 import enum
 from typing import Any
 
-from fusion.channels import N_CHANNELS
+from fusion.data.channels import N_CHANNELS
 
 ALPHA_SCALE_DEG = 90.0  # the paper normalises α by 90° and ω by 400 °/s
 OMEGA_SCALE_DEG_S = 400.0

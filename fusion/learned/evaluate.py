@@ -20,10 +20,10 @@ from scipy.stats import chi2, spearmanr
 
 from calibration.metrics import SIGMA_LEVELS
 from calibration.recalibrate import RecalibrationMap
+from fusion.data.sequences import TrialSequence
+from fusion.data.timing import DT_S, Section, section_slices
 from fusion.learned.config import Outputs
-from fusion.learned.data import TrialSequence
 from fusion.learned.models import Estimator
-from fusion.timing import DT_S, Section, section_slices
 
 ALL = "all"
 NEES_BOUND_95 = float(chi2.ppf(0.95, 2))

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import torch
 
-from fusion.channels import N_CHANNELS
+from fusion.data.channels import N_CHANNELS
 from fusion.learned.models import Estimator, State
 
 

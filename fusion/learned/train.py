@@ -17,8 +17,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from fusion.data.sequences import TrialSequence
 from fusion.learned.config import ModelConfig, Outputs
-from fusion.learned.data import TrialSequence, crop_collate, input_statistics, targets
+from fusion.learned.data import crop_collate, input_statistics, targets
 from fusion.learned.models import Estimator, build
 
 

@@ -26,13 +26,20 @@ import numpy as np
 
 from fusion.control.estimators import OracleEstimator
 from fusion.control.loop import ControlLoop, PaperPolicy
+from fusion.data.timing import IS_SAMPLES, SAMPLE_RATE_HZ, SS_SAMPLES
+from fusion.data.trial import Protocol, Trial
 from fusion.sim.closed_loop import ClosedLoopOutcome, simulate_closed_loop
 from fusion.sim.collect import simulate_many
 from fusion.sim.config import SimConfig
 from fusion.sim.objects import ObjectSpec
-from fusion.sim.protocols import EXPERIMENT_APPROACH_DEG, EXPERIMENT_GOALS_DEG, TrialSpec, experiment_grid, paper_grid, sampled_trials
-from fusion.timing import IS_SAMPLES, SAMPLE_RATE_HZ, SS_SAMPLES
-from fusion.trial import Protocol, Trial
+from fusion.sim.protocols import (
+    EXPERIMENT_APPROACH_DEG,
+    EXPERIMENT_GOALS_DEG,
+    TrialSpec,
+    experiment_grid,
+    paper_grid,
+    sampled_trials,
+)
 
 PAPER_PEAK_OMEGA_DEG_S = 750.0
 PAPER_CLOSE_DELAY_S = 0.83

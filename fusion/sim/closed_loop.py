@@ -12,20 +12,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
-from fusion.control.loop import ControlLoop, Tick
+from fusion.control.loop import LoopFactory, Tick
 from fusion.control.paper_policy import GripAction
-from fusion.gripper_counts import MAX_COUNT
+from fusion.data.gripper_counts import MAX_COUNT
+from fusion.data.trial import Protocol
 from fusion.sim.config import SimConfig
 from fusion.sim.episode import SimOutcome, _Episode, _finish
 from fusion.sim.protocols import TrialSpec
-from fusion.trial import Protocol
-
-# make_loop(phi0_rad as the arm knows it, goal_deg, control start s) → the trial's loop
-LoopFactory = Callable[[float, float, float], ControlLoop]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,11 +16,11 @@ from typing import Any
 
 from tqdm import tqdm
 
-from fusion.dataset import MANIFEST_NAME, ManifestEntry, trial_paths, write_manifest
+from fusion.data.dataset import MANIFEST_NAME, ManifestEntry, trial_paths, write_manifest
+from fusion.data.trialfile import write_trial
 from fusion.sim.config import SimConfig
-from fusion.sim.episode import SimOutcome, simulate_trial
+from fusion.sim.episode import simulate_trial
 from fusion.sim.protocols import TrialSpec
-from fusion.trialfile import write_trial
 
 
 @dataclasses.dataclass(frozen=True)

@@ -13,17 +13,17 @@ import math
 import numpy as np
 
 from fusion.control import GripAction, PaperController
-from fusion.labels import LabelKalman, label_angles
+from fusion.data.gripper_counts import MAX_COUNT, counts_of
+from fusion.data.labels import LabelKalman, label_angles
+from fusion.data.timing import DT_S, SAMPLE_RATE_HZ
+from fusion.data.trial import Protocol, Trial, TrialMeta
 from fusion.sim.camera import SideCamera
 from fusion.sim.config import SimConfig
-from fusion.gripper_counts import MAX_COUNT, counts_of
 from fusion.sim.gripper import SimGripper
 from fusion.sim.objects import G_M_S2, ObjectSpec
 from fusion.sim.physics import PivotParams, PivotState, step
 from fusion.sim.protocols import TrialSpec
 from fusion.sim.tactile import ContactRecord, TactileSensorModel
-from fusion.timing import DT_S, SAMPLE_RATE_HZ
-from fusion.trial import Protocol, Trial, TrialMeta
 
 TIME_JITTER_S = 0.0015
 

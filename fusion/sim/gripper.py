@@ -1,6 +1,6 @@
 """The Robotiq 2F-85 as its manual describes it, and the rig's command path in front of it.
 
-Counts as in :mod:`fusion.gripper_counts`. A position command travels the rig's software path
+Counts as in :mod:`fusion.data.gripper_counts`. A position command travels the rig's software path
 (``command_latency_s``: the controller's process, the driver and the bus; zero for a bare device
 on a Modbus line), then the gripper's own controller reacts (``reaction_s``). The jaws move with a
 trapezoidal speed profile at the speed of the rSP setting (the manual: 20–150 mm/s) and press into
@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-from fusion.gripper_counts import MAX_COUNT, counts_of, width_of
+from fusion.data.gripper_counts import MAX_COUNT, counts_of, width_of
 
 RIGID_STIFFNESS_N_PER_MM = 400.0  # the jaws against bottomed-out pads: the fingers' structure and a hard object
 

@@ -12,8 +12,8 @@ import itertools
 
 import numpy as np
 
+from fusion.data.trial import Protocol
 from fusion.sim.objects import ObjectSpec
-from fusion.trial import Protocol
 
 RTS_APPROACH_DEG = (-30.0, -15.0, 0.0, 15.0, 30.0)
 RTS_PERTURB_DEG = (-45.0, 0.0, 15.0, 30.0, 45.0, 60.0)

@@ -30,7 +30,7 @@ from fusion.sim.objects import ObjectSpec, Shape, paper_objects
 
 # The objects the bundled models never saw; the default exclusion set.
 HELD_OUT_OBJECTS = ("toothpaste", "shampoo", "spray1")
-# Gripper opening (fusion.gripper_counts.OPEN_WIDTH_MM) less a margin: what may go across the jaws.
+# Gripper opening (fusion.data.gripper_counts.OPEN_WIDTH_MM) less a margin: what may go across the jaws.
 _MAX_THICKNESS_MM = 80.0
 
 

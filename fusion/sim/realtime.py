@@ -16,11 +16,11 @@ import math
 
 import numpy as np
 
+from fusion.data.timing import DT_S, SAMPLE_RATE_HZ
 from fusion.sim.config import SimConfig
 from fusion.sim.episode import SimOutcome, _Episode, _finish
 from fusion.sim.physics import step
 from fusion.sim.protocols import TrialSpec
-from fusion.timing import DT_S, SAMPLE_RATE_HZ
 
 
 class RealtimeWorld(_Episode):

@@ -21,12 +21,22 @@ import zlib
 import numpy as np
 from scipy.signal import lfilter
 
-from fusion.channels import (
-    GLOBAL_FIELDS, N_CHANNELS, N_PILLARS, N_SENSORS, PER_SENSOR, PILLAR_FIELDS, global_index, pillar_index,
+from fusion.data.channels import (
+    GLOBAL_FIELDS,
+    N_CHANNELS,
+    N_PILLARS,
+    N_SENSORS,
+    PER_SENSOR,
+    PILLAR_FIELDS,
+    global_index,
+    pillar_index,
 )
+from fusion.data.timing import DT_S
 from fusion.sim.gripper import PressModel
 from fusion.sim.objects import ObjectSpec, Shape
-from fusion.timing import DT_S
+
+_G = {f: i for i, f in enumerate(GLOBAL_FIELDS)}  # a sensor's global fields by name
+_P = {f: i for i, f in enumerate(PILLAR_FIELDS)}  # a pillar's fields by name
 
 PITCH_MM = 4.5
 PRESS_TABLE_POINTS = 400
@@ -255,23 +265,25 @@ class TactileStream:
         xy = PILLAR_XY_MM * np.array([-1.0 if mirrored else 1.0, 1.0])
         travel = cfg.pillar_travel_mm
         pillar = np.zeros((n, N_PILLARS, len(PILLAR_FIELDS)))
-        pillar[:, :, 0:2] = np.clip(tangential / cfg.pillar_kt_n_per_mm, -travel, travel)
-        pillar[:, :, 2] = fz / cfg.pillar_kz_n_per_mm
-        pillar[:, :, 3:5] = tangential
-        pillar[:, :, 5] = fz
+        pillar[:, :, [_P["dX"], _P["dY"]]] = np.clip(tangential / cfg.pillar_kt_n_per_mm, -travel, travel)
+        pillar[:, :, _P["dZ"]] = fz / cfg.pillar_kz_n_per_mm
+        pillar[:, :, [_P["fX"], _P["fY"]]] = tangential
+        pillar[:, :, _P["fZ"]] = fz
         pad = np.zeros((n, PER_SENSOR))
         pad[:, len(GLOBAL_FIELDS):] = pillar.reshape(n, -1)
         fx, fy = tangential[:, :, 0], tangential[:, :, 1]
-        pad[:, 0] = fx.sum(axis=1)
-        pad[:, 1] = fy.sum(axis=1)
-        pad[:, 2] = fz.sum(axis=1)
-        pad[:, 3] = fz @ xy[:, 1]
-        pad[:, 4] = -(fz @ xy[:, 0])
-        pad[:, 5] = (xy[None, :, 0] * fy - xy[None, :, 1] * fx).sum(axis=1)
+        pad[:, _G["gfX"]] = fx.sum(axis=1)
+        pad[:, _G["gfY"]] = fy.sum(axis=1)
+        pad[:, _G["gfZ"]] = fz.sum(axis=1)
+        pad[:, _G["gtX"]] = fz @ xy[:, 1]
+        pad[:, _G["gtY"]] = -(fz @ xy[:, 0])
+        pad[:, _G["gtZ"]] = (xy[None, :, 0] * fy - xy[None, :, 1] * fx).sum(axis=1)
         mu_est = self._friction_estimate(s, blend)
-        pad[:, 6] = mu_est
-        load = np.hypot(pad[:, 0], pad[:, 1]) + np.abs(pad[:, 5]) / PITCH_MM  # torque as an edge force
-        pad[:, 7] = np.where(mu_est > 0, cfg.grip_safety_factor * load / np.maximum(mu_est, 1e-3), pad[:, 2])
+        pad[:, _G["friction_est"]] = mu_est
+        # the load the pad carries, its torque as an edge force
+        load = np.hypot(pad[:, _G["gfX"]], pad[:, _G["gfY"]]) + np.abs(pad[:, _G["gtZ"]]) / PITCH_MM
+        pad[:, _G["target_grip_force"]] = np.where(mu_est > 0, cfg.grip_safety_factor * load / np.maximum(mu_est, 1e-3),
+                                                   pad[:, _G["gfZ"]])
         return pad
 
     def _residue(self, s: int, magnitude: np.ndarray, slipping: np.ndarray) -> np.ndarray:

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from fusion.channels import N_CHANNELS
+from fusion.data.channels import N_CHANNELS
 
 SCHEMA_VERSION = 1
 
@@ -66,7 +66,7 @@ class TrialMeta:
 class Trial:
     """A 60 Hz trial of ``n`` samples. Arrays are float64 with shape (n,) unless noted.
 
-    tactile: (n, 142) in the order of :mod:`fusion.channels`.
+    tactile: (n, 142) in the order of :mod:`fusion.data.channels`.
     gripper_pos, gripper_cmd: counts (0 open 85 mm … 255 closed); width_mm: jaw opening, mm.
     alpha_cam_deg: raw camera angle relative to the first frame; alpha_deg/omega_deg_s: labels after
     the paper's label filter; alpha_true_deg/omega_true_deg_s: noise-free truth (simulator only).

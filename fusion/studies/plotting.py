@@ -10,9 +10,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (the backend must be chosen first)
 import numpy as np  # noqa: E402
 
-from fusion import channels  # noqa: E402
-from fusion.timing import Section, section_slices  # noqa: E402
-from fusion.trial import Trial  # noqa: E402
+from fusion.data import channels  # noqa: E402
+from fusion.data.timing import Section, section_slices  # noqa: E402
+from fusion.data.trial import Trial  # noqa: E402
 
 SECTION_COLOURS = {Section.IS: "tab:red", Section.DR: "tab:green", Section.SS: "tab:blue"}
 EVENT_LINES = {"loosen_s": ("loosen", "tab:olive"), "close_cmd_s": ("close command", "tab:red"),

@@ -1,21 +1,23 @@
 """``pivot calibrate``: fit the recalibration maps of a model's network σ̂ and of its fusions'
 outputs (the EKF's and the batch smoother's) on a calibration split, print the calibration before
-and after, and write the recalibrated model. A thin shell over :mod:`calibration.pipeline`;
-registered by :mod:`fusion.cli`. The smoother dominates its time (about a second a trial, twice per
+and after, and write the recalibrated model. A thin shell over :mod:`fusion.studies.calibration`;
+registered by :mod:`fusion.cli.main`. The smoother dominates its time (about a second a trial, twice per
 trial with ``--test``); ``--workers``/``--ray`` spread the fusions' trials.
 
 The calibration data must not be the model's training data: its training part would understate the
 network's errors, and its held-out part is the model's test split (refused, with the reason). The
-results JSON (kind ``calibrate``) holds :func:`calibration.pipeline.rows` for ``split``
+results JSON (kind ``calibrate``) holds :func:`fusion.studies.calibration.rows` for ``split``
 ``calibration`` (in-sample) and, with ``--test``, ``test``.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 from pathlib import Path
 
-from fusion.results import format_table, write_results
+from fusion.cli._args import add_backend_args, backend, one_thread, progress
+from fusion.studies.results import format_table, write_results
 
 METHODS = {"isotonic": "isotonic", "scaling": "variance_scaling"}  # CLI name → calibration.MapKind value
 TABLE_COLUMNS = ["estimator", "stage", "section", "alpha_cov1", "alpha_cov2", "alpha_miscal_area", "alpha_nll",
@@ -24,18 +26,11 @@ TABLE_COLUMNS = ["estimator", "stage", "section", "alpha_cov1", "alpha_cov2", "a
 OUTPUT_LABELS = {"alpha": "α", "omega": "ω"}
 
 
-def _progress(enabled: bool):
-    from tqdm import tqdm
-
-    return lambda items, desc: tqdm(items, desc=desc, unit="trial", leave=False, disable=not enabled)
-
-
 def _calibration_trials(args: argparse.Namespace, info, path):
     """The calibration split: the trials of ``--data`` (of ``--objects``), never the model's training data."""
-    from calibration.pipeline import is_training_data
-    from fusion.learned import load_sequences
+    from fusion.data.sequences import load_sequences
 
-    if is_training_data(info, args.data):
+    if info.trained_on(args.data):
         raise ValueError(
             f"{args.data} is the data {path} was trained on (same data hash). Its training part would understate the "
             f"network's errors (it fitted them) and its held-out part ({info.training.get('split')}) is its test "
@@ -53,32 +48,29 @@ def _calibration_trials(args: argparse.Namespace, info, path):
 
 def _test_trials(args: argparse.Namespace, info):
     """(trials, split) of ``--test``: the model's held-out part on its training data, else all."""
-    from calibration.pipeline import held_out_part
-    from fusion.learned import load_sequences
-    from fusion.learned.data import data_hash
-
+    from fusion.data.sequences import data_hash, load_sequences
     if data_hash(args.test) == data_hash(args.data):
         raise ValueError(f"--test {args.test} is the calibration data; test on trials the maps were not fitted on")
-    return held_out_part(info, args.test, load_sequences(args.test))
+    return info.test_part(args.test, load_sequences(args.test))
 
 
 def _factors(recal) -> str:
-    from calibration import Estimate
+    from calibration import EstimateSource
 
     parts = []
-    for estimate in Estimate:
+    for estimate in EstimateSource:
         m = recal.output_map(estimate)
         if m is not None:
             fa, fw = m.sigma_factors
-            parts.append(f"{'network σ̂' if estimate is Estimate.NETWORK else estimate.value + ' σ'} × "
+            parts.append(f"{'network σ̂' if estimate is EstimateSource.NETWORK else estimate.value + ' σ'} × "
                          f"({fa:.3g}, {fw:.3g})")
     return "; ".join(parts)
 
 
 def _plots(run, *, network_name: str, split: str, out_dir: Path) -> list[Path]:
     """reliability_<estimator>.png: α and ω × all/IS/DR/SS, one curve per stage."""
-    from calibration.pipeline import OUTPUTS, pit_values, variants
     from calibration.plots import reliability_figure
+    from fusion.studies.calibration import OUTPUTS, pit_values, variants
 
     by_estimator: dict[str, dict[str, dict[str, object]]] = {}
     for variant in variants(run, network_name=network_name):
@@ -94,17 +86,15 @@ def _plots(run, *, network_name: str, split: str, out_dir: Path) -> list[Path]:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    import torch
 
-    from calibration import Estimate, MapKind
-    from calibration.pipeline import fit, rows, run_split
-    from fusion.cli_experiment import backend
+    from calibration import EstimateSource, MapKind
+    from fusion.data.sequences import data_hash
     from fusion.fused import FusionParams
     from fusion.learned import default_model_path, load, save
     from fusion.learned.checkpoint import check_layout, git_commit
-    from fusion.learned.data import data_hash
+    from fusion.studies.calibration import fit, rows, run_split
 
-    torch.set_num_threads(1)  # small models: one thread is fastest, and two processes on two cores crawl
+    one_thread()
     kind = MapKind(METHODS[args.method])
     path = args.model or default_model_path()
     model, info = load(path)
@@ -119,14 +109,14 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if info.recalibration is not None:
         print(f"replacing the model's recalibration ({info.recalibration.get('record', {}).get('method', '?')}, "
               f"fitted on {info.recalibration.get('record', {}).get('data_dir', '?')})")
-    progress = _progress(not args.no_progress)
+    bars = functools.partial(progress, enabled=not args.no_progress)
     pool = backend(args)
     network_name = model.config.kind.value
     argv = getattr(args, "argv", None)
     record = {"data_dir": str(args.data), "data_hash": data_hash(args.data), "model": str(path),
               "git_commit": git_commit(), "command": "pivot " + " ".join(argv) if argv else "pivot calibrate"}
     print(f"fitting {args.method} maps on {len(seqs)} calibration trials of {args.data}")
-    recal, cal_run = fit(model, params, seqs, kind=kind, record=record, backend=pool, progress=progress)
+    recal, cal_run = fit(model, params, seqs, kind=kind, record=record, backend=pool, progress=bars)
     print(f"σ factors (α, ω): {_factors(recal)}"
           + (" (isotonic: the equivalent σ; the calibrated forecast is the map's CDF, stage mapped-cdf)"
              if kind is MapKind.ISOTONIC else ""))
@@ -136,7 +126,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     shown, shown_split = cal_run, "calibration"
     if test is not None:
         test_seqs, test_split = test
-        shown = run_split(model, params, recal, test_seqs, backend=pool, progress=progress)
+        shown = run_split(model, params, recal, test_seqs, backend=pool, progress=bars)
         shown_split = "test"
         test_rows = rows(shown, network_name=network_name, split="test")
         result_rows += test_rows
@@ -154,7 +144,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                   "test": None if test is None else str(args.test), "test_split": None if test is None else test[1],
                   "n_test_trials": None if test is None else len(test[0]),
                   **{f"{e.value}_sigma_factors": None if (m := recal.output_map(e)) is None
-                     else [float(f) for f in m.sigma_factors] for e in Estimate},
+                     else [float(f) for f in m.sigma_factors] for e in EstimateSource},
                   "fusions": recal.record.get("fusions", {})}
         write_results(args.json, "calibrate", config, result_rows)
     return 0
@@ -182,7 +172,5 @@ def add_parsers(sub) -> None:
     p.add_argument("--plots", type=Path, help="folder for reliability-diagram PNGs (of --test if given)")
     p.add_argument("--json", type=Path, help="write the rows as results JSON ('-' for stdout)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    from fusion.cli_experiment import add_backend_args
-
     add_backend_args(p, "the EKF's and the smoother's trials")
     p.set_defaults(func=cmd_calibrate)

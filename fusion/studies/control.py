@@ -15,14 +15,14 @@ import numpy as np
 
 from fusion.control.close_pipeline import ClosePipeline
 from fusion.control.estimators import EstimatorKind, make_estimator
-from fusion.control.loop import ControlLoop, PaperPolicy, PolicyKind, RiskAwarePolicy
+from fusion.control.loop import ControlLoop, LoopFactory, PaperPolicy, PolicyKind, RiskAwarePolicy
 from fusion.control.risk_aware import RiskAwareParams
+from fusion.data.trial import Protocol
 from fusion.fused import FusionParams
 from fusion.learned.models import Estimator
-from fusion.sim.closed_loop import ClosedLoopOutcome, LoopFactory, simulate_closed_loop
+from fusion.sim.closed_loop import ClosedLoopOutcome, simulate_closed_loop
 from fusion.sim.objects import ObjectSpec
 from fusion.sim.protocols import TrialSpec
-from fusion.trial import Protocol
 
 APPROACHES_DEG = (-30.0, 0.0, 30.0)
 GOALS_DEG = (30.0, 45.0, 60.0)

@@ -7,7 +7,7 @@ covariance → ``Recalibration.output_map(fusion)``: each fusion's map is fitted
 runs with the network map, and the network map on the raw network (a map the model already carries
 is ignored and replaced). The EKF and the smoother go through the same code (:class:`Fusion`:
 which map, how to run it over a trial); the smoother is offline anyway, so it is run over the
-calibration trials, as many at a time as the :class:`fusion.parallel.Backend` allows. Estimates
+calibration trials, as many at a time as the :class:`fusion.studies.parallel.Backend` allows. Estimates
 are checked against the simulator's noise-free truth where every trial has it, else the labels
 (:func:`fusion.learned.evaluate.consistency_reference`).
 
@@ -22,7 +22,7 @@ The stages compared (:class:`Stage`) for the network and each fusion:
   forecast as ``mapped-sigma`` for variance scaling. Its NLL, CRPS, ENCE and sharpness are NaN
   (:func:`calibration.summarize_pit`).
 
-Imported on its own (``from calibration.pipeline import ...``): it runs the network and the fusions.
+Imported on its own (``from fusion.studies.calibration import ...``): it runs the network and the fusions.
 """
 
 from __future__ import annotations
@@ -31,19 +31,17 @@ import dataclasses
 import enum
 import functools
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from calibration.metrics import by_section, pit, summarize, summarize_pit
-from calibration.recalibrate import FUSIONS, Estimate, MapKind, Recalibration, RecalibrationMap, fit_map
+from calibration.recalibrate import FUSIONS, EstimateSource, MapKind, Recalibration, RecalibrationMap, fit_map
+from fusion.data.sequences import TrialSequence
 from fusion.fused import FusionParams, run_fused
-from fusion.learned.checkpoint import CheckpointInfo
-from fusion.learned.data import Split, TrialSequence, data_hash
 from fusion.learned.evaluate import ALL, Prediction, consistency_reference, predict, recalibrated
 from fusion.learned.models import Estimator
-from fusion.parallel import Backend
+from fusion.studies.parallel import Backend
 
 # (name, unit, mean field, std field) of the two outputs, in the maps' column order
 OUTPUTS = (("alpha", "deg", "alpha_deg", "alpha_std_deg"), ("omega", "deg_s", "omega_deg_s", "omega_std_deg_s"))
@@ -74,7 +72,7 @@ class Fusion:
     it fed the raw σ̂ (stage ``raw``, for reports only); ``settings``: what its map depends on
     beyond the checkpoint's fusion parameters, stored in the record under ``fusions``."""
 
-    estimate: Estimate
+    estimate: EstimateSource
     run: FusionRun
     raw: bool = True
     settings: Mapping[str, Any] = dataclasses.field(default_factory=dict)
@@ -84,7 +82,7 @@ class Fusion:
             raise ValueError(f"a fusion's map is one of {[e.value for e in FUSIONS]}, got {self.estimate.value!r}")
 
 
-EKF = Fusion(Estimate.EKF, run_fused)
+EKF = Fusion(EstimateSource.EKF, run_fused)
 
 
 def smoother_fusion(config: Any = None, *, raw: bool = False) -> Fusion:
@@ -94,7 +92,7 @@ def smoother_fusion(config: Any = None, *, raw: bool = False) -> Fusion:
     from fusion.smoother import SmootherConfig, run_smoothed
 
     config = SmootherConfig() if config is None else config
-    return Fusion(Estimate.SMOOTHER, functools.partial(run_smoothed, config=config), raw=raw,
+    return Fusion(EstimateSource.SMOOTHER, functools.partial(run_smoothed, config=config), raw=raw,
                   settings=config.to_json_dict())
 
 
@@ -119,7 +117,7 @@ class SplitRun:
     seqs: tuple[TrialSequence, ...]
     recalibration: Recalibration
     network: tuple[Prediction, ...]
-    fused: Mapping[Estimate, FusionOutputs] = dataclasses.field(default_factory=dict)
+    fused: Mapping[EstimateSource, FusionOutputs] = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,21 +129,6 @@ class Variant:
     stage: Stage
     preds: tuple[Prediction, ...]
     cdf_map: RecalibrationMap | None = None
-
-
-def is_training_data(info: CheckpointInfo, directory: Path) -> bool:
-    """Is ``directory`` the data set the model was trained on (same data hash)?"""
-    return info.training.get("data_hash") == data_hash(directory)
-
-
-def held_out_part(info: CheckpointInfo, directory: Path,
-                  seqs: Sequence[TrialSequence]) -> tuple[list[TrialSequence], str]:
-    """(trials, split name) to test on: the model's held-out part of its own training data (as
-    ``pivot evaluate`` does), else every trial (``all``)."""
-    if not is_training_data(info, directory):
-        return list(seqs), ALL
-    spec = info.training["split"]
-    return Split(spec).parts(seqs, seed=info.training.get("seed", 0))[1], spec
 
 
 def _references(seqs: Sequence[TrialSequence]) -> tuple[str, list[np.ndarray]]:

@@ -1,8 +1,8 @@
 """``pivot experiment`` (one of the paper's estimation experiments, or ``paper`` for all of them)
-and ``pivot sweep`` (a Ray Tune hyper-parameter sweep); registered by :mod:`fusion.cli`.
+and ``pivot sweep`` (a Ray Tune hyper-parameter sweep); registered by :mod:`fusion.cli.main`.
 
 ``experiment`` (and ``pivot smooth``) run their independent jobs through
-:class:`fusion.parallel.Backend`: in this process by default, in ``--workers K`` local
+:class:`fusion.studies.parallel.Backend`: in this process by default, in ``--workers K`` local
 processes, or as Ray tasks on ``--ray ADDRESS``. ``sweep`` runs on Ray Tune, local or a cluster.
 """
 
@@ -11,40 +11,23 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from fusion.cli import _one_thread, _positive
-from fusion.results import format_table, write_results
+from fusion.cli._args import add_backend_args, backend, one_thread, positive
+from fusion.studies.results import format_table, write_results
 
 PAPER = "paper"  # every experiment of the paper's estimation tables
-
-
-def add_backend_args(p: argparse.ArgumentParser, what: str) -> None:
-    """``--workers`` and ``--ray``: where the command's independent ``what`` run."""
-    p.add_argument("--workers", type=_positive, default=1,
-                   help=f"local processes to run {what} in, torch on one thread each (default: 1, this process)")
-    p.add_argument("--ray", metavar="ADDRESS", help=f"run {what} as Ray tasks on this cluster ('auto', HOST:PORT, "
-                   "ray://HOST:10001, or 'local' to start one here); needs pip install 'pivot-fusion[ray]'")
-
-
-def backend(args: argparse.Namespace):
-    """The :class:`Backend` that ``--workers``/``--ray`` name."""
-    from fusion.parallel import Backend
-
-    if args.ray is not None and args.workers != 1:
-        raise ValueError("give --workers or --ray, not both (Ray places one task per CPU of the cluster)")
-    return Backend(workers=args.workers, ray_address=args.ray)
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from fusion.learned import Preset, load_sequences
-    from fusion.learned.data import data_hash
-    from fusion.learned.experiments import Experiment, jobs, markdown, run, table
-    from fusion.parallel import JobsFailed
+    from fusion.data.sequences import data_hash, load_sequences
+    from fusion.learned import Preset
+    from fusion.studies.experiments import Experiment, jobs, markdown, run, table
+    from fusion.studies.parallel import JobsFailed
 
     experiments = list(Experiment) if args.name == PAPER else [Experiment(args.name)]
     which, pool = Preset(args.preset), backend(args)
-    _one_thread()  # this process trains when it is the only worker: as the workers do, so --workers changes no result
+    one_thread()  # this process trains when it is the only worker: as the workers do, so --workers changes no result
     seqs = load_sequences(args.data)
     names = sorted({s.object_name for s in seqs})
     n_jobs = len({j.name for e in experiments for j in jobs(e, objects=names, repeats=args.repeats)})
@@ -84,11 +67,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from fusion.learned import load_sequences
-    from fusion.learned.data import data_hash
+    from fusion.data.sequences import data_hash, load_sequences
     from fusion.learned.evaluate import SECTION_COLUMNS
-    from fusion.learned.sweep import SweepConfig, sweep
-    from fusion.parallel import JobsFailed
+    from fusion.studies.parallel import JobsFailed
+    from fusion.studies.sweep import SweepConfig, sweep
 
     if args.ray is not None and args.workers != 1:
         raise ValueError("give --workers or --ray, not both (Tune places one trial per CPU of the cluster)")
@@ -108,7 +90,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 def add_parsers(sub) -> None:
     """Register ``experiment`` and ``sweep`` on the top-level parsers."""
-    from fusion.learned.experiments import Experiment
+    from fusion.studies.experiments import Experiment
 
     p = sub.add_parser("experiment", help="the paper's estimation experiments, as its tables",
                        description="Train and evaluate every job of a paper experiment, or of all of them ('paper'), "
@@ -120,8 +102,8 @@ def add_parsers(sub) -> None:
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True, help="results folder (one JSON per job, the tables as .md/.json)")
     p.add_argument("--preset", choices=["small", "paper"], default="small")
-    p.add_argument("--repeats", type=_positive, default=1, help="seeds per job (the paper used 5 on the random split)")
-    p.add_argument("--epochs", type=_positive, help="default: 100 for the paper preset, 60 for small")
+    p.add_argument("--repeats", type=positive, default=1, help="seeds per job (the paper used 5 on the random split)")
+    p.add_argument("--epochs", type=positive, help="default: 100 for the paper preset, 60 for small")
     add_backend_args(p, "the jobs")
     p.add_argument("--json", type=Path, help="also write the rows of every table run as one results JSON ('-' for "
                    "stdout; default for 'paper': OUT/paper.json)")
@@ -137,7 +119,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--config", type=Path, required=True, help="sweep TOML file")
     p.add_argument("--data", type=Path, help="data set folder (default: the file's [sweep] data)")
     p.add_argument("--out", type=Path, required=True, help="results folder: Tune's OUT/NAME and OUT/NAME.json")
-    p.add_argument("--workers", type=_positive, default=1, help="trials at a time on a Ray started here (default: 1)")
+    p.add_argument("--workers", type=positive, default=1, help="trials at a time on a Ray started here (default: 1)")
     p.add_argument("--ray", metavar="ADDRESS", help="run on this Ray cluster instead ('auto', HOST:PORT, "
                                                    "ray://HOST:10001)")
     p.add_argument("--json", type=Path, help="results JSON (default: OUT/NAME.json; '-' for stdout)")

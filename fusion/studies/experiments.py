@@ -6,7 +6,7 @@ finish and a finished job is never rerun, so an interrupted experiment resumes w
 A job is named by what it trains, so experiments that need the same training share its file.
 A row's figures are mean ± std over its jobs (repeated seeds, or the ten held-out objects).
 
-Jobs are independent: :class:`fusion.parallel.Backend` runs them in this process, in local
+Jobs are independent: :class:`fusion.studies.parallel.Backend` runs them in this process, in local
 processes or as Ray tasks on a cluster; this module only writes each result as it arrives.
 """
 
@@ -22,12 +22,13 @@ from typing import Any
 
 import numpy as np
 
+from fusion.data.sequences import Split, TrialSequence
 from fusion.learned.checkpoint import git_commit
 from fusion.learned.config import ModelConfig, ModelKind, Outputs, Preset, preset
-from fusion.learned.data import Split, TrialSequence
 from fusion.learned.evaluate import SECTION_COLUMNS, evaluate
 from fusion.learned.train import TrainConfig, train
-from fusion.parallel import Backend, JobsFailed
+from fusion.studies.parallel import Backend, JobsFailed
+
 
 class Experiment(enum.Enum):
     RANDOM = "random"  # Table "unseen data": outputs both / ω-only / α-only, LSTM and MLP

@@ -1,9 +1,9 @@
 """One Parquet file per trial: write it atomically and deterministically, read it back with checks.
 
 Layout (DESIGN.md, "Data sets and files"): one row per 60 Hz sample; columns ``t_s``, the 142
-tactile channels by name in :data:`fusion.channels.CHANNELS` order, then the series the trial has
-(:meth:`fusion.trial.Trial.series`, ``extra_<name>`` for extra columns), all float64. The
-:class:`~fusion.trial.TrialMeta` is JSON under the schema-metadata key :data:`META_KEY`, so the
+tactile channels by name in :data:`fusion.data.channels.CHANNELS` order, then the series the trial has
+(:meth:`fusion.data.trial.Trial.series`, ``extra_<name>`` for extra columns), all float64. The
+:class:`~fusion.data.trial.TrialMeta` is JSON under the schema-metadata key :data:`META_KEY`, so the
 file alone says where the trial came from.
 """
 
@@ -19,8 +19,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from fusion.channels import CHANNELS, N_CHANNELS
-from fusion.trial import REQUIRED_SERIES, SCHEMA_VERSION, SERIES_COLUMNS, Trial, TrialMeta
+from fusion.data.channels import CHANNELS, N_CHANNELS
+from fusion.data.trial import REQUIRED_SERIES, SCHEMA_VERSION, SERIES_COLUMNS, Trial, TrialMeta
 
 META_KEY = b"pivot_fusion"
 SUPPORTED_SCHEMA_VERSIONS = (SCHEMA_VERSION,)
@@ -75,7 +75,7 @@ def read_trial(path: Path) -> Trial:
     if not path.exists():
         raise TrialFileError(f"{path}: no such trial file; check the path (trial files end in .parquet)")
     if not path.is_file():
-        raise TrialFileError(f"{path}: is not a file; pass one .parquet trial file (use fusion.dataset for folders)")
+        raise TrialFileError(f"{path}: is not a file; pass one .parquet trial file (use fusion.data.dataset for folders)")
     try:
         with pq.ParquetFile(path) as parquet:
             table = parquet.read()
@@ -120,7 +120,7 @@ def _read_meta(path: Path, metadata: dict[bytes, bytes]) -> TrialMeta:
     if raw is None:
         raise TrialFileError(
             f"{path}: has no {META_KEY.decode()!r} metadata, so it was not written by write_trial; "
-            "published-dataset CSVs are imported with fusion.dataset.import_csv"
+            "published-dataset CSVs are imported with fusion.data.csv_import.import_csv"
         )
     try:
         d = json.loads(raw)
@@ -154,7 +154,7 @@ def _check_columns(path: Path, names: list[str]) -> list[str]:
         hint = f"; unrecognised columns: {unknown[:5]}" if unknown else ""
         raise TrialFileError(
             f"{path}: found {found} of the {N_CHANNELS} tactile channels, first missing {missing[0]!r}{hint}; "
-            "channel names and order are in fusion.channels.CHANNELS"
+            "channel names and order are in fusion.data.channels.CHANNELS"
         )
     if unknown:
         raise TrialFileError(

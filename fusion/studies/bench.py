@@ -8,13 +8,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from fusion.channels import N_CHANNELS
+from fusion.data.channels import N_CHANNELS
+from fusion.data.sequences import TrialSequence
+from fusion.data.timing import DT_S
 from fusion.dynamics import grip_force
 from fusion.learned.config import ModelKind, Preset, preset
-from fusion.learned.data import TrialSequence
 from fusion.learned.models import Estimator, build
 from fusion.learned.streaming import StreamingEstimator
-from fusion.timing import DT_S
 from fusion.torque import pad_torque
 
 WARMUP_FRAMES = 20

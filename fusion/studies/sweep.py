@@ -13,11 +13,12 @@ from typing import Any
 
 import numpy as np
 
+from fusion.data.sequences import Split, TrialSequence
 from fusion.learned.config import ModelConfig, ModelKind, Preset, preset
-from fusion.learned.data import Split, TrialSequence
 from fusion.learned.evaluate import SECTION_COLUMNS, evaluate
 from fusion.learned.train import TrainConfig, train
-from fusion.parallel import JobsFailed
+from fusion.studies.parallel import JobsFailed
+
 
 class Distribution(enum.Enum):
     """How a swept parameter takes its values (Ray Tune's search-space primitives)."""

@@ -1,6 +1,6 @@
 """``pivot control`` (``--sim``, ``--hil``, ``--rig``), ``pivot measure-close``, ``pivot rig
 calibrate-width`` and ``pivot bench control``: the closed loop from the command line. Thin shells
-over :mod:`fusion.control` and :mod:`fusion.hw`; registered by :mod:`fusion.cli`."""
+over :mod:`fusion.control` and :mod:`fusion.hw`; registered by :mod:`fusion.cli.main`."""
 
 from __future__ import annotations
 
@@ -9,7 +9,9 @@ import contextlib
 import time
 from pathlib import Path
 
-from fusion.results import format_table, write_results
+from fusion.cli._args import one_thread
+from fusion.cli._args import progress as bars
+from fusion.studies.results import format_table, write_results
 
 SUMMARY_COLUMNS = ["estimator", "policy", "object", "n_trials", "te_deg_mean", "te_deg_std", "fr", "creeps_mean"]
 
@@ -39,16 +41,15 @@ def _floats(text: str) -> list[float]:
 
 def _setup(args: argparse.Namespace):
     """The loops' ingredients: the network and its fusion parameters, the MLP, the close pipeline."""
-    import torch
 
     from fusion.control.close_pipeline import ClosePipeline, default_pipeline_path
-    from fusion.control.experiment import ControlSetup
     from fusion.control.risk_aware import RiskAwareParams
     from fusion.fused import FusionParams
     from fusion.learned import default_model_path, load
     from fusion.learned.checkpoint import default_mlp_path
+    from fusion.studies.control import ControlSetup
 
-    torch.set_num_threads(1)
+    one_thread()
     path = args.model or default_model_path()
     network, info = load(path)
     mlp, _ = load(args.mlp_model or default_mlp_path())
@@ -58,21 +59,15 @@ def _setup(args: argparse.Namespace):
     return ControlSetup(network=network, params=params, mlp=mlp, pipeline=pipeline, risk=risk), info, path
 
 
-def _progress(items, desc: str, enabled: bool = True):
-    from tqdm import tqdm
-
-    return tqdm(list(items), desc=desc, unit="trial", leave=False, disable=not enabled)
-
-
 def _run_pairs(setup, specs, pairs, *, progress: bool, runner=None):
-    from fusion.control.experiment import run_pair, score
     from fusion.sim.closed_loop import simulate_closed_loop
+    from fusion.studies.control import run_pair, score
 
     rows, firsts, outcomes = [], [], {}
     for estimator, policy in pairs:
         name = f"{estimator.value}/{policy.value}"
         runs = run_pair(setup, specs, estimator=estimator, policy=policy, runner=runner or simulate_closed_loop,
-                        progress=lambda s, n=name: _progress(s, n, progress))
+                        progress=lambda s, n=name: bars(s, n, enabled=progress))
         outcomes[name] = runs
         rows += score(runs, estimator=estimator.value, policy=policy.value)
         firsts.append((name, runs[0].outcome.trial, runs[0].goal_deg))
@@ -81,11 +76,11 @@ def _run_pairs(setup, specs, pairs, *, progress: bool, runner=None):
 
 def cmd_control(args: argparse.Namespace) -> int:
     from fusion.control.estimators import EstimatorKind
-    from fusion.control.experiment import control_specs
     from fusion.control.loop import PolicyKind
-    from fusion.plotting import plot_closed_loop
+    from fusion.data.trialfile import write_trial
     from fusion.sim.objects import load_objects, select_objects
-    from fusion.trialfile import write_trial
+    from fusion.studies.control import control_specs
+    from fusion.studies.plotting import plot_closed_loop
 
     estimators, policies = _choices(EstimatorKind, args.estimator), _choices(PolicyKind, args.policy)
     if args.rig:
@@ -149,9 +144,9 @@ def _control_rig(args: argparse.Namespace, estimators, policies) -> int:
     import math
 
     from fusion.control.estimators import EstimatorKind
+    from fusion.data.trial import Protocol, TrialMeta
     from fusion.hw.recorder import TrialRecorder
     from fusion.hw.rig import RigConfig, open_rig, run_pivot
-    from fusion.trial import Protocol, TrialMeta
 
     if len(estimators) != 1 or len(policies) != 1 or len(_floats(args.goal)) != 1:
         raise ValueError("on the rig, give one --estimator, one --policy and one --goal per trial")
@@ -194,7 +189,7 @@ def _control_rig(args: argparse.Namespace, estimators, policies) -> int:
 
 def cmd_rig_calibrate_width(args: argparse.Namespace) -> int:
     """Counts ↔ jaw opening on the rig: move to each position, measure the opening, fit the scale."""
-    from fusion.gripper_counts import CountsScale
+    from fusion.data.gripper_counts import CountsScale
     from fusion.hw.rig import RigConfig
 
     config = RigConfig.load(args.config)
@@ -232,7 +227,7 @@ def cmd_measure_close(args: argparse.Namespace) -> int:
     import json
 
     from fusion.control.close_pipeline import measure
-    from fusion.dataset import iter_trials
+    from fusion.data.dataset import iter_trials
 
     pipeline = measure(iter_trials(args.data))
     print(json.dumps(pipeline.to_json_dict(), indent=2))
@@ -241,17 +236,23 @@ def cmd_measure_close(args: argparse.Namespace) -> int:
 
 
 def _unseen_objects(info, path) -> list[str]:
-    split = info.training.get("split", "")
-    kind, _, names = split.partition(":")
-    if kind != "object":
-        raise ValueError(f"{path} was trained on split {split!r}, not on held-out objects; give the objects the "
-                         "model never saw with --objects")
-    return names.split(",")
+    names = info.unseen_objects()
+    if names is None:
+        raise ValueError(f"{path} was trained on split {info.training.get('split')!r}, not on held-out objects; "
+                         "give the objects the model never saw with --objects")
+    return list(names)
 
 
 def cmd_bench_control(args: argparse.Namespace) -> int:
-    from fusion.control.experiment import APPROACHES_DEG, DEFAULT_PAIRS, GOALS_DEG, PAPER_FINE_TUNED_LSTM, control_specs, with_paper
     from fusion.sim.objects import select_objects
+    from fusion.studies.control import (
+        APPROACHES_DEG,
+        DEFAULT_PAIRS,
+        GOALS_DEG,
+        PAPER_FINE_TUNED_LSTM,
+        control_specs,
+        with_paper,
+    )
 
     setup, info, path = _setup(args)
     names = args.objects.split(",") if args.objects else _unseen_objects(info, path)

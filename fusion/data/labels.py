@@ -14,7 +14,7 @@ import dataclasses
 import numpy as np
 from scipy.signal.windows import triang
 
-from fusion.timing import SAMPLE_RATE_HZ
+from fusion.data.timing import SAMPLE_RATE_HZ
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,0 +1,112 @@
+"""What the command groups share: argument types and flags, the job backend, one-thread inference,
+progress bars, and the model's own held-out part."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def column(text: str) -> int | str:
+    """A CSV column by 0-based position (negative counts from the end) or by header name."""
+    try:
+        return int(text)
+    except ValueError:
+        return text
+
+
+def positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def add_objects(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--objects", default="all", help="'all' or comma-separated names (default: all)")
+    p.add_argument("--object-file", type=Path, help="TOML file of [[object]] tables (see fusion/sim/objects.py)")
+
+
+def add_json(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--json", type=Path, help=f"write the {what} as results JSON ('-' for stdout)")
+
+
+def add_sim_settings(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="change one simulator setting, e.g. --set gripper.close_path_s=0.3 (repeatable; "
+                        "sections: friction, gripper, tactile, camera, protocol; the trials record the whole setting)")
+
+
+def add_run(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seed", type=int, default=0, help="same seed, same result (default: 0)")
+    p.add_argument("--workers", type=positive, default=1, help="processes to simulate with (default: 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def model_kinds():
+    from fusion.learned.config import ModelKind
+
+    return list(ModelKind)
+
+
+def objects(args: argparse.Namespace):
+    from fusion.sim.objects import load_objects, select_objects
+
+    extra = load_objects(args.object_file) if args.object_file else []
+    return select_objects(args.objects, extra=extra)
+
+
+def progress(items, desc: str, *, enabled: bool = True, unit: str = "trial"):
+    """A progress bar over ``items`` (a list), gone when done; ``enabled=False`` (``--no-progress``): none."""
+    from tqdm import tqdm
+
+    return tqdm(list(items), desc=desc, unit=unit, leave=False, disable=not enabled)
+
+
+def held_out(args: argparse.Namespace, info, seqs):
+    """(test trials, split name): ``--split``'s held-out part, the model's own on its training data, else all."""
+    if args.split is None and info.trained_on(args.data):
+        print(f"this is the model's training data: evaluating its held-out part ({info.training.get('split')}, "
+              f"seed {info.training.get('seed', 0)})")
+    return info.test_part(args.data, seqs, args.split)
+
+
+def fusion_params(info, path):
+    from fusion.fused import FusionParams
+
+    if info.fusion is None:
+        raise ValueError(f"{path} has no fusion parameters yet; run `pivot model fit-fusion {path} --data DIR` "
+                         "on its training data")
+    return FusionParams.from_checkpoint(info)
+
+
+def recalibration(info):
+    """The checkpoint's recalibration maps (``pivot calibrate``), or None."""
+    from calibration import Recalibration
+
+    return None if info.recalibration is None else Recalibration.from_json_dict(info.recalibration)
+
+
+def one_thread() -> None:
+    """Inference on these small models is fastest on one thread, and far faster than two
+    threads competing with another process for two cores (seen here: 6 ms vs 1.2 s a trial)."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def add_backend_args(p: argparse.ArgumentParser, what: str) -> None:
+    """``--workers`` and ``--ray``: where the command's independent ``what`` run."""
+    p.add_argument("--workers", type=positive, default=1,
+                   help=f"local processes to run {what} in, torch on one thread each (default: 1, this process)")
+    p.add_argument("--ray", metavar="ADDRESS", help=f"run {what} as Ray tasks on this cluster ('auto', HOST:PORT, "
+                   "ray://HOST:10001, or 'local' to start one here); needs pip install 'pivot-fusion[ray]'")
+
+
+def backend(args: argparse.Namespace):
+    """The :class:`Backend` that ``--workers``/``--ray`` name."""
+    from fusion.studies.parallel import Backend
+
+    if args.ray is not None and args.workers != 1:
+        raise ValueError("give --workers or --ray, not both (Ray places one task per CPU of the cluster)")
+    return Backend(workers=args.workers, ray_address=args.ray)
