@@ -35,7 +35,6 @@ import os
 from pathlib import Path
 
 import numpy as np
-import torch
 from matplotlib.figure import Figure
 
 from calibration import MapKind, Recalibration, pit_histogram
@@ -43,10 +42,11 @@ from calibration.plots import reliability_figure
 from fusion.data.sequences import load_sequences
 from fusion.learned import default_model_path, load
 from fusion.learned.evaluate import consistency_reference
+from fusion.learned.threads import one_thread
 from fusion.studies.calibration import OUTPUTS, Stage, fit, pit_values, rows, run_split, variants
 from fusion.studies.results import format_table
 
-torch.set_num_threads(1)  # small models run fastest on one thread
+one_thread()  # small models run fastest on one thread
 MODEL = Path(os.environ.get("PIVOT_MODEL") or default_model_path())
 CAL_DATA = Path(os.environ.get("PIVOT_CAL_DATA", "sim-cal"))
 TEST_DATA = Path(os.environ.get("PIVOT_TEST_DATA", "sim-1000"))

@@ -39,7 +39,6 @@ import os
 from pathlib import Path
 
 import numpy as np
-import torch
 from matplotlib.figure import Figure
 
 from calibration import MapKind, Recalibration
@@ -50,12 +49,13 @@ from fusion.control.risk_aware import RiskAwareParams
 from fusion.data.sequences import load_sequences
 from fusion.fused import FusionParams
 from fusion.learned import default_model_path, load
+from fusion.learned.threads import one_thread
 from fusion.sim.objects import select_objects
 from fusion.studies.calibration import fit
 from fusion.studies.control import ControlSetup, control_specs, run_pair, score
 from fusion.studies.results import format_table
 
-torch.set_num_threads(1)  # small models run fastest on one thread
+one_thread()  # small models run fastest on one thread
 MODEL = Path(os.environ.get("PIVOT_MODEL") or default_model_path())
 CAL_DATA = Path(os.environ.get("PIVOT_CAL_DATA", "sim-cal"))
 N_TRIALS = int(os.environ.get("PIVOT_NB_TRIALS", "40"))

@@ -37,9 +37,9 @@ SHIFT_FRAMES = 3  # how far the rig loop's commands may drift from the simulated
 
 @pytest.fixture(scope="module")
 def setup() -> ControlSetup:
-    import torch
+    from fusion.learned.threads import one_thread
 
-    torch.set_num_threads(1)  # as the CLI runs inference
+    one_thread()  # as the CLI runs inference
     network, info = load(default_model_path())
     return ControlSetup(network=network, params=FusionParams.from_checkpoint(info), mlp=None,
                         pipeline=ClosePipeline.load(default_pipeline_path()))

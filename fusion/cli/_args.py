@@ -88,11 +88,10 @@ def recalibration(info):
 
 
 def one_thread() -> None:
-    """Inference on these small models is fastest on one thread, and far faster than two
-    threads competing with another process for two cores (seen here: 6 ms vs 1.2 s a trial)."""
-    import torch
+    """This command's torch on one thread (:mod:`fusion.learned.threads` says why)."""
+    from fusion.learned.threads import one_thread
 
-    torch.set_num_threads(1)
+    one_thread()
 
 
 def add_backend_args(p: argparse.ArgumentParser, what: str) -> None:

@@ -68,9 +68,9 @@ _worker_call: Callable[[Any], Any] | None = None
 
 def _init_worker(fn: Callable[..., Any], shared: dict[str, Any]) -> None:
     global _worker_call
-    import torch
+    from fusion.learned.threads import one_thread
 
-    torch.set_num_threads(1)
+    one_thread()
     _worker_call = functools.partial(fn, **shared)
 
 
@@ -101,9 +101,9 @@ def _map_processes(fn, items, *, shared, workers):
 
 
 def _ray_call(fn: Callable[..., Any], shared: dict[str, Any], item: Any) -> Any:
-    import torch
+    from fusion.learned.threads import one_thread
 
-    torch.set_num_threads(1)
+    one_thread()
     return fn(item, **shared)
 
 

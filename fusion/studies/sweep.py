@@ -16,6 +16,7 @@ import numpy as np
 from fusion.data.sequences import Split, TrialSequence
 from fusion.learned.config import ModelConfig, ModelKind, Preset, preset
 from fusion.learned.evaluate import SECTION_COLUMNS, evaluate
+from fusion.learned.threads import one_thread
 from fusion.learned.train import TrainConfig, train
 from fusion.studies.parallel import JobsFailed
 
@@ -138,9 +139,7 @@ class SweepConfig:
 def sweep_trial(params: dict[str, Any], *, seqs: Sequence[TrialSequence], config: SweepConfig) -> dict[str, Any]:
     """One sweep trial (a Ray Tune function trainable): train with ``params``, return the
     validation part's section MAE (the ``all`` row's, in the DESIGN's keys) and the last losses."""
-    import torch
-
-    torch.set_num_threads(1)
+    one_thread()
     fit, validation = config.parts(seqs)
     model_config, train_config = config.configs(params)
     model, history = train(model_config, fit, config=train_config, progress=False)
