@@ -15,7 +15,7 @@ on training trials rather than guessed:
   network's fast information while the slow error is estimated, not averaged away. Measured on
   the bundled model it is more accurate but less consistent than INFLATION (README), hence not
   the default.
-State and internals in rad / rad/s; the API speaks degrees.
+Everything in rad / rad/s: the network's estimate in, the fused :class:`~fusion.estimate.Estimate` out.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
 from fusion.dynamics import PivotModel
+from fusion.estimate import Estimate
 from fusion.torque import TorqueNoise, TorqueReference, torque_ratio
 
 GATE_PROBABILITY = 0.9999
@@ -55,21 +56,6 @@ class EkfConfig:
     zero_velocity_sigma_deg_s: float = 0.5
     hold_samples: int = 15
     torque: TorqueNoise | None = None  # the gravity-torque update's noise (None: not used)
-
-
-@dataclasses.dataclass(frozen=True)
-class FusedEstimate:
-    """α (deg), ω (deg/s), their 2×2 covariance (deg, deg/s units), and the step's NIS (nan if
-    skipped); ``state``/``state_cov``: the prior's whole state [α, ω(, κ, β)] and its covariance
-    in the model's units (rad, rad/s), for a controller that predicts with the prior."""
-
-    alpha_deg: float
-    omega_deg_s: float
-    cov: np.ndarray
-    nis: float
-    gated: bool
-    state: np.ndarray
-    state_cov: np.ndarray
 
 
 class _PriorEkf(ExtendedKalmanFilter):
@@ -117,7 +103,7 @@ class GripMonitor:
 
 
 class PivotEkf:
-    """The filter over one trial. ``step`` takes the network's estimate in degrees."""
+    """The filter over one trial, one :meth:`step` per frame."""
 
     def __init__(self, model: PivotModel, config: EkfConfig, *, phi0_rad: float) -> None:
         self.model, self.config, self.phi0 = model, config, phi0_rad
@@ -144,20 +130,25 @@ class PivotEkf:
         self._hold = GripMonitor(config.hold_samples)
         self._reference = TorqueReference(phi0_rad, config.hold_samples)
         self._first = True
+        # an update of α or ω alone is gated at the same probability as gate_nis is for both
+        self._one_component_gate = float(chi2.ppf(chi2.cdf(config.gate_nis, 2), 1))
 
-    def step(self, *, alpha_deg: float, omega_deg_s: float, alpha_var: float, omega_var: float,
-             normal_n: float, gripper_cmd: float, torque_nmm: float = float("nan")) -> FusedEstimate:
-        """One frame: predict (except on the first), update, constrain. A non-finite network
-        estimate (a dropped frame) makes it a predict-only step. ``torque_nmm``: the pads' torque
-        (:func:`fusion.torque.pad_torque`), for the gravity-torque update when configured."""
+    def step(self, network: Estimate | None, *, normal_n: float, gripper_cmd: float,
+             torque_nmm: float = float("nan")) -> Estimate:
+        """One frame: predict (except on the first), update with the network's estimate of it,
+        constrain. The update uses the components the network measured (finite mean and variance:
+        an α-only network updates α alone); none (``network`` None, a dropped frame) makes it a
+        predict-only step. ``torque_nmm``: the pads' torque (:func:`fusion.torque.pad_torque`), for
+        the gravity-torque update when configured. Returns the prior's whole state [α, ω(, κ, β)]
+        and its covariance, with the step's NIS (NaN if no update) and the network estimate."""
         self.kf.u = np.array([normal_n, self.phi0])
-        z = np.radians([alpha_deg, omega_deg_s])
-        sigma = np.radians(np.sqrt([alpha_var, omega_var]))
-        usable = bool(np.isfinite(z).all() and np.isfinite(sigma).all())
-        if usable:
-            self._sigma = sigma
+        z, var = (np.full(2, np.nan), np.full(2, np.nan)) if network is None else (network.mean[:2], network.cov.diagonal()[:2])
+        sigma = np.sqrt(var)
+        measured = np.isfinite(z) & np.isfinite(sigma)
+        if measured.any():
+            self._sigma = np.where(measured, sigma, np.nan if self._sigma is None else self._sigma)
         if self._bias and self._sigma is not None:
-            self._set_bias_noise(self._sigma)
+            self._set_bias_noise(np.nan_to_num(self._sigma))
         if not self._first:
             self.kf.predict()
         self._first = False
@@ -166,13 +157,14 @@ class PivotEkf:
             r = np.diag((1.0 - np.asarray(self.config.bias_share)) * sigma**2)
         else:
             r = np.diag(sigma**2 * np.asarray(self.config.r_inflation))
-        if usable:
-            y = z - self._h @ self.kf.x.ravel()
-            s = self._h @ self.kf.P @ self._h.T + r
+        if measured.any():
+            h, r, z = self._h[measured], r[np.ix_(measured, measured)], z[measured]
+            y = z - h @ self.kf.x.ravel()
+            s = h @ self.kf.P @ h.T + r
             nis = float(y @ np.linalg.solve(s, y))
-            gated = nis > self.config.gate_nis
+            gated = nis > (self.config.gate_nis if measured.all() else self._one_component_gate)
             if not gated:
-                self._update(z, self._h, r)
+                self._update(z, h, r)
         if self._hold.update(gripper_cmd=gripper_cmd, normal_n=normal_n):
             self._pseudo(1, 0.0, math.radians(self.config.zero_velocity_sigma_deg_s))
         ratio = self._reference.ratio(torque_nmm)
@@ -180,10 +172,8 @@ class PivotEkf:
             self._gravity_torque(ratio, self.config.torque)
         self._constrain()
         n = self.model.n
-        x, p = self.kf.x.ravel()[:n].copy(), self.kf.P[:n, :n].copy()
-        scale = np.degrees(1.0)
-        return FusedEstimate(alpha_deg=x[0] * scale, omega_deg_s=x[1] * scale, cov=p[:2, :2] * scale**2, nis=nis,
-                             gated=gated, state=x, state_cov=p)
+        return Estimate(mean=self.kf.x.ravel()[:n].copy(), cov=self.kf.P[:n, :n].copy(), nis=nis, gated=gated,
+                        joint=True, network=network)
 
     def _gravity_torque(self, ratio: float, noise: TorqueNoise) -> None:
         """The measured torque ratio (:mod:`fusion.torque`) as a measurement of α and the ratio's

@@ -53,6 +53,12 @@ class Estimate:
         return cls(mean=np.array([s.mean[:n] for s in steps]), cov=np.array([s.cov[:n, :n] for s in steps]), nis=nis,
                    gated=np.array([s.gated for s in steps]), joint=steps[0].joint)
 
+    def at(self, t: int) -> Estimate:
+        """Frame ``t`` of a trial estimate."""
+        pick = (lambda v: v if v is None or np.ndim(v) == 0 else v[t])
+        return Estimate(mean=self.mean[t], cov=self.cov[t], nis=pick(self.nis), gated=bool(pick(self.gated)),
+                        joint=self.joint)
+
     @property
     def alpha_deg(self):
         return self.mean[..., 0] * _DEG
@@ -74,12 +80,13 @@ class Estimate:
         """The α–ω cross-covariance (deg·deg/s)."""
         return self.cov[..., 0, 1] * _DEG**2
 
-    def scaled(self, sigma_factors) -> Estimate:
-        """σ of α and ω times f = ``sigma_factors`` (a recalibration map's; None: this estimate):
-        P' = D·P·D with D = diag(f_α, f_ω, 1, ...), so the cross-covariance scales by f_α·f_ω. The one
-        place a σ-map is applied."""
-        if sigma_factors is None:
+    def mapped(self, sigma_map) -> Estimate:
+        """σ of α and ω times f, a recalibration map's ``sigma_factors`` (``sigma_map``: a
+        :class:`calibration.RecalibrationMap`, or None for this estimate as it is): P' = D·P·D with
+        D = diag(f_α, f_ω, 1, ...), so the cross-covariance scales by f_α·f_ω. The one place a σ-map
+        is applied."""
+        if sigma_map is None:
             return self
         d = np.ones(self.mean.shape[-1])
-        d[:2] = np.asarray(sigma_factors, dtype=float)
+        d[:2] = np.asarray(sigma_map.sigma_factors, dtype=float)
         return dataclasses.replace(self, cov=self.cov * d[:, None] * d[None, :])

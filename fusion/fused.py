@@ -20,11 +20,12 @@ from calibration.recalibrate import Recalibration, RecalibrationMap
 from fusion.data.channels import N_CHANNELS
 from fusion.data.sequences import TrialSequence
 from fusion.dynamics import PivotModel, PivotRecord, PriorParams, grip_force, identify
-from fusion.ekf import Correlation, EkfConfig, FusedEstimate, PivotEkf
+from fusion.ekf import Correlation, EkfConfig, PivotEkf
+from fusion.estimate import Estimate
 from fusion.learned.checkpoint import CheckpointInfo
-from fusion.learned.evaluate import Prediction, predict, recalibrated, score
+from fusion.learned.evaluate import score
 from fusion.learned.models import Estimator
-from fusion.learned.streaming import NetworkEstimate, StreamingEstimator
+from fusion.learned.sensor import StreamingSensor, predict
 from fusion.noise import fit_ratio_noise, measure_bias, measure_inflation
 from fusion.torque import TorqueNoise, measured_ratios, pad_torque
 
@@ -114,7 +115,7 @@ def fit_torque_noise(seqs: Sequence[TrialSequence], reference_samples: int) -> T
 
 
 def _choose_noise_scale(params: FusionParams, seqs: Sequence[TrialSequence],
-                        preds: Sequence[Prediction]) -> FusionParams:
+                        preds: Sequence[Estimate]) -> FusionParams:
     torque = params.ekf.torque
     torques = [None] if torque is None else [dataclasses.replace(torque, sigma_per_rad_s=s)
                                              for s in (torque.sigma_per_rad_s, *TORQUE_SPEED_SIGMAS)]
@@ -134,23 +135,18 @@ def _filter(params: FusionParams, phi0_rad: float) -> PivotEkf:
     return PivotEkf(PivotModel(params.prior, augmented=params.augmented), params.ekf, phi0_rad=phi0_rad)
 
 
-def run_fused(params: FusionParams, seq: TrialSequence, net: Prediction) -> Prediction:
-    """The EKF over a logged trial, given the network's raw predictions of it (its batch pass equals
+def run_fused(params: FusionParams, seq: TrialSequence, net: Estimate) -> Estimate:
+    """The EKF over a logged trial, given the network's raw estimate of it (its batch pass equals
     its streaming one, so this is what the online loop would have estimated); σ̂ is mapped by
-    ``params.network_map`` first, as :class:`FusedEstimator` does. The output carries the NIS."""
+    ``params.network_map`` first, as :class:`FusedEstimator` does. Returns the prior's state per frame,
+    with the NIS."""
     if seq.phi0_rad is None or seq.gripper_cmd is None:
         raise ValueError(f"trial {seq.name} lacks φ0 or the gripper command; the EKF needs both")
     ekf = _filter(params, seq.phi0_rad)
-    net = recalibrated(net, params.network_map)
+    net = net.mapped(params.network_map)
     frames = seq.frames.astype(np.float64)
-    out = [ekf.step(alpha_deg=a, omega_deg_s=w, alpha_var=sa**2, omega_var=sw**2, normal_n=n, gripper_cmd=c,
-                    torque_nmm=tq)
-           for a, w, sa, sw, n, c, tq in zip(net.alpha_deg, net.omega_deg_s, net.alpha_std_deg, net.omega_std_deg_s,
-                                             grip_force(frames), seq.gripper_cmd, pad_torque(frames))]
-    cov = np.array([e.cov for e in out])
-    return Prediction(alpha_deg=np.array([e.alpha_deg for e in out]), omega_deg_s=np.array([e.omega_deg_s for e in out]),
-                      alpha_std_deg=np.sqrt(cov[:, 0, 0]), omega_std_deg_s=np.sqrt(cov[:, 1, 1]),
-                      alpha_omega_cov=cov[:, 0, 1], nis=np.array([e.nis for e in out]))
+    return Estimate.stack([ekf.step(net.at(t), normal_n=n, gripper_cmd=c, torque_nmm=tq)
+                           for t, (n, c, tq) in enumerate(zip(grip_force(frames), seq.gripper_cmd, pad_torque(frames)))])
 
 
 class FusedEstimator:
@@ -159,26 +155,20 @@ class FusedEstimator:
     A frame with non-finite values (a dropped or corrupt frame) does not reach the network, whose
     hidden state is kept; the filter makes a predict-only step and the returned network estimate
     is None. With ``params.network_map`` the network's variances are mapped before the filter uses
-    them, and the returned network estimate carries the mapped ones.
+    them, and the returned estimate's ``network`` carries the mapped ones.
     """
 
     def __init__(self, network: Estimator, params: FusionParams, *, phi0_rad: float) -> None:
-        self.network = StreamingEstimator(network)
+        self.network = StreamingSensor(network)
         self.ekf = _filter(params, phi0_rad)
         self._last_force = 0.0
-        self._sigma_factors = None if params.network_map is None else params.network_map.sigma_factors
+        self._sigma_map = params.network_map
 
-    def step(self, frame: np.ndarray, *, gripper_cmd: float) -> tuple[FusedEstimate, NetworkEstimate | None]:
+    def step(self, frame: np.ndarray, *, gripper_cmd: float) -> Estimate:
+        """The fused estimate of this frame; its ``network`` is the (mapped) network estimate it used."""
         frame = np.asarray(frame, dtype=np.float64)
         if frame.shape == (N_CHANNELS,) and not np.isfinite(frame).all():
-            nan = float("nan")
-            fused = self.ekf.step(alpha_deg=nan, omega_deg_s=nan, alpha_var=nan, omega_var=nan,
-                                  normal_n=self._last_force, gripper_cmd=gripper_cmd)
-            return fused, None
-        net = self.network.step(frame)  # refuses a wrong channel count
-        net = net.scaled(self._sigma_factors)
+            return self.ekf.step(None, normal_n=self._last_force, gripper_cmd=gripper_cmd)
+        net = self.network.step(frame).mapped(self._sigma_map)  # refuses a wrong channel count
         self._last_force = float(grip_force(frame))
-        fused = self.ekf.step(alpha_deg=net.alpha_deg, omega_deg_s=net.omega_deg_s, alpha_var=net.alpha_var,
-                              omega_var=net.omega_var, normal_n=self._last_force, gripper_cmd=gripper_cmd,
-                              torque_nmm=float(pad_torque(frame)))
-        return fused, net
+        return self.ekf.step(net, normal_n=self._last_force, gripper_cmd=gripper_cmd, torque_nmm=float(pad_torque(frame)))

@@ -38,6 +38,7 @@ from fusion.data.trial import Trial
 from fusion.data.trialfile import atomic_write_bytes
 from fusion.dynamics import PivotModel, grip_force
 from fusion.ekf import GripMonitor
+from fusion.estimate import Estimate
 from fusion.factors import (
     dynamics_factor,
     measurement_factor,
@@ -47,8 +48,8 @@ from fusion.factors import (
     zero_velocity_factor,
 )
 from fusion.fused import FusionParams
-from fusion.learned.evaluate import Prediction, predict, recalibrated
 from fusion.learned.models import Estimator
+from fusion.learned.sensor import predict
 from fusion.torque import TorqueNoise, measured_ratios
 
 
@@ -71,7 +72,7 @@ class TrialGraph:
     """The factors of one trial, step by step (built once, used by both solvers): ``steps[k]`` the
     factors that step k adds, ``variables[k]`` the (key, initial guess) of the variables it adds."""
 
-    def __init__(self, params: FusionParams, net: Prediction, seq: TrialSequence, *, robust: bool) -> None:
+    def __init__(self, params: FusionParams, net: Estimate, seq: TrialSequence, *, robust: bool) -> None:
         if seq.phi0_rad is None or seq.gripper_cmd is None:
             raise ValueError(f"trial {seq.name} lacks φ0 or the gripper command; the smoother needs both")
         self.model = model = PivotModel(params.prior, augmented=params.augmented)
@@ -89,8 +90,8 @@ class TrialGraph:
                 factors.append(prior_factor(0, model.initial_state(), model.initial_covariance()))
             else:
                 factors.append(dynamics_factor(model, k - 1, k, [force[k - 1], seq.phi0_rad], q))
-            z = np.radians([net.alpha_deg[k], net.omega_deg_s[k]])
-            sigmas = np.radians([net.alpha_std_deg[k], net.omega_std_deg_s[k]]) * np.sqrt(inflation)
+            z = net.mean[k, :2]
+            sigmas = np.sqrt(net.cov[k].diagonal()[:2] * inflation)
             if np.isfinite(z).all() and np.isfinite(sigmas).all():
                 factors.append(measurement_factor(k, z, sigmas, n=model.n, robust=robust))
             if hold.update(gripper_cmd=seq.gripper_cmd[k], normal_n=force[k]):
@@ -147,13 +148,6 @@ def _lm_params() -> gtsam.LevenbergMarquardtParams:
     return params
 
 
-def _prediction(means: np.ndarray, covs: np.ndarray) -> Prediction:
-    scale = math.degrees(1.0)
-    return Prediction(alpha_deg=means[:, 0] * scale, omega_deg_s=means[:, 1] * scale,
-                      alpha_std_deg=np.sqrt(covs[:, 0, 0]) * scale, omega_std_deg_s=np.sqrt(covs[:, 1, 1]) * scale,
-                      alpha_omega_cov=covs[:, 0, 1] * scale**2)
-
-
 def solve_batch(graph: TrialGraph) -> tuple[np.ndarray, np.ndarray]:
     """Every step at once: the states' (means (T, n), marginal covariances (T, n, n))."""
     g, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
@@ -190,23 +184,23 @@ def solve_fixed_lag(graph: TrialGraph, lag_s: float) -> tuple[np.ndarray, np.nda
     return np.array(means), np.array(covs)
 
 
-def smooth(params: FusionParams, seq: TrialSequence, net: Prediction,
-           config: SmootherConfig = SmootherConfig()) -> Prediction:
+def smooth(params: FusionParams, seq: TrialSequence, net: Estimate,
+           config: SmootherConfig = SmootherConfig()) -> Estimate:
     """Smoothed (α, ω) with covariance for a logged trial, given the network's predictions of it."""
     graph = TrialGraph(params, net, seq, robust=config.robust)
     means, covs = solve_batch(graph) if math.isinf(config.lag_s) else solve_fixed_lag(graph, config.lag_s)
-    return _prediction(means, covs)
+    return Estimate(mean=means, cov=covs, joint=True)
 
 
-def run_smoothed(params: FusionParams, seq: TrialSequence, net: Prediction,
-                 config: SmootherConfig = SmootherConfig()) -> Prediction:
+def run_smoothed(params: FusionParams, seq: TrialSequence, net: Estimate,
+                 config: SmootherConfig = SmootherConfig()) -> Estimate:
     """The smoother over a logged trial, given the network's raw predictions of it; σ̂ is mapped
     by ``params.network_map`` first, as :func:`fusion.fused.run_fused` does for the EKF."""
-    return smooth(params, seq, recalibrated(net, params.network_map), config)
+    return smooth(params, seq, net.mapped(params.network_map), config)
 
 
 def smooth_network(seq: TrialSequence, *, model: Estimator, params: FusionParams,
-                   config: SmootherConfig = SmootherConfig()) -> Prediction:
+                   config: SmootherConfig = SmootherConfig()) -> Estimate:
     """The whole offline pipeline for one trial: the network over it, its σ̂ recalibrated by the
     model's map, smoothed with the prior. Module-level so that worker processes and Ray tasks
     can run it (``pivot smooth --workers/--ray``)."""
@@ -231,7 +225,7 @@ def output_map_for(recalibration: Recalibration | None,
 _INTERVAL_OUTPUTS = (("alpha", "deg"), ("omega", "deg_s"))
 
 
-def calibrated_intervals(pred: Prediction, output_map: RecalibrationMap) -> dict[str, np.ndarray]:
+def calibrated_intervals(pred: Estimate, output_map: RecalibrationMap) -> dict[str, np.ndarray]:
     """The smoother output's calibrated central intervals of the probability of a Gaussian's ±1σ
     and ±2σ (68.27 %, 95.45 %) under ``output_map`` (``Recalibration.smoother``), per step:
     ``alpha_cal1_lo_deg``, ``alpha_cal1_hi_deg``, ``alpha_cal2_lo_deg``, …, ``omega_cal2_hi_deg_s``.
@@ -246,7 +240,7 @@ def calibrated_intervals(pred: Prediction, output_map: RecalibrationMap) -> dict
     return columns
 
 
-def write_smoothed(path: Path, trial: Trial, pred: Prediction, *, meta: dict,
+def write_smoothed(path: Path, trial: Trial, pred: Estimate, *, meta: dict,
                    output_map: RecalibrationMap | None = None) -> Path:
     """The smoothed estimate as Parquet: t_s, alpha_deg, omega_deg_s, alpha_var_deg2,
     omega_var_deg2_s2, alpha_omega_cov_deg2_s (deg units; the smoother's own marginal covariance),

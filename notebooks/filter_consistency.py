@@ -42,19 +42,20 @@ import os
 from pathlib import Path
 
 import numpy as np
-import torch
 from matplotlib.figure import Figure
 
 from calibration import EstimateSource, MapKind, Recalibration, by_section, chi2_bounds, nees, share_in_bounds
 from fusion.data.sequences import load_sequences
 from fusion.data.timing import DT_S
+from fusion.estimate import Estimate
 from fusion.fused import FusionParams
 from fusion.learned import default_model_path, load
-from fusion.learned.evaluate import Prediction, consistency_reference, recalibrated
+from fusion.learned.evaluate import consistency_reference
+from fusion.learned.threads import one_thread
 from fusion.studies.calibration import EKF, fit, run_split, smoother_fusion
 from fusion.studies.results import format_table
 
-torch.set_num_threads(1)  # small models run fastest on one thread
+one_thread()  # small models run fastest on one thread
 MODEL = Path(os.environ.get("PIVOT_MODEL") or default_model_path())
 CAL_DATA = Path(os.environ.get("PIVOT_CAL_DATA", "sim-cal"))
 TEST_DATA = Path(os.environ.get("PIVOT_TEST_DATA", "sim-1000"))
@@ -77,13 +78,13 @@ else:
 ekf = run_split(model, params, recal, test, fusions=(EKF,)).fused[EstimateSource.EKF]
 smoothed = test[:N_SMOOTHED]
 smoother = run_split(model, params, recal, smoothed, fusions=(smoother_fusion(raw=True),)).fused[EstimateSource.SMOOTHER]
-estimates: dict[str, tuple[list, list[Prediction]]] = {}
+estimates: dict[str, tuple[list, list[Estimate]]] = {}
 for name, seqs, outputs, estimate in (("EKF", test, ekf, EstimateSource.EKF),
                                       ("smoother", smoothed, smoother, EstimateSource.SMOOTHER)):
     estimates[f"{name} raw"] = (seqs, list(outputs.raw))
     estimates[f"{name} input-mapped"] = (seqs, list(outputs.input_mapped))
     if recal.output_map(estimate) is not None:
-        estimates[f"{name} mapped-sigma"] = (seqs, [recalibrated(p, recal.output_map(estimate))
+        estimates[f"{name} mapped-sigma"] = (seqs, [p.mapped(recal.output_map(estimate))
                                                     for p in outputs.input_mapped])
 print(f"{len(test)} test trials of {TEST_DATA} ({test_split}), {len(smoothed)} of them smoothed")
 

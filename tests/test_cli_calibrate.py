@@ -29,10 +29,11 @@ from fusion.data.channels import CHANNELS, N_CHANNELS
 from fusion.data.sequences import TrialSequence, data_hash, load_sequences
 from fusion.dynamics import PriorParams
 from fusion.ekf import EkfConfig
+from fusion.estimate import Estimate
 from fusion.fused import FusedEstimator, FusionParams, run_fused
 from fusion.learned import ModelConfig, ModelKind, build, default_model_path, load, predict, save
 from fusion.learned.checkpoint import FORMAT, META_KEY, VERSION, read_info
-from fusion.learned.evaluate import Prediction, consistency_reference, recalibrated, score
+from fusion.learned.evaluate import consistency_reference, score
 from fusion.smoother import smooth
 from fusion.studies.calibration import Fusion, fit, rows, run_split, smoother_fusion
 from fusion.studies.parallel import Backend
@@ -111,10 +112,12 @@ def test_a_scaling_map_is_the_ekf_on_scaled_sigmas_and_on_r_scaled_by_the_square
     seq = _sequence()
     net = predict(_network(), seq)
     mapped = run_fused(_with_map(PARAMS, VarianceScaling(factors=FACTORS)), seq, net)
-    fed_scaled = run_fused(PARAMS, seq, dataclasses.replace(net, alpha_std_deg=net.alpha_std_deg * FACTORS[0],
-                                                           omega_std_deg_s=net.omega_std_deg_s * FACTORS[1]))
+    scaled = Estimate.from_degrees(alpha_deg=net.alpha_deg, omega_deg_s=net.omega_deg_s,
+                                   alpha_std_deg=net.alpha_std_deg * FACTORS[0], omega_std_deg_s=net.omega_std_deg_s * FACTORS[1])
+    fed_scaled = run_fused(PARAMS, seq, scaled)
     for field in ("alpha_deg", "omega_deg_s", "alpha_std_deg", "omega_std_deg_s", "alpha_omega_cov", "nis"):
-        np.testing.assert_array_equal(getattr(mapped, field), getattr(fed_scaled, field), err_msg=field)
+        np.testing.assert_allclose(getattr(mapped, field), getattr(fed_scaled, field), rtol=1e-9, atol=1e-12,
+                                   err_msg=field)
     inflation = tuple(r * f**2 for r, f in zip(PARAMS.ekf.r_inflation, FACTORS))
     inflated = dataclasses.replace(PARAMS, ekf=dataclasses.replace(PARAMS.ekf, r_inflation=inflation))
     r_scaled = run_fused(inflated, seq, net)
@@ -143,19 +146,19 @@ def test_the_online_estimator_applies_the_map_as_the_logged_run_does():
     logged = run_fused(params, seq, predict(network, seq))
     online, plain = FusedEstimator(network, params, phi0_rad=0.1), FusedEstimator(network, PARAMS, phi0_rad=0.1)
     steps = [online.step(f, gripper_cmd=c) for f, c in zip(seq.frames, seq.gripper_cmd)]
-    raw = [plain.step(f, gripper_cmd=c)[1] for f, c in zip(seq.frames, seq.gripper_cmd)]
-    np.testing.assert_allclose([s.alpha_deg for s, _ in steps], logged.alpha_deg, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose([math.sqrt(s.cov[1, 1]) for s, _ in steps], logged.omega_std_deg_s, rtol=1e-4)
+    raw = [plain.step(f, gripper_cmd=c).network for f, c in zip(seq.frames, seq.gripper_cmd)]
+    np.testing.assert_allclose([s.alpha_deg for s in steps], logged.alpha_deg, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose([s.omega_std_deg_s for s in steps], logged.omega_std_deg_s, rtol=1e-4)
     # the network estimate it returns carries the mapped variances
-    for field, factor in (("alpha_var", FACTORS[0]), ("omega_var", FACTORS[1])):
-        np.testing.assert_allclose([getattr(n, field) for _, n in steps], [getattr(r, field) * factor**2 for r in raw],
+    for field, factor in (("alpha_std_deg", FACTORS[0]), ("omega_std_deg_s", FACTORS[1])):
+        np.testing.assert_allclose([getattr(s.network, field) for s in steps], [getattr(r, field) * factor for r in raw],
                                    rtol=1e-12)
 
 
-def test_recalibrated_prediction_is_diag_f_times_p_times_diag_f():
+def test_a_mapped_estimate_is_diag_f_times_p_times_diag_f():
     seq = _sequence()
     fused = run_fused(PARAMS, seq, predict(_network(), seq))
-    out = recalibrated(fused, VarianceScaling(factors=FACTORS))
+    out = fused.mapped(VarianceScaling(factors=FACTORS))
     d = np.diag(FACTORS)
     for k in (0, 40, 79):
         p = np.array([[fused.alpha_std_deg[k] ** 2, fused.alpha_omega_cov[k]],
@@ -164,7 +167,7 @@ def test_recalibrated_prediction_is_diag_f_times_p_times_diag_f():
         got = np.array([[out.alpha_std_deg[k] ** 2, out.alpha_omega_cov[k]],
                         [out.alpha_omega_cov[k], out.omega_std_deg_s[k] ** 2]])
         np.testing.assert_allclose(got, want, rtol=1e-12)
-    assert recalibrated(fused, None) is fused
+    assert fused.mapped(None) is fused
 
 
 # --- the fusions' output maps ---------------------------------------------------------------
@@ -173,15 +176,15 @@ TRUE_SCALE = (2.5, 0.4)  # a stand-in fusion's error spread over its reported σ
 T_DOF = 4
 
 
-def _miscalibrated(params: FusionParams, seq: TrialSequence, net: Prediction) -> Prediction:
+def _miscalibrated(params: FusionParams, seq: TrialSequence, net: Estimate) -> Estimate:
     """A stand-in fusion with a known miscalibration, whatever it is fed: heteroscedastic reported σ,
     errors 2.5·σ·t₄ in α (over-confident, heavy tails) and 0.4·σ·N(0, 1) in ω (over-cautious)."""
     rng = np.random.default_rng(zlib.crc32(seq.name.encode()))
     n = len(seq.alpha_deg)
     sa, sw = rng.lognormal(0.0, 0.4, n), rng.lognormal(1.0, 0.4, n)
-    return Prediction(alpha_deg=seq.alpha_true_deg + TRUE_SCALE[0] * sa * rng.standard_t(T_DOF, n),
-                      omega_deg_s=seq.omega_true_deg_s + TRUE_SCALE[1] * sw * rng.standard_normal(n),
-                      alpha_std_deg=sa, omega_std_deg_s=sw, alpha_omega_cov=np.zeros(n))
+    return Estimate.from_degrees(alpha_deg=seq.alpha_true_deg + TRUE_SCALE[0] * sa * rng.standard_t(T_DOF, n),
+                                 omega_deg_s=seq.omega_true_deg_s + TRUE_SCALE[1] * sw * rng.standard_normal(n),
+                                 alpha_std_deg=sa, omega_std_deg_s=sw, alpha_omega_cov=np.zeros(n))
 
 
 def _synthetic(split: str, *, n_trials: int = 40, n: int = 500) -> list[TrialSequence]:
@@ -284,7 +287,7 @@ def test_each_fusions_map_is_the_isotonic_fit_of_that_fusion_fed_the_mapped_sigm
     net = [predict(model, s) for s in seqs]
     network = fitted(net)
     ekf = fitted([run_fused(_with_map(params, network), s, p) for s, p in zip(seqs, net)])
-    smoother = fitted([smooth(params, s, recalibrated(p, network)) for s, p in zip(seqs, net)])
+    smoother = fitted([smooth(params, s, p.mapped(network)) for s, p in zip(seqs, net)])
     assert (recal.network, recal.ekf, recal.smoother) == (network, ekf, smoother)
     assert recal.record["fusions"] == {"ekf": {}, "smoother": {"lag_s": None, "robust": True}}
     assert set(run.fused) == {EstimateSource.EKF, EstimateSource.SMOOTHER}

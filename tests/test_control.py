@@ -14,11 +14,12 @@ from scipy.stats import norm
 from fusion.cli.main import main
 from fusion.control import GripAction, PaperController, PaperControllerParams
 from fusion.control.close_pipeline import ClosePipeline, measure
-from fusion.control.estimators import EstimatorKind, StateEstimate
+from fusion.control.estimators import EstimatorKind
 from fusion.control.loop import PolicyKind
 from fusion.control.risk_aware import RestPredictor, RiskAwareController, RiskAwareParams
 from fusion.data.trial import Protocol
 from fusion.dynamics import PivotModel, PriorParams
+from fusion.estimate import Estimate
 from fusion.sim import SimConfig, sampled_trials, select_objects, simulate_trial
 from fusion.sim.tactile import TactileSensorModel
 from fusion.studies.control import ControlSetup, control_specs, run_pair, score
@@ -54,10 +55,10 @@ def _ramp_rest(alpha0: float, omega0: float) -> tuple[float, float]:
     return alpha0 + omega0 * PIPELINE.dead_time_s + 2.0 / 3.0 * omega0 * tau, PIPELINE.dead_time_s + tau
 
 
-def _estimate(alpha_deg: float, omega_deg_s: float, *, sd_alpha_deg: float, sd_omega_deg_s: float) -> StateEstimate:
+def _estimate(alpha_deg: float, omega_deg_s: float, *, sd_alpha_deg: float, sd_omega_deg_s: float) -> Estimate:
     state = np.array([math.radians(alpha_deg), math.radians(omega_deg_s), RAMP_ONLY.kappa, RAMP_ONLY.beta])
     cov = np.diag([math.radians(sd_alpha_deg) ** 2, math.radians(sd_omega_deg_s) ** 2, 1e-18, 1e-18])
-    return StateEstimate(state=state, cov=cov)
+    return Estimate(mean=state, cov=cov)
 
 
 def test_rest_prediction_against_the_closed_form():
@@ -184,14 +185,13 @@ def test_measuring_needs_closed_trials():
 
 @pytest.fixture(scope="module")
 def setup():
-    import torch
-
     from fusion.control.close_pipeline import default_pipeline_path
     from fusion.fused import FusionParams
     from fusion.learned import default_model_path, load
     from fusion.learned.checkpoint import default_mlp_path
+    from fusion.learned.threads import one_thread
 
-    torch.set_num_threads(1)
+    one_thread()
     network, info = load(default_model_path())
     mlp, _ = load(default_mlp_path())
     return ControlSetup(network=network, params=FusionParams.from_json_dict(info.fusion), mlp=mlp,

@@ -15,6 +15,7 @@ from fusion.data.channels import N_CHANNELS
 from fusion.data.sequences import TrialSequence
 from fusion.dynamics import PivotModel, PriorParams
 from fusion.ekf import Correlation, EkfConfig, GripMonitor, PivotEkf
+from fusion.estimate import Estimate
 from fusion.fused import FusedEstimator, FusionParams, run_fused
 from fusion.learned import ModelConfig, ModelKind, build, predict
 from fusion.noise import measure_bias, measure_inflation
@@ -22,6 +23,12 @@ from fusion.noise import measure_bias, measure_inflation
 LINEAR = PriorParams(kappa=0.0, beta=0.0, damping=0.8, kappa_std=0, beta_std=0, sigma_alpha=2e-3, sigma_omega=0.05,
                      sigma_kappa_step=0, sigma_beta_step=0, falls_only=False)
 NO_GATE = EkfConfig(gate_nis=1e12)
+
+
+def _net(alpha_deg: float, omega_deg_s: float, alpha_var: float, omega_var: float) -> Estimate:
+    """A network estimate from degrees and variances in deg², (deg/s)²."""
+    return Estimate.from_degrees(alpha_deg=alpha_deg, omega_deg_s=omega_deg_s, alpha_std_deg=math.sqrt(alpha_var),
+                                 omega_std_deg_s=math.sqrt(omega_var))
 
 
 def _measurements(n: int, seed: int = 0):
@@ -43,25 +50,44 @@ def test_ekf_equals_filterpy_kalman_filter_on_a_linear_model():
     kf.F, kf.H, kf.Q = a, np.eye(2), model.process_noise()
     kf.x, kf.P = np.zeros((2, 1)), model.initial_covariance()
     for k in range(len(alpha)):
-        got = ekf.step(alpha_deg=math.degrees(alpha[k]), omega_deg_s=math.degrees(omega[k]),
-                       alpha_var=math.degrees(math.sqrt(var[k, 0])) ** 2, omega_var=math.degrees(math.sqrt(var[k, 1])) ** 2,
+        got = ekf.step(Estimate(mean=np.array([alpha[k], omega[k]]), cov=np.diag(var[k])),
                        normal_n=1.0, gripper_cmd=100.0 - k)  # the grip only opens: no zero-velocity updates
         if k:
             kf.predict()
         kf.update(np.array([[alpha[k]], [omega[k]]]), R=np.diag(var[k]))
-        np.testing.assert_allclose(math.radians(got.alpha_deg), kf.x[0, 0], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(math.radians(got.omega_deg_s), kf.x[1, 0], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(np.radians(np.radians(got.cov)), kf.P, rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(got.mean, kf.x.ravel(), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(got.cov, kf.P, rtol=1e-6, atol=1e-12)
+
+
+def test_an_estimate_without_omega_variance_is_a_one_row_update_as_filterpy_makes_it():
+    """An α-only network's estimate (ω variance NaN, ω a finite difference) updates α alone; its ω
+    value never enters, however wrong."""
+    model = PivotModel(LINEAR)
+    ekf = PivotEkf(model, NO_GATE, phi0_rad=0.0)
+    _, a = model.step_jacobian(np.zeros(2), [0.0, 0.0])
+    kf = KalmanFilter(dim_x=2, dim_z=1)
+    kf.F, kf.H, kf.Q = a, np.array([[1.0, 0.0]]), model.process_noise()
+    kf.x, kf.P = np.zeros((2, 1)), model.initial_covariance()
+    alpha, omega, var = _measurements(100, seed=2)
+    for k in range(len(alpha)):
+        net = Estimate(mean=np.array([alpha[k], 50.0 * omega[k]]), cov=np.diag([var[k, 0], np.nan]))
+        got = ekf.step(net, normal_n=1.0, gripper_cmd=100.0 - k)
+        if k:
+            kf.predict()
+        kf.update(np.array([[alpha[k]]]), R=np.array([[var[k, 0]]]))
+        np.testing.assert_allclose(got.mean, kf.x.ravel(), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(got.cov, kf.P, rtol=1e-6, atol=1e-12)
+        assert math.isfinite(got.nis)
 
 
 def test_gating_rejects_an_outlier_and_a_dropped_frame_only_predicts():
     model = PivotModel(LINEAR)
     ekf = PivotEkf(model, EkfConfig(), phi0_rad=0.0)
     for k in range(30):
-        est = ekf.step(alpha_deg=0.0, omega_deg_s=0.0, alpha_var=0.01, omega_var=1.0, normal_n=1, gripper_cmd=50 - k)
-    outlier = ekf.step(alpha_deg=90.0, omega_deg_s=0.0, alpha_var=0.01, omega_var=1.0, normal_n=1, gripper_cmd=10)
+        est = ekf.step(_net(0.0, 0.0, 0.01, 1.0), normal_n=1, gripper_cmd=50 - k)
+    outlier = ekf.step(_net(90.0, 0.0, 0.01, 1.0), normal_n=1, gripper_cmd=10)
     assert outlier.gated and abs(outlier.alpha_deg) < 1.0
-    dropped = ekf.step(alpha_deg=float("nan"), omega_deg_s=0.0, alpha_var=0.01, omega_var=1.0, normal_n=1, gripper_cmd=9)
+    dropped = ekf.step(None, normal_n=1, gripper_cmd=9)
     assert math.isnan(dropped.nis) and not dropped.gated
     assert dropped.cov[0, 0] > est.cov[0, 0]  # predict-only: the covariance grows
 
@@ -70,7 +96,7 @@ def test_constraints_keep_the_object_falling_and_in_range():
     model = PivotModel(LINEAR)
     ekf = PivotEkf(model, NO_GATE, phi0_rad=0.0)
     for k in range(60):
-        est = ekf.step(alpha_deg=-5.0, omega_deg_s=-30.0, alpha_var=1.0, omega_var=25.0, normal_n=1, gripper_cmd=-k)
+        est = ekf.step(_net(-5.0, -30.0, 1.0, 25.0), normal_n=1, gripper_cmd=-k)
     assert est.omega_deg_s > -2.0 and est.alpha_deg > -0.5
 
 
@@ -85,22 +111,22 @@ def test_a_slide_the_prior_says_friction_holds_still_reaches_omega_and_the_gains
     omega = 0.2  # rad/s, while the prior's own gains say the object is held (κ − β·N < 0)
     for k in range(60):
         x, p = ekf.kf.x.ravel().copy(), ekf.kf.P.copy()
-        est = ekf.step(alpha_deg=math.degrees(omega * k / 60), omega_deg_s=math.degrees(omega), alpha_var=0.25,
-                       omega_var=4.0, normal_n=1.0, gripper_cmd=100.0 - k)
+        est = ekf.step(_net(math.degrees(omega * k / 60), math.degrees(omega), 0.25, 4.0), normal_n=1.0,
+                       gripper_cmd=100.0 - k)
         if k == 1:
             u, h = [1.0, 0.0], 1e-6
             f = np.column_stack([(free.step(x + h * e, u) - free.step(x - h * e, u)) / (2 * h) for e in np.eye(4)])
             np.testing.assert_allclose(ekf.kf.P_prior, f @ p @ f.T + model.process_noise(), rtol=1e-5, atol=1e-12)
     assert est.omega_deg_s > 0.5 * math.degrees(omega)
-    assert est.state[3] < holding.beta - holding.beta_std  # the slide says friction is weaker than the prior's
+    assert est.mean[3] < holding.beta - holding.beta_std  # the slide says friction is weaker than the prior's
 
 
 def test_zero_velocity_update_while_the_grip_holds():
     model = PivotModel(LINEAR)
     held, loose = (PivotEkf(model, NO_GATE, phi0_rad=0.0) for _ in range(2))
     for k in range(40):
-        a = held.step(alpha_deg=0, omega_deg_s=10.0, alpha_var=1, omega_var=400, normal_n=5, gripper_cmd=200)
-        b = loose.step(alpha_deg=0, omega_deg_s=10.0, alpha_var=1, omega_var=400, normal_n=5, gripper_cmd=200 - k)
+        a = held.step(_net(0, 10.0, 1, 400), normal_n=5, gripper_cmd=200)
+        b = loose.step(_net(0, 10.0, 1, 400), normal_n=5, gripper_cmd=200 - k)
     assert abs(a.omega_deg_s) < 1.0 < abs(b.omega_deg_s)
 
 
@@ -139,9 +165,9 @@ def test_streaming_fused_estimator_equals_the_logged_trial_run():
                                             sigma_beta_step=0.1), ekf=EkfConfig(r_inflation=(4.0, 2.0)))
     logged = run_fused(params, seq, predict(net, seq))
     online = FusedEstimator(net, params, phi0_rad=0.1)
-    steps = [online.step(f, gripper_cmd=c)[0] for f, c in zip(frames, seq.gripper_cmd)]
+    steps = [online.step(f, gripper_cmd=c) for f, c in zip(frames, seq.gripper_cmd)]
     np.testing.assert_allclose([s.alpha_deg for s in steps], logged.alpha_deg, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose([math.sqrt(s.cov[1, 1]) for s in steps], logged.omega_std_deg_s, rtol=1e-4)
+    np.testing.assert_allclose([s.omega_std_deg_s for s in steps], logged.omega_std_deg_s, rtol=1e-4)
 
 
 def test_measured_bias_of_an_ar1_plus_white_error():
@@ -175,16 +201,14 @@ def test_bias_state_ekf_equals_filterpy_on_the_augmented_linear_system():
     kf.x = np.zeros((4, 1))
     kf.P = np.diag(np.r_[np.diag(model.initial_covariance()), np.array(share) * sigma**2])
     alpha, omega, _ = _measurements(150, seed=6)
-    var_deg = np.degrees(sigma) ** 2
     for k in range(150):
-        got = ekf.step(alpha_deg=math.degrees(alpha[k]), omega_deg_s=math.degrees(omega[k]), alpha_var=var_deg[0],
-                       omega_var=var_deg[1], normal_n=1.0, gripper_cmd=100.0 - k)
+        got = ekf.step(Estimate(mean=np.array([alpha[k], omega[k]]), cov=np.diag(sigma**2)), normal_n=1.0,
+                       gripper_cmd=100.0 - k)
         if k:
             kf.predict()
         kf.update(np.array([[alpha[k]], [omega[k]]]))
-        np.testing.assert_allclose(math.radians(got.alpha_deg), kf.x[0, 0], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(math.radians(got.omega_deg_s), kf.x[1, 0], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(np.radians(np.radians(got.cov)), kf.P[:2, :2], rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(got.mean, kf.x[:2, 0], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(got.cov, kf.P[:2, :2], rtol=1e-6, atol=1e-12)
 
 
 def test_a_corrupt_frame_online_is_a_predict_only_step_not_a_crash():
@@ -194,12 +218,12 @@ def test_a_corrupt_frame_online_is_a_predict_only_step_not_a_crash():
     online = FusedEstimator(net, params, phi0_rad=0.0)
     frames = np.random.default_rng(8).standard_normal((20, N_CHANNELS))
     for k, f in enumerate(frames[:10]):
-        before, _ = online.step(f, gripper_cmd=100 - k)
+        before = online.step(f, gripper_cmd=100 - k)
     bad = frames[10].copy()
     bad[5] = np.nan
-    fused, net_estimate = online.step(bad, gripper_cmd=90)
-    assert net_estimate is None and math.isnan(fused.nis) and fused.cov[0, 0] > before.cov[0, 0]
-    fused, net_estimate = online.step(frames[11], gripper_cmd=89)
-    assert net_estimate is not None and math.isfinite(fused.alpha_deg)
+    fused = online.step(bad, gripper_cmd=90)
+    assert fused.network is None and math.isnan(fused.nis) and fused.cov[0, 0] > before.cov[0, 0]
+    fused = online.step(frames[11], gripper_cmd=89)
+    assert fused.network is not None and math.isfinite(fused.alpha_deg)
     with pytest.raises(ValueError, match="142 channels"):
         online.step(np.zeros(100), gripper_cmd=88)

@@ -13,9 +13,10 @@ from conftest import ManualClock
 
 pytest.importorskip("pymodbus", reason="the Robotiq driver needs pymodbus")
 
-from fusion.control.estimators import StateEstimate, StateEstimator  # noqa: E402
+from fusion.control.estimators import StateEstimator  # noqa: E402
 from fusion.control.loop import ControlLoop, PaperPolicy  # noqa: E402
 from fusion.data.trial import Protocol, TrialMeta  # noqa: E402
+from fusion.estimate import Estimate  # noqa: E402
 from fusion.hw.papillarray import TactileFrame  # noqa: E402
 from fusion.hw.recorder import RecordKind, TrialRecorder, read_recording  # noqa: E402
 from fusion.hw.rig_loop import RigLoop, Watchdog, WatchdogConfig  # noqa: E402
@@ -63,7 +64,7 @@ class RampEstimator(StateEstimator):
         self.t = frame[0] / RATE
         if self.t >= self.bad_s:
             if self.bad == "nan":
-                return StateEstimate(state=np.array([math.nan, 0.0]), cov=np.eye(2))
+                return Estimate(mean=np.array([math.nan, 0.0]), cov=np.eye(2))
             if self.bad == "gated":
                 self.gated = True
             if self.bad == "raise":
@@ -72,7 +73,7 @@ class RampEstimator(StateEstimator):
                 raise KeyboardInterrupt
         omega = 20.0 if self.t >= 1.0 else 0.0
         alpha = max(self.t - 1.0, 0.0) * 20.0
-        return StateEstimate(state=np.radians([alpha, omega]), cov=np.diag(np.radians([0.5, 1.0]) ** 2))
+        return Estimate(mean=np.radians([alpha, omega]), cov=np.diag(np.radians([0.5, 1.0]) ** 2))
 
 
 @pytest.fixture

@@ -14,12 +14,13 @@ from torch import nn
 from fusion.data.channels import CHANNELS, N_CHANNELS
 from fusion.data.sequences import Split, TrialSequence
 from fusion.data.timing import DT_S, IS_SAMPLES, SS_SAMPLES
+from fusion.estimate import Estimate
 from fusion.learned import (
     CheckpointError,
     ModelConfig,
     ModelKind,
     Outputs,
-    StreamingEstimator,
+    StreamingSensor,
     TrainConfig,
     build,
     import_paper,
@@ -59,15 +60,19 @@ def test_streaming_equals_batch(kind):
     torch.testing.assert_close(torch.stack(outs, dim=1), batch, rtol=1e-5, atol=1e-6)
 
 
-def test_streaming_estimator_converts_units_and_refuses_bad_frames():
+def test_streaming_sensor_equals_the_batch_pass_and_refuses_bad_frames():
     torch.manual_seed(1)
     model = build(tiny(ModelKind.RSE_LSTM)).eval()
     s = seq(30)
-    est = StreamingEstimator(model)
+    est = StreamingSensor(model)
     got = [est.step(f) for f in s.frames]
     ref = predict(model, s)
     np.testing.assert_allclose([g.alpha_deg for g in got], ref.alpha_deg, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose([g.omega_var for g in got], ref.omega_std_deg_s**2, rtol=1e-4)
+    np.testing.assert_allclose([g.omega_std_deg_s for g in got], ref.omega_std_deg_s, rtol=1e-4)
+    with torch.inference_mode():  # the units: the output head's scaled value times the config's scale
+        raw = model(torch.from_numpy(s.frames)[None])[0].double().numpy()
+    np.testing.assert_allclose(ref.alpha_deg, raw[:, 0] * model.config.alpha_scale_deg, rtol=1e-6)
+    np.testing.assert_allclose(ref.omega_std_deg_s**2, np.exp(raw[:, 3]) * model.config.omega_scale_deg_s**2, rtol=1e-6)
     with pytest.raises(ValueError, match="142 channels"):
         est.step(np.zeros(141))
     bad = np.zeros(N_CHANNELS)
@@ -111,9 +116,8 @@ def test_splits_hold_out_what_they_name():
 def test_section_errors_match_a_hand_computation():
     s = seq(200, 4)
     rng = np.random.default_rng(5)
-    from fusion.learned.evaluate import Prediction
-    p = Prediction(alpha_deg=s.alpha_deg + rng.standard_normal(200), omega_deg_s=s.omega_deg_s + 2.0,
-                   alpha_std_deg=np.ones(200), omega_std_deg_s=np.ones(200))
+    p = Estimate.from_degrees(alpha_deg=s.alpha_deg + rng.standard_normal(200), omega_deg_s=s.omega_deg_s + 2.0,
+                              alpha_std_deg=np.ones(200), omega_std_deg_s=np.ones(200))
     e = section_errors(p, s)
     err = np.abs(p.alpha_deg - s.alpha_deg)
     assert e["alpha_mae_deg_IS"] == pytest.approx(err[:IS_SAMPLES].mean())
@@ -130,6 +134,32 @@ def test_output_ablation_derives_the_untrained_output():
     p_omega = predict(build(tiny(ModelKind.GRU, outputs=Outputs.OMEGA)).eval(), s)
     np.testing.assert_allclose(np.diff(p_omega.alpha_deg), p_omega.omega_deg_s[1:] * DT_S)
     assert np.isnan(p_omega.alpha_std_deg).all()
+
+
+@pytest.mark.parametrize("outputs", [Outputs.ALPHA, Outputs.OMEGA])
+def test_a_streamed_single_output_model_derives_the_other_as_the_batch_pass_does(outputs):
+    """Not the untrained head: an α-only model's ω is its α's finite difference with no variance (NaN),
+    an ω-only model's α the integral of its ω — frame by frame exactly what the batch pass gives."""
+    torch.manual_seed(7)
+    model = build(tiny(ModelKind.RSE_LSTM, outputs=outputs)).eval()
+    s = seq(40, 8)
+    sensor = StreamingSensor(model)
+    streamed = Estimate.stack([sensor.step(f) for f in s.frames])
+    batch = predict(model, s)
+    np.testing.assert_allclose(streamed.mean, batch.mean, rtol=1e-5, atol=1e-5)  # float32 steps; ω = Δα·60
+    np.testing.assert_allclose(streamed.cov, batch.cov, rtol=1e-5, atol=1e-9)  # NaN where batch has NaN
+    with torch.inference_mode():
+        head = model(torch.from_numpy(s.frames)[None])[0].double().numpy()
+    if outputs is Outputs.ALPHA:
+        assert np.isnan(streamed.omega_std_deg_s).all() and np.isfinite(streamed.alpha_std_deg).all()
+        np.testing.assert_allclose(streamed.omega_deg_s[1:], np.diff(streamed.alpha_deg) / DT_S, rtol=1e-6)
+        untrained = head[:, 1] * model.config.omega_scale_deg_s
+    else:
+        assert np.isnan(streamed.alpha_std_deg).all() and np.isfinite(streamed.omega_std_deg_s).all()
+        untrained = head[:, 0] * model.config.alpha_scale_deg
+        assert streamed.alpha_deg[0] == 0.0
+    derived = streamed.omega_deg_s if outputs is Outputs.ALPHA else streamed.alpha_deg
+    assert not np.allclose(derived[1:], untrained[1:], rtol=1e-3)
 
 
 def test_checkpoint_round_trip_and_refusals(tmp_path):

@@ -15,8 +15,8 @@ from fusion.data.timing import DT_S
 from fusion.data.trial import Protocol
 from fusion.dynamics import PivotModel, PriorParams
 from fusion.ekf import EkfConfig
+from fusion.estimate import Estimate
 from fusion.fused import FusionParams
-from fusion.learned.evaluate import Prediction
 from fusion.sim import select_objects, simulate_trial
 from fusion.sim.protocols import TrialSpec
 from fusion.smoother import TrialGraph, solve_batch, solve_fixed_lag
@@ -29,7 +29,7 @@ CURVED = PriorParams(kappa=40.0, beta=2.0, damping=2.0, kappa_std=10.0, beta_std
 TORQUE = TorqueNoise(sigma_rest=0.05, sigma_per_rad_s=0.015, rho=0.96, share=0.7)
 
 
-def _trial(n: int, seed: int = 0) -> tuple[TrialSequence, Prediction, np.ndarray]:
+def _trial(n: int, seed: int = 0) -> tuple[TrialSequence, Estimate, np.ndarray]:
     rng = np.random.default_rng(seed)
     t = np.arange(n) / 60
     alpha = 0.2 + 0.5 * t + rng.normal(0, 0.01, n)
@@ -41,8 +41,7 @@ def _trial(n: int, seed: int = 0) -> tuple[TrialSequence, Prediction, np.ndarray
     frames[:, global_index(0, "gtZ")] = 40.0 * np.cos(phi0 + alpha) + rng.normal(0, 1.0, n)  # the pads' torque, N·mm
     seq = TrialSequence(name="t", object_name="x", shape="box", frames=frames, alpha_deg=np.degrees(alpha),
                         omega_deg_s=np.degrees(omega), gripper_cmd=100.0 - np.arange(n), phi0_rad=phi0)
-    net = Prediction(alpha_deg=np.degrees(alpha), omega_deg_s=np.degrees(omega), alpha_std_deg=np.degrees(std[:, 0]),
-                     omega_std_deg_s=np.degrees(std[:, 1]))
+    net = Estimate(mean=np.column_stack([alpha, omega]), cov=std[:, :, None] ** 2 * np.eye(2))
     return seq, net, std
 
 
@@ -56,7 +55,7 @@ def test_batch_smoother_equals_filterpy_rts_on_a_linear_model():
     kf.F, kf.H, kf.Q = a, np.eye(2), model.process_noise()
     kf.x, kf.P = model.initial_state().reshape(2, 1), model.initial_covariance()
     xs, ps = [], []
-    z = np.radians(np.column_stack([net.alpha_deg, net.omega_deg_s]))
+    z = net.mean
     for k in range(len(z)):
         if k:
             kf.predict()
@@ -113,8 +112,8 @@ def test_the_torque_pulls_a_lagging_network_toward_the_true_angle():
                      taped=False, seed=5, goal_deg=60.0)
     seq = TrialSequence.from_trial(simulate_trial(spec).trial, "pivot")
     truth, n = seq.alpha_true_deg, len(seq.alpha_true_deg)
-    net = Prediction(alpha_deg=0.6 * truth, omega_deg_s=0.6 * np.gradient(truth, DT_S), alpha_std_deg=np.full(n, 3.0),
-                     omega_std_deg_s=np.full(n, 5.0))
+    net = Estimate.from_degrees(alpha_deg=0.6 * truth, omega_deg_s=0.6 * np.gradient(truth, DT_S),
+                                alpha_std_deg=np.full(n, 3.0), omega_std_deg_s=np.full(n, 5.0))
     error = {}
     for torque in (None, TORQUE):
         params = FusionParams(prior=LINEAR, ekf=EkfConfig(r_inflation=(20.0, 10.0), torque=torque), augmented=False)

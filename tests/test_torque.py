@@ -12,6 +12,7 @@ import pytest
 from fusion.data.trial import Protocol
 from fusion.dynamics import PivotModel, grip_force
 from fusion.ekf import PivotEkf
+from fusion.estimate import Estimate
 from fusion.fused import FusionParams
 from fusion.learned import load
 from fusion.learned.checkpoint import default_model_path
@@ -104,8 +105,9 @@ def _run(params: FusionParams, trial, network_gain: float, *, torque: bool) -> n
     omega = np.gradient(trial.alpha_true_deg, trial.t_s)
     out = []
     for k in range(len(trial.t_s)):
-        est = ekf.step(alpha_deg=network_gain * trial.alpha_true_deg[k], omega_deg_s=network_gain * omega[k],
-                       alpha_var=9.0, omega_var=25.0, normal_n=float(force[k]), gripper_cmd=float(trial.gripper_cmd[k]),
+        net = Estimate.from_degrees(alpha_deg=network_gain * trial.alpha_true_deg[k], omega_deg_s=network_gain * omega[k],
+                                    alpha_std_deg=3.0, omega_std_deg_s=5.0)
+        est = ekf.step(net, normal_n=float(force[k]), gripper_cmd=float(trial.gripper_cmd[k]),
                        torque_nmm=float(torque_nmm[k]) if torque else math.nan)
         out.append(est.alpha_deg)
     return np.array(out)

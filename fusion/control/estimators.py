@@ -1,6 +1,6 @@
 """What the controller believes each frame: the state estimators it can run with.
 
-Every estimator gives the same thing, a :class:`StateEstimate` of the prior's state
+Every estimator gives the same thing, an :class:`~fusion.estimate.Estimate` of the prior's state
 [α, ω(, κ, β)] (rad, rad/s, the prior's gains) with its covariance, so any policy works with any
 estimator:
 
@@ -21,9 +21,10 @@ import math
 import numpy as np
 
 from fusion.dynamics import PriorParams
+from fusion.estimate import Estimate
 from fusion.fused import FusedEstimator, FusionParams
 from fusion.learned.models import Estimator
-from fusion.learned.streaming import StreamingEstimator
+from fusion.learned.sensor import StreamingSensor
 
 ORACLE_STD = (math.radians(0.05), math.radians(0.5))  # rad, rad/s: the truth, as a near-certain estimate
 
@@ -35,28 +36,6 @@ class EstimatorKind(enum.Enum):
     FUSED = "fused"
 
 
-@dataclasses.dataclass(frozen=True)
-class StateEstimate:
-    """state: [α, ω(, κ, β)] in rad, rad/s (gains in the prior's units); cov: its covariance;
-    network_alpha_deg: the raw network's own α where a fused estimator ran one (for plots)."""
-
-    state: np.ndarray
-    cov: np.ndarray
-    network_alpha_deg: float = float("nan")
-
-    @property
-    def alpha_deg(self) -> float:
-        return math.degrees(self.state[0])
-
-    @property
-    def omega_deg_s(self) -> float:
-        return math.degrees(self.state[1])
-
-    @property
-    def alpha_std_deg(self) -> float:
-        return math.degrees(math.sqrt(self.cov[0, 0]))
-
-
 class StateEstimator(abc.ABC):
     """One estimate per 60 Hz frame. ``oracle`` is the true (α deg, ω deg/s), which only the oracle
     estimator reads (the loop passes it where it is known, to score and for the oracle).
@@ -65,45 +44,41 @@ class StateEstimator(abc.ABC):
     gated: bool = False
 
     @abc.abstractmethod
-    def step(self, frame: np.ndarray, *, gripper_cmd: float, oracle: tuple[float, float] | None) -> StateEstimate:
+    def step(self, frame: np.ndarray, *, gripper_cmd: float, oracle: tuple[float, float] | None) -> Estimate:
         ...
 
 
-def _with_gains(alpha_omega: np.ndarray, cov2: np.ndarray, prior: PriorParams | None) -> StateEstimate:
+def _with_gains(estimate: Estimate, prior: PriorParams | None) -> Estimate:
     """Append the prior's gains (mean ± spread, uncorrelated) to an [α, ω] estimate."""
     if prior is None:
-        return StateEstimate(state=alpha_omega, cov=cov2)
-    state = np.r_[alpha_omega, prior.kappa, prior.beta]
+        return estimate
     cov = np.zeros((4, 4))
-    cov[:2, :2] = cov2
+    cov[:2, :2] = estimate.cov
     cov[2, 2], cov[3, 3] = prior.kappa_std**2, prior.beta_std**2
-    return StateEstimate(state=state, cov=cov)
+    return dataclasses.replace(estimate, mean=np.r_[estimate.mean, prior.kappa, prior.beta], cov=cov)
 
 
 class OracleEstimator(StateEstimator):
     def __init__(self, prior: PriorParams | None) -> None:
         self.prior = prior
 
-    def step(self, frame: np.ndarray, *, gripper_cmd: float, oracle: tuple[float, float] | None) -> StateEstimate:
+    def step(self, frame: np.ndarray, *, gripper_cmd: float, oracle: tuple[float, float] | None) -> Estimate:
         if oracle is None:
             raise ValueError("the oracle estimator needs the true angle each frame (the simulator, or a camera)")
-        return _with_gains(np.radians(oracle), np.diag(np.square(ORACLE_STD)), self.prior)
+        return _with_gains(Estimate(mean=np.radians(oracle), cov=np.diag(np.square(ORACLE_STD))), self.prior)
 
 
 class NetworkStateEstimator(StateEstimator):
     """The raw network (any kind), its predicted variances as the covariance — mapped by the
     model's recalibration (σ factors per output) when it carries one."""
 
-    def __init__(self, network: Estimator, prior: PriorParams | None, sigma_factors=None) -> None:
-        self.network = StreamingEstimator(network)
+    def __init__(self, network: Estimator, prior: PriorParams | None, sigma_map=None) -> None:
+        self.network = StreamingSensor(network)
         self.prior = prior
-        self._sigma_factors = sigma_factors  # a recalibration map's, or None
+        self._sigma_map = sigma_map  # the model's recalibration map of the network, or None
 
-    def step(self, frame: np.ndarray, *, gripper_cmd: float, oracle: tuple[float, float] | None) -> StateEstimate:
-        net = self.network.step(frame).scaled(self._sigma_factors)
-        mean = np.radians([net.alpha_deg, net.omega_deg_s])
-        cov = np.diag(np.radians(1.0) ** 2 * np.array([net.alpha_var, net.omega_var]))
-        return _with_gains(mean, cov, self.prior)
+    def step(self, frame: np.ndarray, *, gripper_cmd: float, oracle: tuple[float, float] | None) -> Estimate:
+        return _with_gains(self.network.step(frame).mapped(self._sigma_map), self.prior)
 
 
 class FusedStateEstimator(StateEstimator):
@@ -113,11 +88,10 @@ class FusedStateEstimator(StateEstimator):
         self.fused = FusedEstimator(network, params, phi0_rad=phi0_rad)
         self.gated = False  # the last update was rejected by the NIS gate (the rig's watchdog counts these)
 
-    def step(self, frame: np.ndarray, *, gripper_cmd: float, oracle: tuple[float, float] | None) -> StateEstimate:
-        fused, net = self.fused.step(frame, gripper_cmd=gripper_cmd)
+    def step(self, frame: np.ndarray, *, gripper_cmd: float, oracle: tuple[float, float] | None) -> Estimate:
+        fused = self.fused.step(frame, gripper_cmd=gripper_cmd)
         self.gated = fused.gated
-        return StateEstimate(state=fused.state, cov=fused.state_cov,
-                             network_alpha_deg=net.alpha_deg if net is not None else float("nan"))
+        return fused
 
 
 def make_estimator(kind: EstimatorKind, *, network: Estimator | None, params: FusionParams | None,
@@ -134,4 +108,4 @@ def make_estimator(kind: EstimatorKind, *, network: Estimator | None, params: Fu
             raise ValueError("the fused estimator needs the model's fusion parameters; run `pivot model fit-fusion`")
         return FusedStateEstimator(network, params, phi0_rad=phi0_rad)
     sigma_map = params.network_map if params is not None and kind is EstimatorKind.LSTM else None
-    return NetworkStateEstimator(network, prior, None if sigma_map is None else sigma_map.sigma_factors)
+    return NetworkStateEstimator(network, prior, sigma_map)

@@ -16,11 +16,12 @@ from collections.abc import Callable
 import numpy as np
 
 from fusion.control.close_pipeline import ClosePipeline
-from fusion.control.estimators import StateEstimate, StateEstimator
+from fusion.control.estimators import StateEstimator
 from fusion.control.paper_policy import GripAction, PaperController, PaperControllerParams
 from fusion.control.risk_aware import RestPredictor, RiskAwareController, RiskAwareParams
 from fusion.data.gripper_counts import MAX_COUNT
 from fusion.dynamics import PriorParams, grip_force
+from fusion.estimate import Estimate
 
 FORCE_SMOOTHING = 0.3  # exponential smoothing of the measured grip force for the rest prediction
 
@@ -38,7 +39,7 @@ class Policy(abc.ABC):
     creeps: int = 0  # re-openings after a stop
 
     @abc.abstractmethod
-    def decide(self, *, t_s: float, estimate: StateEstimate, normal_n: float) -> GripAction:
+    def decide(self, *, t_s: float, estimate: Estimate, normal_n: float) -> GripAction:
         ...
 
 
@@ -48,7 +49,7 @@ class PaperPolicy(Policy):
     def __init__(self, *, goal_deg: float, start_s: float, params: PaperControllerParams = PaperControllerParams()) -> None:
         self.controller = PaperController(goal_deg=goal_deg, start_s=start_s, params=params)
 
-    def decide(self, *, t_s: float, estimate: StateEstimate, normal_n: float) -> GripAction:
+    def decide(self, *, t_s: float, estimate: Estimate, normal_n: float) -> GripAction:
         if self.finished:
             return GripAction.HOLD
         action = self.controller.decide(t_s=t_s, alpha_deg=estimate.alpha_deg, omega_deg_s=estimate.omega_deg_s)
@@ -65,7 +66,7 @@ class RiskAwarePolicy(Policy):
                                               predictor=RestPredictor(prior, pipeline, phi0_rad=phi0_rad,
                                                                         still_deg_s=params.still_deg_s))
 
-    def decide(self, *, t_s: float, estimate: StateEstimate, normal_n: float) -> GripAction:
+    def decide(self, *, t_s: float, estimate: Estimate, normal_n: float) -> GripAction:
         action = self.controller.decide(t_s=t_s, estimate=estimate, normal_n=normal_n)
         self.finished, self.creeps = self.controller.finished, self.controller.creeps
         self.predicted_rest_deg = self.controller.last_prediction[0]
@@ -119,7 +120,8 @@ class ControlLoop:
         self.ticks.append(Tick(t_s=t_s, alpha_deg=estimate.alpha_deg, omega_deg_s=estimate.omega_deg_s,
                                alpha_std_deg=float(sd[0]), omega_std_deg_s=float(sd[1]),
                                predicted_rest_deg=self.policy.predicted_rest_deg if control else float("nan"),
-                               network_alpha_deg=estimate.network_alpha_deg, action=action))
+                               network_alpha_deg=float("nan") if estimate.network is None else estimate.network.alpha_deg,
+                               action=action))
         if action is GripAction.OPEN_ONE:
             self._open_counts = max(gripper_cmd - 1, 0)
             return self._open_counts

@@ -40,10 +40,10 @@ from filterpy.kalman import MerweScaledSigmaPoints
 from scipy.stats import norm
 
 from fusion.control.close_pipeline import ClosePipeline
-from fusion.control.estimators import StateEstimate
 from fusion.control.paper_policy import GripAction
 from fusion.data.timing import DT_S
 from fusion.dynamics import PivotModel, PriorParams
+from fusion.estimate import Estimate
 
 ACCEL_WINDOW = 15  # frames over which the acceleration is differenced (0.25 s)
 ACCEL_MODEL_STD = 1.0  # rad/s²: how far the prior's ω̇ may be off at a known state
@@ -74,10 +74,10 @@ class RestPredictor:
         self.phi0 = phi0_rad
         self.points = MerweScaledSigmaPoints(self.model.n, alpha=0.5, beta=2.0, kappa=0.0)
 
-    def predict(self, estimate: StateEstimate, *, normal_n: float, accel: float, accel_var: float) -> tuple[float, float]:
+    def predict(self, estimate: Estimate, *, normal_n: float, accel: float, accel_var: float) -> tuple[float, float]:
         """(mean, std) of the resting angle (deg) from ``estimate``, the measured grip force (N)
         and the acceleration observed now (rad/s², with its variance)."""
-        x, p = estimate.state, estimate.cov
+        x, p = estimate.mean, estimate.cov
         if len(x) != self.model.n:
             raise ValueError(f"the rest prediction needs the prior's gains in the estimate (state of {self.model.n}), "
                              f"got {len(x)}; give the estimator the model's fusion parameters")
@@ -124,9 +124,9 @@ class RiskAwareController:
         self._armed = False
         self._start_deg: float | None = None
 
-    def decide(self, *, t_s: float, estimate: StateEstimate, normal_n: float) -> GripAction:
+    def decide(self, *, t_s: float, estimate: Estimate, normal_n: float) -> GripAction:
         p = self.params
-        self._omegas.append((float(estimate.state[1]), float(estimate.cov[1, 1])))
+        self._omegas.append((float(estimate.mean[1]), float(estimate.cov[1, 1])))
         if self.finished:
             return GripAction.HOLD
         if self._phase is _Phase.OPENING:

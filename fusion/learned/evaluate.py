@@ -10,70 +10,25 @@ other σ metrics off the Gaussian with the map's equivalent σ.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import torch
 from scipy.stats import chi2, spearmanr
 
 from calibration.metrics import SIGMA_LEVELS
 from calibration.recalibrate import RecalibrationMap
 from fusion.data.sequences import TrialSequence
-from fusion.data.timing import DT_S, Section, section_slices
-from fusion.learned.config import Outputs
+from fusion.data.timing import Section, section_slices
+from fusion.estimate import Estimate
 from fusion.learned.models import Estimator
+from fusion.learned.sensor import predict
 
 ALL = "all"
 NEES_BOUND_95 = float(chi2.ppf(0.95, 2))
 
 
-@dataclasses.dataclass(frozen=True)
-class Prediction:
-    """Per-step estimates of one trial: means (deg, deg/s) and standard deviations."""
-
-    alpha_deg: np.ndarray
-    omega_deg_s: np.ndarray
-    alpha_std_deg: np.ndarray
-    omega_std_deg_s: np.ndarray
-    alpha_omega_cov: np.ndarray | None = None  # deg·deg/s, for a filter's joint covariance (NEES)
-    nis: np.ndarray | None = None  # a filter's normalised innovation squared per step (NaN: no update)
-
-
-def recalibrated(pred: Prediction, sigma_map: RecalibrationMap | None) -> Prediction:
-    """``pred`` with its σ mapped by a recalibration map of the two outputs (α, ω): σ' = f·σ with
-    f = ``sigma_map.sigma_factors``, the cross-covariance by f_α·f_ω (P' = diag(f)·P·diag(f));
-    ``pred`` itself when there is no map."""
-    if sigma_map is None:
-        return pred
-    fa, fw = (float(f) for f in sigma_map.sigma_factors)
-    return dataclasses.replace(pred, alpha_std_deg=pred.alpha_std_deg * fa, omega_std_deg_s=pred.omega_std_deg_s * fw,
-                               alpha_omega_cov=None if pred.alpha_omega_cov is None else pred.alpha_omega_cov * fa * fw)
-
-
-def decode(out: np.ndarray, model: Estimator) -> Prediction:
-    """Model outputs (T, 4) in scaled units → degrees; a derived output (output ablation) has no σ."""
-    cfg = model.config
-    alpha = out[:, 0] * cfg.alpha_scale_deg
-    omega = out[:, 1] * cfg.omega_scale_deg_s
-    a_std = np.exp(0.5 * out[:, 2]) * cfg.alpha_scale_deg
-    w_std = np.exp(0.5 * out[:, 3]) * cfg.omega_scale_deg_s
-    if cfg.outputs is Outputs.ALPHA:
-        omega, w_std = np.diff(alpha, prepend=alpha[:1]) / DT_S, np.full_like(alpha, np.nan)
-    elif cfg.outputs is Outputs.OMEGA:
-        alpha, a_std = np.concatenate([[0.0], np.cumsum(omega[1:]) * DT_S]), np.full_like(alpha, np.nan)
-    return Prediction(alpha_deg=alpha, omega_deg_s=omega, alpha_std_deg=a_std, omega_std_deg_s=w_std)
-
-
-def predict(model: Estimator, seq: TrialSequence) -> Prediction:
-    """Run the model over a whole trial (batch of one), as the paper evaluated."""
-    with torch.inference_mode():
-        out = model(torch.from_numpy(seq.frames)[None])[0].double().numpy()
-    return decode(out, model)
-
-
-def section_errors(pred: Prediction, seq: TrialSequence) -> dict[str, float]:
+def section_errors(pred: Estimate, seq: TrialSequence) -> dict[str, float]:
     """MAE of α (deg) and ω (deg/s) in each section of one trial."""
     errors = {}
     for section, sl in section_slices(len(seq.alpha_deg)).items():
@@ -93,12 +48,12 @@ def consistency_reference(seqs: Sequence[TrialSequence]) -> tuple[str, list[np.n
 _OUTPUTS = (("alpha", "alpha_deg", "alpha_std_deg"), ("omega", "omega_deg_s", "omega_std_deg_s"))  # map column order
 
 
-def _uncertainty(preds: Sequence[Prediction], seqs: Sequence[TrialSequence],
+def _uncertainty(preds: Sequence[Estimate], seqs: Sequence[TrialSequence],
                  output_map: RecalibrationMap | None = None) -> dict[str, Any]:
     reference, alpha_ref, omega_ref = consistency_reference(seqs)
     row: dict[str, Any] = {"consistency_reference": reference,
                            "recalibration": "none" if output_map is None else output_map.kind.value}
-    gaussian = [recalibrated(p, output_map) for p in preds]  # σ' = the map's equivalent σ
+    gaussian = [p.mapped(output_map) for p in preds]  # σ' = the map's equivalent σ
     pits = None
     if output_map is not None:  # the calibrated forecast: the map's CDF of the unmapped estimate
         refs = [np.stack(r, axis=1) for r in zip(alpha_ref, omega_ref)]
@@ -125,12 +80,12 @@ def _uncertainty(preds: Sequence[Prediction], seqs: Sequence[TrialSequence],
         row[f"{name}_sigma_err_spearman"] = float(spearmanr(std, np.abs(err)).statistic)
         nll.append(np.mean(0.5 * np.log(2 * np.pi * std**2) + 0.5 * z**2))
     row["nll"] = float(np.sum(nll)) if nll else float("nan")
-    if preds[0].alpha_omega_cov is not None:
+    if preds[0].joint:
         row["nees_in_bounds"] = _nees_in_bounds(gaussian, alpha_ref, omega_ref)
     return row
 
 
-def _nees_in_bounds(preds: Sequence[Prediction], alpha_ref: Sequence[np.ndarray],
+def _nees_in_bounds(preds: Sequence[Estimate], alpha_ref: Sequence[np.ndarray],
                     omega_ref: Sequence[np.ndarray]) -> float:
     """Share of steps whose NEES e'P⁻¹e (e = estimate − reference in α, ω) is inside the 95 % χ²(2) bound."""
     inside, total = 0, 0
@@ -149,7 +104,7 @@ def evaluate(model: Estimator, seqs: Sequence[TrialSequence], *, estimator: str,
     return score([predict(model, s) for s in seqs], seqs, estimator=estimator, split=split)
 
 
-def score(preds: Sequence[Prediction], seqs: Sequence[TrialSequence], *, estimator: str, split: str,
+def score(preds: Sequence[Estimate], seqs: Sequence[TrialSequence], *, estimator: str, split: str,
           output_map: RecalibrationMap | None = None) -> list[dict[str, Any]]:
     """The results rows for any estimator's predictions of ``seqs``.
 

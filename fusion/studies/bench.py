@@ -14,7 +14,8 @@ from fusion.data.timing import DT_S
 from fusion.dynamics import grip_force
 from fusion.learned.config import ModelKind, Preset, preset
 from fusion.learned.models import Estimator, build
-from fusion.learned.streaming import StreamingEstimator
+from fusion.learned.sensor import StreamingSensor
+from fusion.learned.threads import one_thread
 from fusion.torque import pad_torque
 
 WARMUP_FRAMES = 20
@@ -25,26 +26,15 @@ def _percentiles(samples_s: list[float]) -> tuple[float, float]:
     return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
 
 
-class _OneThread:
-    """Time on one thread (the rig's loop owns one core), restoring torch's setting after."""
-
-    def __enter__(self) -> None:
-        self._threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-
-    def __exit__(self, *exc) -> None:
-        torch.set_num_threads(self._threads)
-
-
 def bench_infer(*, n_frames: int, seed: int) -> list[dict[str, Any]]:
     """Per-frame latency of the streaming RSE-LSTM, small and paper presets, on one thread."""
-    with _OneThread():
+    with one_thread():
         rng = np.random.default_rng(seed)
         frames = rng.standard_normal((n_frames + WARMUP_FRAMES, N_CHANNELS)).astype(np.float32)
         rows = []
         for which in (Preset.SMALL, Preset.PAPER):
             torch.manual_seed(seed)
-            est = StreamingEstimator(build(preset(ModelKind.RSE_LSTM, which)))
+            est = StreamingSensor(build(preset(ModelKind.RSE_LSTM, which)))
             samples = []
             for k, frame in enumerate(frames):
                 start = time.perf_counter()
@@ -63,11 +53,11 @@ def bench_fuse(network: Estimator, params, seqs: list[TrialSequence]) -> list[di
     """Per-tick latency of network + EKF, and of each stage alone, over real trials; then the
     offline smoother's throughput (batch solve per trial) — all in one run, on one thread."""
     from fusion.fused import FusedEstimator
-    from fusion.learned.evaluate import predict
+    from fusion.learned.sensor import predict
     from fusion.smoother import smooth
 
     rows = []
-    with _OneThread():
+    with one_thread():
         net_s, ekf_s, tick_s = [], [], []
         for seq in seqs:
             est = FusedEstimator(network, params, phi0_rad=seq.phi0_rad)
@@ -75,9 +65,7 @@ def bench_fuse(network: Estimator, params, seqs: list[TrialSequence]) -> list[di
                 start = time.perf_counter()
                 net = est.network.step(frame)
                 mid = time.perf_counter()
-                est.ekf.step(alpha_deg=net.alpha_deg, omega_deg_s=net.omega_deg_s, alpha_var=net.alpha_var,
-                             omega_var=net.omega_var, normal_n=float(grip_force(frame)), gripper_cmd=cmd,
-                             torque_nmm=float(pad_torque(frame)))
+                est.ekf.step(net, normal_n=float(grip_force(frame)), gripper_cmd=cmd, torque_nmm=float(pad_torque(frame)))
                 end = time.perf_counter()
                 net_s.append(mid - start)
                 ekf_s.append(end - mid)

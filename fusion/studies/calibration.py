@@ -38,9 +38,11 @@ import numpy as np
 from calibration.metrics import by_section, pit, summarize, summarize_pit
 from calibration.recalibrate import FUSIONS, EstimateSource, MapKind, Recalibration, RecalibrationMap, fit_map
 from fusion.data.sequences import TrialSequence
+from fusion.estimate import Estimate
 from fusion.fused import FusionParams, run_fused
-from fusion.learned.evaluate import ALL, Prediction, consistency_reference, predict, recalibrated
+from fusion.learned.evaluate import ALL, consistency_reference
 from fusion.learned.models import Estimator
+from fusion.learned.sensor import predict
 from fusion.studies.parallel import Backend
 
 # (name, unit, mean field, std field) of the two outputs, in the maps' column order
@@ -60,7 +62,7 @@ class Stage(enum.Enum):
     MAPPED_CDF = "mapped-cdf"
 
 
-FusionRun = Callable[[FusionParams, TrialSequence, Prediction], Prediction]
+FusionRun = Callable[[FusionParams, TrialSequence, Estimate], Estimate]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,8 +107,8 @@ def default_fusions() -> tuple[Fusion, ...]:
 class FusionOutputs:
     """One fusion's per-trial estimates on a split: fed the raw σ̂ (None: not run) and the mapped σ̂."""
 
-    raw: tuple[Prediction, ...] | None
-    input_mapped: tuple[Prediction, ...]
+    raw: tuple[Estimate, ...] | None
+    input_mapped: tuple[Estimate, ...]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,7 +118,7 @@ class SplitRun:
 
     seqs: tuple[TrialSequence, ...]
     recalibration: Recalibration
-    network: tuple[Prediction, ...]
+    network: tuple[Estimate, ...]
     fused: Mapping[EstimateSource, FusionOutputs] = dataclasses.field(default_factory=dict)
 
 
@@ -127,7 +129,7 @@ class Variant:
 
     estimator: str
     stage: Stage
-    preds: tuple[Prediction, ...]
+    preds: tuple[Estimate, ...]
     cdf_map: RecalibrationMap | None = None
 
 
@@ -137,13 +139,13 @@ def _references(seqs: Sequence[TrialSequence]) -> tuple[str, list[np.ndarray]]:
     return name, [np.stack([a, w], axis=1) for a, w in zip(alpha, omega)]
 
 
-def _stacked(pred: Prediction) -> tuple[np.ndarray, np.ndarray]:
+def _stacked(pred: Estimate) -> tuple[np.ndarray, np.ndarray]:
     """(mean (T, 2), std (T, 2)) of one trial's prediction."""
     return (np.stack([getattr(pred, o[2]) for o in OUTPUTS], axis=1),
             np.stack([getattr(pred, o[3]) for o in OUTPUTS], axis=1))
 
 
-def _fit(kind: MapKind, preds: Sequence[Prediction], refs: Sequence[np.ndarray], what: str) -> RecalibrationMap:
+def _fit(kind: MapKind, preds: Sequence[Estimate], refs: Sequence[np.ndarray], what: str) -> RecalibrationMap:
     means, stds = zip(*(_stacked(p) for p in preds))
     std = np.concatenate(stds)
     missing = [o[0] for o, col in zip(OUTPUTS, std.T) if not np.isfinite(col).any()]
@@ -166,25 +168,25 @@ class _Sized:
         return self._items
 
 
-def _run_one(item: tuple[int, TrialSequence, Prediction], *, run: FusionRun,
-             params: FusionParams) -> Prediction:
+def _run_one(item: tuple[int, TrialSequence, Estimate], *, run: FusionRun,
+             params: FusionParams) -> Estimate:
     return run(params, item[1], item[2])
 
 
-def _fuse(fusion: Fusion, params: FusionParams, seqs: Sequence[TrialSequence], net: Sequence[Prediction],
+def _fuse(fusion: Fusion, params: FusionParams, seqs: Sequence[TrialSequence], net: Sequence[Estimate],
           network_map: RecalibrationMap | None, backend: Backend, progress: Progress,
-          desc: str) -> tuple[Prediction, ...]:
+          desc: str) -> tuple[Estimate, ...]:
     p = dataclasses.replace(params, recalibration=None if network_map is None else Recalibration(network=network_map))
     results = backend.map_unordered(_run_one, list(zip(range(len(seqs)), seqs, net)),
                                     shared={"run": fusion.run, "params": p})
-    out: list[Prediction | None] = [None] * len(seqs)
+    out: list[Estimate | None] = [None] * len(seqs)
     for (i, _, _), pred in progress(_Sized(results, len(seqs)), desc):
         out[i] = pred
     return tuple(out)
 
 
 def _run(params: FusionParams | None, fusions: Sequence[Fusion], seqs: tuple[TrialSequence, ...],
-         net: tuple[Prediction, ...], recal: Recalibration, backend: Backend, progress: Progress) -> SplitRun:
+         net: tuple[Estimate, ...], recal: Recalibration, backend: Backend, progress: Progress) -> SplitRun:
     if len({f.estimate for f in fusions}) != len(fusions):
         raise ValueError(f"one fusion per map, got {[f.estimate.value for f in fusions]}")
     fused = {}
@@ -233,7 +235,7 @@ def variants(run: SplitRun, *, network_name: str) -> list[Variant]:
     """Every (estimator, stage) the run can be read as (:class:`Stage`)."""
     recal = run.recalibration
     out = [Variant(network_name, Stage.RAW, run.network),
-           Variant(network_name, Stage.MAPPED_SIGMA, tuple(recalibrated(p, recal.network) for p in run.network)),
+           Variant(network_name, Stage.MAPPED_SIGMA, tuple(p.mapped(recal.network) for p in run.network)),
            Variant(network_name, Stage.MAPPED_CDF, run.network, recal.network)]
     for estimate, fused in run.fused.items():
         name, output_map = estimate.value, recal.output_map(estimate)
@@ -241,7 +243,7 @@ def variants(run: SplitRun, *, network_name: str) -> list[Variant]:
             out.append(Variant(name, Stage.RAW, fused.raw))
         out.append(Variant(name, Stage.INPUT_MAPPED, fused.input_mapped))
         if output_map is not None:
-            out += [Variant(name, Stage.MAPPED_SIGMA, tuple(recalibrated(p, output_map) for p in fused.input_mapped)),
+            out += [Variant(name, Stage.MAPPED_SIGMA, tuple(p.mapped(output_map) for p in fused.input_mapped)),
                     Variant(name, Stage.MAPPED_CDF, fused.input_mapped, output_map)]
     return out
 
