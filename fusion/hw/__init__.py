@@ -1,9 +1,12 @@
 """The real rig's devices, and stand-ins that speak the same protocols.
 
+* :mod:`fusion.hw.ports`: the device roles (gripper, arm, tactile sensors) that the rig and its
+  stand-ins both play.
 * :mod:`fusion.hw.robotiq`: our Robotiq 2F-85 driver over Modbus RTU (pymodbus);
   :mod:`fusion.hw.robotiq_sim`: a simulated 2F-85 behind a real Modbus server, and a virtual
   serial cable to reach it through serial ports.
-* :mod:`fusion.hw.ur5`: the :class:`Arm` role, a simulated arm, and the UR5 through ur_rtde.
+* :mod:`fusion.hw.ur5`: the arm (:class:`Arm`, the arm role's common part), a simulated arm, and the
+  UR5 through ur_rtde.
 * :mod:`fusion.hw.papillarray`: PapillArray driver messages → the 142-channel frame, pairing of the
   two sensors in time, and ROS bag import into trial files.
 * :mod:`fusion.hw.recorder`: the crash-safe trial recorder and recovery of crashed recordings.
@@ -22,6 +25,7 @@ from fusion.hw.papillarray import (
     import_bag,
     subscribe_ros1,
 )
+from fusion.hw.ports import ArmPort, GripperPort, TactilePort
 from fusion.hw.recorder import Recording, RecordingError, RecordKind, TrialRecorder, read_recording, recover
 from fusion.hw.rig_loop import RigLoop, RigResult, Watchdog, WatchdogConfig
 from fusion.hw.robotiq import (
@@ -41,7 +45,7 @@ from fusion.hw.robotiq_sim import RobotiqSimServer, SimRobotiq, SimRobotiqConfig
 from fusion.hw.ur5 import Arm, ArmConnectError, ArmError, ArmTimeout, SimArm, TcpPose, UrConfig, UrRtdeArm, tilt_rad
 
 __all__ = [
-    "ActivationState", "Arm", "ArmConnectError", "ArmError", "ArmTimeout", "BagImportError", "BagTopics", "FaultCode",
+    "ActivationState", "Arm", "ArmConnectError", "ArmPort", "GripperPort", "TactilePort", "ArmError", "ArmTimeout", "BagImportError", "BagTopics", "FaultCode",
     "FaultSeverity", "GripperFault", "RigLoop", "RigResult", "Watchdog", "WatchdogConfig", "GripperStatus", "ObjectState", "RecordKind", "Recording", "RecordingError",
     "RobotiqCommError", "RobotiqConfig", "RobotiqError", "RobotiqGripper", "RobotiqSimServer", "RobotiqTimeout",
     "SensorPairer", "SimArm", "SimRobotiq", "SimRobotiqConfig", "TactileFrame", "TcpPose", "TrialRecorder", "UrConfig",

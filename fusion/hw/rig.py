@@ -21,10 +21,11 @@ from typing import Any
 from fusion.control.loop import ControlLoop, LoopFactory
 from fusion.data.gripper_counts import DATASHEET, CountsScale
 from fusion.hw.papillarray import SENSOR_TOPICS, SensorPairer, subscribe_ros1
+from fusion.hw.ports import ArmPort, GripperPort, TactilePort
 from fusion.hw.recorder import TrialRecorder
-from fusion.hw.rig_loop import GripperPort, RigLoop, RigResult, TactilePort, WatchdogConfig
+from fusion.hw.rig_loop import RigLoop, RigResult, WatchdogConfig
 from fusion.hw.robotiq import DEFAULT_BAUDRATE, DEFAULT_DEVICE_ID, RobotiqConfig, RobotiqGripper
-from fusion.hw.ur5 import Arm, UrConfig, UrRtdeArm
+from fusion.hw.ur5 import UrConfig, UrRtdeArm
 
 TCP_PREFIX = "tcp://"
 
@@ -103,7 +104,7 @@ class RigPorts:
     """The devices one trial talks to."""
 
     gripper: GripperPort
-    arm: Arm
+    arm: ArmPort
     sensor: TactilePort
 
 

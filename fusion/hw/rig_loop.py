@@ -17,15 +17,15 @@ import enum
 import math
 import time
 from collections.abc import Callable
-from typing import Protocol
 
 import numpy as np
 
 from fusion.control.loop import ControlLoop
 from fusion.data.gripper_counts import DATASHEET, CountsScale
 from fusion.hw.papillarray import TactileFrame
+from fusion.hw.ports import GripperPort, TactilePort
 from fusion.hw.recorder import TrialRecorder
-from fusion.hw.robotiq import GripperFault, GripperStatus
+from fusion.hw.robotiq import GripperFault
 
 
 class Watchdog(enum.Enum):
@@ -47,22 +47,6 @@ class WatchdogConfig:
     stale_after_s: float = 0.1
     max_repeated_frames: int = 10
     max_gated_in_a_row: int = 30
-
-
-class GripperPort(Protocol):
-    """What the loop needs of a gripper (``fusion.hw.RobotiqGripper`` is one)."""
-
-    def move(self, position_counts: int) -> None: ...
-
-    def close(self) -> None: ...
-
-    def status(self) -> GripperStatus: ...
-
-
-class TactilePort(Protocol):
-    """What the loop needs of the sensors (``fusion.hw.SensorPairer`` is one)."""
-
-    def latest(self, *, now_s: float) -> TactileFrame | None: ...
 
 
 class _Stop(Exception):
