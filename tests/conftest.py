@@ -1,10 +1,16 @@
 """Shared test helpers: ``make_trial`` builds a valid random Trial, ``assert_trials_equal`` compares two.
 
 Import them in a test module with ``from conftest import make_trial``.
+
+Session fixtures, built once and shared read-only (a test that writes a model copies it first):
+``pill_earbud_data`` and ``cal_test_data``, small simulated data sets, and ``torque_free_model``,
+the bundled model with the torque measurement taken out of its fusion (for the end-to-end tests
+whose subject is not the torque: it makes the batch smoother several times faster).
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -104,3 +110,34 @@ def pill_earbud_data(tmp_path_factory):
     assert main(["simulate", "--objects", "pill,earbud", "--trials", "10", "--seed", "3", "--out", str(d),
                  "--no-progress"]) == 0
     return d
+
+
+@pytest.fixture(scope="session")
+def cal_test_data(tmp_path_factory):
+    """Two small simulated data sets (toothpaste and pill, 8 trials each: ``cal`` seed 1, ``test``
+    seed 2), neither the bundled model's training data; shared read-only by the calibration and
+    notebook tests. Returns their parent folder."""
+    from fusion.cli.main import main
+
+    root = tmp_path_factory.mktemp("cal-test")
+    for name, seed in (("cal", 1), ("test", 2)):
+        assert main(["simulate", "--objects", "toothpaste,pill", "--trials", "8", "--seed", str(seed),
+                     "--out", str(root / name), "--no-progress"]) == 0
+    return root
+
+
+@pytest.fixture(scope="session")
+def torque_free_model(tmp_path_factory):
+    """The bundled model (its network, training record and fusion as fitted) with the fusion's torque
+    measurement removed (``ekf.torque`` null): the EKF and the smoother as fitted, less the torque
+    ratio's factors, which make the smoother several times slower (a second or more a trial instead
+    of about half a second on these short trials). For tests whose subject is not the torque.
+    Read-only: copy it into tmp_path before writing to it."""
+    from fusion.learned import default_model_path, load, save
+
+    model, info = load(default_model_path())
+    assert info.fusion["ekf"]["torque"] is not None  # else this fixture no longer removes anything
+    fusion = copy.deepcopy(info.fusion)
+    fusion["ekf"]["torque"] = None
+    path = tmp_path_factory.mktemp("torque-free") / "model.safetensors"
+    return save(model, path, training=info.training, fusion=fusion, recalibration=info.recalibration)

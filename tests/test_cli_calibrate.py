@@ -1,7 +1,12 @@
 """A recalibration stored with the model and used by the EKF; the fusions' output maps (EKF and
 smoother, one pipeline) fitted as by hand and undoing a known miscalibration; and `pivot calibrate`
 end to end on a handful of simulated trials, read back by `pivot evaluate`, `pivot smooth` and
-`pivot model fit-fusion`."""
+`pivot model fit-fusion`.
+
+The end-to-end tests run the bundled network with its fusion less the torque measurement
+(conftest's ``torque_free_model``): what they check — each map is the fit of its own fusion's
+outputs, the CLI writes and reads it back — does not depend on which factors the smoother has,
+and without the torque ratio's factors it is several times faster."""
 
 from __future__ import annotations
 
@@ -265,11 +270,12 @@ def test_the_smoother_map_undoes_a_known_miscalibration_on_a_fresh_split():
         assert scored[key] == plain[key]
 
 
-def test_each_fusions_map_is_the_isotonic_fit_of_that_fusion_fed_the_mapped_sigma(data):
+@pytest.mark.slow
+def test_each_fusions_map_is_the_isotonic_fit_of_that_fusion_fed_the_mapped_sigma(data, torque_free_model):
     """By hand, with the lower-level functions: the network's map, then the EKF and the batch
     smoother fed its σ̂, each fitted against the truth; the pipeline must give the same maps, and
     the same again with the smoother in two worker processes."""
-    model, info = load(default_model_path())
+    model, info = load(torque_free_model)
     params = FusionParams.from_json_dict(info.fusion)
     seqs = load_sequences(data / "cal")[:3]
     recal, run = fit(model, params, seqs, kind=MapKind.ISOTONIC)
@@ -297,12 +303,9 @@ def test_each_fusions_map_is_the_isotonic_fit_of_that_fusion_fed_the_mapped_sigm
 # --- pivot calibrate --------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("cli-calibrate")
-    for name, seed in (("cal", 1), ("test", 2)):
-        assert main(["simulate", "--objects", "toothpaste,pill", "--trials", "8", "--seed", str(seed),
-                     "--out", str(root / name), "--no-progress"]) == 0
-    return root
+def data(cal_test_data):
+    """cal/ and test/: 8 simulated toothpaste and pill trials each (conftest's, shared read-only)."""
+    return cal_test_data
 
 
 def _calibrate(*argv: str) -> int:
@@ -320,11 +323,11 @@ STAGES = {("rse-lstm", "raw"), ("rse-lstm", "mapped-sigma"), ("rse-lstm", "mappe
 
 
 @pytest.fixture(scope="module")
-def calibrated(data, tmp_path_factory):
-    """``pivot calibrate`` of a copy of the bundled model on the cal trials, tested on the test trials,
-    with two workers: (input model, its bytes before, output model, JSON, plots folder, stdout)."""
+def calibrated(data, torque_free_model, tmp_path_factory):
+    """``pivot calibrate`` of a copy of the (torque-free) bundled model on the cal trials, tested on the
+    test trials, with two workers: (input model, its bytes before, output model, JSON, plots folder, stdout)."""
     root = tmp_path_factory.mktemp("calibrated")
-    model = shutil.copy(default_model_path(), root / "in.safetensors")
+    model = shutil.copy(torque_free_model, root / "in.safetensors")
     before = model.read_bytes()
     out, js, plots = root / "out.safetensors", root / "cal.json", root / "plots"
     printed = io.StringIO()
@@ -335,6 +338,7 @@ def calibrated(data, tmp_path_factory):
     return model, before, out, js, plots, printed.getvalue()
 
 
+@pytest.mark.slow
 def test_calibrate_end_to_end_writes_the_model_plots_and_rows(data, calibrated):
     model, before, out, js, plots, printed = calibrated
     assert "in-sample" in printed and "test split: 8 trials" in printed and "smoother σ ×" in printed
@@ -366,10 +370,11 @@ def test_calibrate_end_to_end_writes_the_model_plots_and_rows(data, calibrated):
         assert (plots / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_evaluate_reports_each_estimator_through_its_own_map_as_calibrate_does(data, calibrated, tmp_path):
     """`pivot evaluate` on the recalibrated model: every estimator's coverage is its map's (calibrate's
     mapped-cdf rows on the same test trials), its NLL the mapped-sigma Gaussian's."""
-    _, _, out, js, _, _ = calibrated
+    model, _, out, js, _, _ = calibrated
     cal = {(r["estimator"], r["stage"]): r for r in json.loads(js.read_text())["rows"]
            if r["split"] == "test" and r["section"] == "all"}
     ev = tmp_path / "ev.json"
@@ -384,14 +389,16 @@ def test_evaluate_reports_each_estimator_through_its_own_map_as_calibrate_does(d
             assert r[f"{key}_sigma"] == pytest.approx(cal[(est, "mapped-sigma")][key], abs=1e-12)
         gaussian = cal[(est, "mapped-sigma")]
         assert r["nll"] == pytest.approx(gaussian["alpha_nll"] + gaussian["omega_nll"])
-    # the bundled model carries no map: its rows are the Gaussian ones, as before
+    # the input model (the bundled one, less the torque) carries no map: its rows are the Gaussian ones, as before
     plain = tmp_path / "plain.json"
-    assert main(["evaluate", "--data", str(data / "test"), "--fuse", "ekf", "--json", str(plain)]) == 0
+    assert main(["evaluate", "--model", str(model), "--data", str(data / "test"), "--fuse", "ekf",
+                 "--json", str(plain)]) == 0
     r = next(r for r in json.loads(plain.read_text())["rows"] if r["object"] == "all")
     assert r["recalibration"] == "none" and r["alpha_cov1"] == r["alpha_cov1_sigma"]
     assert r["alpha_cov1"] == pytest.approx(cal[("ekf", "raw")]["alpha_cov1"], abs=1e-12)
 
 
+@pytest.mark.slow
 def test_smooth_writes_the_calibrated_intervals_of_a_matching_smoother_map(data, calibrated, tmp_path, capsys):
     _, _, out, _, _, _ = calibrated
     recal = Recalibration.from_json_dict(read_info(out).recalibration)
@@ -418,6 +425,7 @@ def test_smooth_writes_the_calibrated_intervals_of_a_matching_smoother_map(data,
     assert "alpha_var_deg2" in names and not any("_cal1_" in c for c in names)
 
 
+@pytest.mark.slow
 def test_refitting_the_fusion_drops_the_fusions_maps_and_keeps_the_networks(data, calibrated, tmp_path, capsys):
     _, _, out, _, _, _ = calibrated
     refit = tmp_path / "refit.safetensors"
@@ -427,10 +435,11 @@ def test_refitting_the_fusion_drops_the_fusions_maps_and_keeps_the_networks(data
     assert new == old.network_only() and new.ekf is None and new.smoother is None
 
 
-def test_calibrate_by_scaling_without_a_test_split(data, tmp_path):
+@pytest.mark.slow
+def test_calibrate_by_scaling_without_a_test_split(data, torque_free_model, tmp_path):
     out, js = tmp_path / "out.safetensors", tmp_path / "cal.json"
-    assert _calibrate("--data", str(data / "cal"), "--out", str(out), "--method", "scaling", "--objects", "pill",
-                      "--json", str(js), "--no-progress") == 0
+    assert _calibrate("--model", str(torque_free_model), "--data", str(data / "cal"), "--out", str(out),
+                      "--method", "scaling", "--objects", "pill", "--json", str(js), "--no-progress") == 0
     recal = Recalibration.from_json_dict(read_info(out).recalibration)
     assert all(isinstance(recal.output_map(e), VarianceScaling) for e in EstimateSource)
     assert recal.record["objects"] == ["pill"] and recal.record["method"] == "variance_scaling"
@@ -457,8 +466,10 @@ def test_calibrate_refuses_the_models_training_data_and_a_test_split_that_is_the
     assert not (tmp_path / "x.safetensors").exists()
 
 
-def test_calibrate_may_replace_the_model_it_reads_when_out_names_it(data, tmp_path, capsys):
-    model = shutil.copy(default_model_path(), tmp_path / "m.safetensors")
-    assert _calibrate("--model", str(model), "--data", str(data / "test"), "--out", str(model), "--no-progress") == 0
+@pytest.mark.slow
+def test_calibrate_may_replace_the_model_it_reads_when_out_names_it(data, torque_free_model, tmp_path, capsys):
+    model = shutil.copy(torque_free_model, tmp_path / "m.safetensors")
+    assert _calibrate("--model", str(model), "--data", str(data / "test"), "--objects", "pill", "--out", str(model),
+                      "--no-progress") == 0
     assert "replacing the input model" in capsys.readouterr().out
     assert Recalibration.from_json_dict(read_info(model).recalibration).record["data_hash"] == data_hash(data / "test")

@@ -112,6 +112,7 @@ def _killed_then_resumed(seqs, tmp_path, *, backend, how, retried):
     assert all((out / f"{name}.json").stat().st_mtime_ns == mtime for name, mtime in finished.items())
 
 
+@pytest.mark.slow
 def test_two_local_workers_give_what_one_process_gives(seqs, tmp_path, one_thread):
     alone = _grid(seqs, tmp_path / "one", backend=Backend())
     pooled = _grid(seqs, tmp_path / "two", backend=Backend(workers=2))
@@ -119,36 +120,45 @@ def test_two_local_workers_give_what_one_process_gives(seqs, tmp_path, one_threa
     assert [r["result"] for r in pooled] == [r["result"] for r in alone]
 
 
+@pytest.mark.slow
 def test_a_local_worker_killed_loses_only_its_job_and_the_resumed_run_redoes_only_it(seqs, tmp_path):
     _killed_then_resumed(seqs, tmp_path, backend=Backend(workers=2), how="kill", retried=False)
 
 
+@pytest.mark.slow
 def test_ray_a_failing_job_loses_only_itself_and_the_resumed_run_redoes_only_it(local_ray, seqs, tmp_path):
     _killed_then_resumed(seqs, tmp_path, backend=Backend(ray_address="auto"), how="raise", retried=False)
 
 
+@pytest.mark.slow
 def test_ray_retries_a_job_whose_worker_was_killed_without_redoing_the_others(local_ray, seqs, tmp_path):
     _killed_then_resumed(seqs, tmp_path, backend=Backend(ray_address="auto"), how="kill", retried=True)
 
 
+@pytest.mark.slow
 def test_ray_results_equal_one_process(local_ray, seqs, tmp_path, one_thread):
     alone = _grid(seqs, tmp_path / "one", backend=Backend())
     on_ray = _grid(seqs, tmp_path / "ray", backend=Backend(ray_address="auto"))
     assert [r["result"] for r in on_ray] == [r["result"] for r in alone]
 
 
-def _smooth(data, out, *extra):
+def _smooth(data, model, out, *extra):
     trials = sorted(data.glob("*.parquet"))[:2]
-    assert main(["smooth", *map(str, trials), "--out", str(out), "--json", str(out / "rows.json"), *extra]) == 0
+    assert main(["smooth", *map(str, trials), "--model", str(model), "--out", str(out), "--json",
+                 str(out / "rows.json"), *extra]) == 0
     return trials
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", [["--workers", "2"], ["--ray", "auto"]], ids=["workers", "ray"])
-def test_parallel_smoothing_writes_the_files_sequential_smoothing_writes(request, data, tmp_path, how):
+def test_parallel_smoothing_writes_the_files_sequential_smoothing_writes(request, data, torque_free_model, tmp_path,
+                                                                       how):
+    """The bundled model less the torque (conftest's ``torque_free_model``): the same files either way
+    is the subject, not the torque factors, which make each trial several times slower to smooth."""
     if how[0] == "--ray":
         request.getfixturevalue("local_ray")
-    trials = _smooth(data, tmp_path / "seq")
-    _smooth(data, tmp_path / "par", *how)
+    trials = _smooth(data, torque_free_model, tmp_path / "seq")
+    _smooth(data, torque_free_model, tmp_path / "par", *how)
     for trial in trials:
         name = f"{trial.stem}.smoothed.parquet"
         a, b = pq.read_table(tmp_path / "seq" / name), pq.read_table(tmp_path / "par" / name)
@@ -163,6 +173,7 @@ def test_workers_and_ray_together_is_refused(data, tmp_path, capsys):
     assert "not both" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_sweep_runs_on_ray_tune_and_resumes_without_rerunning_its_trials(local_ray, data, tmp_path):
     toml = tmp_path / "sweep.toml"
     toml.write_text('[sweep]\nname = "tiny"\nepochs = 1\nsplit = "object:pill"\n[space.hidden]\ngrid = [8, 16]\n')
@@ -180,6 +191,7 @@ def test_a_sweep_runs_on_ray_tune_and_resumes_without_rerunning_its_trials(local
     assert json.loads((tmp_path / "sw" / "tiny.json").read_text())["rows"] == rows
 
 
+@pytest.mark.slow
 def test_the_paper_command_tabulates_every_experiment_and_shares_trainings(data, tmp_path, capsys):
     out = tmp_path / "res"
     assert main(["experiment", "window", "--data", str(data), "--out", str(out), "--epochs", "1", "--workers", "2",
