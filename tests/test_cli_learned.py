@@ -53,6 +53,7 @@ def test_bench_infer_reports_both_presets(tmp_path):
     assert all(r["stage"] == "network" and r["n"] == 30 and 0 < r["p50_ms"] <= r["p99_ms"] for r in rows)
 
 
+@pytest.mark.slow
 def test_fit_fusion_then_evaluate_network_and_ekf_side_by_side(data, tmp_path, capsys):
     model = tmp_path / "m.safetensors"
     assert main(["train", "--data", str(data), "--split", "object:pill", "--epochs", "1", "--out", str(model),
@@ -80,6 +81,7 @@ def test_fit_fusion_then_evaluate_network_and_ekf_side_by_side(data, tmp_path, c
     assert main(["smooth", str(tmp_path / "missing.parquet"), "--model", str(model), "--out", str(tmp_path)]) == 2
 
 
+@pytest.mark.slow
 def test_bench_fuse_reports_each_stage_and_smoother_throughput(data, tmp_path):
     model = tmp_path / "m.safetensors"
     assert main(["train", "--data", str(data), "--split", "object:pill", "--epochs", "1", "--out", str(model),

@@ -72,6 +72,7 @@ def test_sensor_states_are_the_inverse_of_frame_values() -> None:
         sensor_states(frame[:-1])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("estimator", "policy", "transport"), [(EstimatorKind.LSTM, PolicyKind.PAPER, "tcp"),
                                                                  (EstimatorKind.FUSED, PolicyKind.RISK_AWARE, "serial")])
 def test_hil_lands_where_the_simulated_loop_does(setup, specs, estimator, policy, transport) -> None:
