@@ -12,11 +12,10 @@ import time
 
 import pyarrow.parquet as pq
 import pytest
-import torch
 
 from fusion.cli.main import main
 from fusion.data.sequences import load_sequences
-from fusion.learned import Preset
+from fusion.learned import Preset, threads
 from fusion.studies.experiments import Experiment, run, run_job
 from fusion.studies.parallel import Backend, JobsFailed
 
@@ -36,10 +35,8 @@ def seqs(data):
 @pytest.fixture
 def one_thread():
     """This process trains on one thread, as every worker does, so results can be compared bit for bit."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+    with threads.one_thread():
+        yield
 
 
 @pytest.fixture(scope="module")
