@@ -80,8 +80,12 @@ def _call_in_worker(item: Any) -> Any:
 
 
 def _map_processes(fn, items, *, shared, workers):
-    # spawn, not fork: a forked child inherits torch's thread pools and can deadlock in them.
-    context = multiprocessing.get_context("spawn")
+    # Not fork: a child forked from this process inherits torch's thread pools and can deadlock in
+    # them. The fork server is a fresh process that has only imported fn's module (torch with it)
+    # and forks each worker from there: workers start in milliseconds, not the seconds a spawned
+    # one spends importing torch, and later pools reuse the same server.
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload([fn.__module__])
     failures = []
     with ProcessPoolExecutor(max_workers=min(workers, len(items)), mp_context=context, initializer=_init_worker,
                              initargs=(fn, shared)) as pool:
