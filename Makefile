@@ -24,8 +24,9 @@ demo: $(STAMP)
 	$(BIN)/pivot control --sim --object toothpaste --goal 45 --estimator fused,lstm --policy risk-aware,paper \
 		--seed 0 --plot $(DEMO)/closed_loop.png --json $(DEMO)/control.json --save-trials $(DEMO)/trials
 
+# The whole suite, one test file per core (a file's shared fixtures are built once, in one worker).
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n auto --dist loadfile
 
 clean:
 	rm -rf $(VENV) $(DEMO)
