@@ -114,14 +114,15 @@ def pill_earbud_data(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def cal_test_data(tmp_path_factory):
-    """Two small simulated data sets (toothpaste and pill, 8 trials each: ``cal`` seed 1, ``test``
-    seed 2), neither the bundled model's training data; shared read-only by the calibration and
-    notebook tests. Returns their parent folder."""
+    """Two small simulated data sets of toothpaste and pill, neither the bundled model's training
+    data: ``cal`` (8 trials, seed 1), which the maps are fitted on, and ``test`` (4 trials, seed 2:
+    each object in each protocol once, the test split's rows are compared, not fitted); shared
+    read-only by the calibration and notebook tests. Returns their parent folder."""
     from fusion.cli.main import main
 
     root = tmp_path_factory.mktemp("cal-test")
-    for name, seed in (("cal", 1), ("test", 2)):
-        assert main(["simulate", "--objects", "toothpaste,pill", "--trials", "8", "--seed", str(seed),
+    for name, seed, trials in (("cal", 1, 8), ("test", 2, 4)):
+        assert main(["simulate", "--objects", "toothpaste,pill", "--trials", str(trials), "--seed", str(seed),
                      "--out", str(root / name), "--no-progress"]) == 0
     return root
 
@@ -141,3 +142,10 @@ def torque_free_model(tmp_path_factory):
     fusion["ekf"]["torque"] = None
     path = tmp_path_factory.mktemp("torque-free") / "model.safetensors"
     return save(model, path, training=info.training, fusion=fusion, recalibration=info.recalibration)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Files with slow tests first (keeping each file's order): ``make test`` hands files to its
+    workers in this order, and the longest started first finish soonest together."""
+    slow = {item.path for item in items if item.get_closest_marker("slow")}
+    items.sort(key=lambda item: item.path not in slow)

@@ -344,7 +344,8 @@ def calibrated(data, torque_free_model, tmp_path_factory):
 @pytest.mark.slow
 def test_calibrate_end_to_end_writes_the_model_plots_and_rows(data, calibrated):
     model, before, out, js, plots, printed = calibrated
-    assert "in-sample" in printed and "test split: 8 trials" in printed and "smoother σ ×" in printed
+    n_test = len(list((data / "test").glob("*.parquet")))
+    assert "in-sample" in printed and f"test split: {n_test} trials" in printed and "smoother σ ×" in printed
     assert model.read_bytes() == before  # the input model is left alone
     _, info = load(out)
     recal = Recalibration.from_json_dict(info.recalibration)
@@ -355,7 +356,7 @@ def test_calibrate_end_to_end_writes_the_model_plots_and_rows(data, calibrated):
     assert recal.record["fusions"] == {"ekf": {}, "smoother": {"lag_s": None, "robust": True}}
     assert info.fusion == read_info(model).fusion and info.training == read_info(model).training
     doc = json.loads(js.read_text())
-    assert doc["kind"] == "calibrate" and doc["config"]["n_test_trials"] == 8
+    assert doc["kind"] == "calibrate" and doc["config"]["n_test_trials"] == n_test
     assert doc["config"]["smoother_sigma_factors"] == pytest.approx(list(recal.smoother.sigma_factors))
     rows = doc["rows"]
     assert {(r["estimator"], r["stage"]) for r in rows} == STAGES

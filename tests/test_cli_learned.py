@@ -82,12 +82,9 @@ def test_fit_fusion_then_evaluate_network_and_ekf_side_by_side(data, tmp_path, c
 
 
 @pytest.mark.slow
-def test_bench_fuse_reports_each_stage_and_smoother_throughput(data, tmp_path):
-    model = tmp_path / "m.safetensors"
-    assert main(["train", "--data", str(data), "--split", "object:pill", "--epochs", "1", "--out", str(model),
-                 "--no-progress"]) == 0
-    assert main(["model", "fit-fusion", str(model), "--data", str(data)]) == 0
-    assert main(["bench", "fuse", "--data", str(data), "--model", str(model), "--trials", "2",
+def test_bench_fuse_reports_each_stage_and_smoother_throughput(data, torque_free_model, tmp_path):
+    """On the bundled model less the torque (conftest): the bench's rows are the subject, not the torque factors."""
+    assert main(["bench", "fuse", "--data", str(data), "--model", str(torque_free_model), "--trials", "2",
                  "--json", str(tmp_path / "b.json")]) == 0
     rows = {r["stage"]: r for r in json.loads((tmp_path / "b.json").read_text())["rows"]}
     assert set(rows) == {"network", "ekf", "tick", "smooth_trials"}
