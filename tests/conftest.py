@@ -144,6 +144,15 @@ def torque_free_model(tmp_path_factory):
     return save(model, path, training=info.training, fusion=fusion, recalibration=info.recalibration)
 
 
+@pytest.fixture
+def one_thread():
+    """This test's process on one thread, as every worker is, so results can be compared bit for bit."""
+    from fusion.learned import threads
+
+    with threads.one_thread():
+        yield
+
+
 def pytest_collection_modifyitems(config, items):
     """Files with slow tests first (keeping each file's order): ``make test`` hands files to its
     workers in this order, and the longest started first finish soonest together."""

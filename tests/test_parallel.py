@@ -1,5 +1,5 @@
-"""The experiment grid and offline smoothing in parallel: local worker processes and Ray tasks give
-what one process gives, a killed or failing job loses only itself, and a resumed run redoes only it."""
+"""The experiment grid and offline smoothing in local worker processes give what one process gives,
+a killed job loses only itself, and a resumed run redoes only it (Ray: tests/test_parallel_ray.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,6 @@ import functools
 import json
 import os
 import signal
-import sys
 import time
 
 import pyarrow.parquet as pq
@@ -15,7 +14,7 @@ import pytest
 
 from fusion.cli.main import main
 from fusion.data.sequences import load_sequences
-from fusion.learned import Preset, threads
+from fusion.learned import Preset
 from fusion.studies.experiments import Experiment, run, run_job
 from fusion.studies.parallel import Backend, JobsFailed
 
@@ -32,27 +31,6 @@ def seqs(data):
     return load_sequences(data)
 
 
-@pytest.fixture
-def one_thread():
-    """This process trains on one thread, as every worker does, so results can be compared bit for bit."""
-    with threads.one_thread():
-        yield
-
-
-@pytest.fixture(scope="module")
-def local_ray():
-    saved = os.environ.get("RAY_AUTH_MODE")
-    os.environ["RAY_AUTH_MODE"] = "disabled"  # read when ray is imported; else ray.init writes ~/.ray/auth_token
-    ray = pytest.importorskip("ray")
-    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this test module
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield ray
-    ray.shutdown()
-    ray.cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
-    if saved is None:
-        del os.environ["RAY_AUTH_MODE"]
-    else:
-        os.environ["RAY_AUTH_MODE"] = saved
 
 
 def _grid(seqs, out, *, backend, run_one=run_job, seen=None):
@@ -122,23 +100,6 @@ def test_a_local_worker_killed_loses_only_its_job_and_the_resumed_run_redoes_onl
     _killed_then_resumed(seqs, tmp_path, backend=Backend(workers=2), how="kill", retried=False)
 
 
-@pytest.mark.slow
-def test_ray_a_failing_job_loses_only_itself_and_the_resumed_run_redoes_only_it(local_ray, seqs, tmp_path):
-    _killed_then_resumed(seqs, tmp_path, backend=Backend(ray_address="auto"), how="raise", retried=False)
-
-
-@pytest.mark.slow
-def test_ray_retries_a_job_whose_worker_was_killed_without_redoing_the_others(local_ray, seqs, tmp_path):
-    _killed_then_resumed(seqs, tmp_path, backend=Backend(ray_address="auto"), how="kill", retried=True)
-
-
-@pytest.mark.slow
-def test_ray_results_equal_one_process(local_ray, seqs, tmp_path, one_thread):
-    alone = _grid(seqs, tmp_path / "one", backend=Backend())
-    on_ray = _grid(seqs, tmp_path / "ray", backend=Backend(ray_address="auto"))
-    assert [r["result"] for r in on_ray] == [r["result"] for r in alone]
-
-
 def _smooth(data, model, out, *extra):
     trials = sorted(data.glob("*.parquet"))[:2]
     assert main(["smooth", *map(str, trials), "--model", str(model), "--out", str(out), "--json",
@@ -147,15 +108,16 @@ def _smooth(data, model, out, *extra):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("how", [["--workers", "2"], ["--ray", "auto"]], ids=["workers", "ray"])
-def test_parallel_smoothing_writes_the_files_sequential_smoothing_writes(request, data, torque_free_model, tmp_path,
-                                                                       how):
+def test_parallel_smoothing_writes_the_files_sequential_smoothing_writes(data, torque_free_model, tmp_path):
     """The bundled model less the torque (conftest's ``torque_free_model``): the same files either way
     is the subject, not the torque factors, which make each trial several times slower to smooth."""
-    if how[0] == "--ray":
-        request.getfixturevalue("local_ray")
-    trials = _smooth(data, torque_free_model, tmp_path / "seq")
-    _smooth(data, torque_free_model, tmp_path / "par", *how)
+    assert_smoothing_alike(data, torque_free_model, tmp_path, ["--workers", "2"])
+
+
+def assert_smoothing_alike(data, model, tmp_path, how):
+    """Smoothing two trials sequentially and as ``how`` says writes the same files and rows."""
+    trials = _smooth(data, model, tmp_path / "seq")
+    _smooth(data, model, tmp_path / "par", *how)
     for trial in trials:
         name = f"{trial.stem}.smoothed.parquet"
         a, b = pq.read_table(tmp_path / "seq" / name), pq.read_table(tmp_path / "par" / name)
@@ -168,24 +130,6 @@ def test_workers_and_ray_together_is_refused(data, tmp_path, capsys):
     assert main(["smooth", str(sorted(data.glob("*.parquet"))[0]), "--out", str(tmp_path), "--workers", "2",
                  "--ray", "auto"]) == 2
     assert "not both" in capsys.readouterr().err
-
-
-@pytest.mark.slow
-def test_a_sweep_runs_on_ray_tune_and_resumes_without_rerunning_its_trials(local_ray, data, tmp_path):
-    toml = tmp_path / "sweep.toml"
-    toml.write_text('[sweep]\nname = "tiny"\nepochs = 1\nsplit = "object:pill"\n[space.hidden]\ngrid = [8, 16]\n')
-    assert main(["sweep", "--config", str(toml), "--data", str(data), "--out", str(tmp_path / "sw")]) == 0
-    doc = json.loads((tmp_path / "sw" / "tiny.json").read_text())
-    rows = doc["rows"]
-    assert doc["kind"] == "sweep" and sorted(r["hidden"] for r in rows) == [8, 16]
-    assert rows[0]["alpha_mae_deg_DR"] <= rows[1]["alpha_mae_deg_DR"]  # best first
-    assert all(r["n_validation"] >= 1 and r["n_fit"] >= 1 for r in rows)
-    trial_results = sorted((tmp_path / "sw" / "tiny").glob("*/result.json"))
-    assert len(trial_results) == 2
-    reported = [p.read_text() for p in trial_results]  # each line a report, with its timestamp
-    assert main(["sweep", "--config", str(toml), "--data", str(data), "--out", str(tmp_path / "sw")]) == 0
-    assert [p.read_text() for p in trial_results] == reported  # restored, not rerun
-    assert json.loads((tmp_path / "sw" / "tiny.json").read_text())["rows"] == rows
 
 
 @pytest.mark.slow
