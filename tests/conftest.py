@@ -113,6 +113,14 @@ def pill_earbud_data(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def pill_earbud_seqs(pill_earbud_data):
+    """``pill_earbud_data`` loaded (read-only)."""
+    from fusion.data.sequences import load_sequences
+
+    return load_sequences(pill_earbud_data)
+
+
+@pytest.fixture(scope="session")
 def cal_test_data(tmp_path_factory):
     """Two small simulated data sets of toothpaste and pill, neither the bundled model's training
     data: ``cal`` (8 trials, seed 1), which the maps are fitted on, and ``test`` (4 trials, seed 2:
