@@ -33,8 +33,7 @@ class Estimate:
     network: Estimate | None = None
 
     @classmethod
-    def from_degrees(cls, *, alpha_deg, omega_deg_s, alpha_std_deg, omega_std_deg_s, alpha_omega_cov=None,
-                     nis=None) -> Estimate:
+    def from_degrees(cls, *, alpha_deg, omega_deg_s, alpha_std_deg, omega_std_deg_s, alpha_omega_cov=None) -> Estimate:
         """[α, ω] from degrees (deg, deg/s, their σ, and the cross-covariance in deg·deg/s if joint),
         scalars for one frame or (T,) arrays for a trial."""
         mean = np.stack(np.broadcast_arrays(np.asarray(alpha_deg, float), np.asarray(omega_deg_s, float)), axis=-1) / _DEG
@@ -43,7 +42,7 @@ class Estimate:
         cov = var[..., :, None] * np.eye(2)
         if alpha_omega_cov is not None:
             cov[..., 0, 1] = cov[..., 1, 0] = np.asarray(alpha_omega_cov, float) / _DEG**2
-        return cls(mean=mean, cov=cov, nis=nis, joint=alpha_omega_cov is not None)
+        return cls(mean=mean, cov=cov, joint=alpha_omega_cov is not None)
 
     @classmethod
     def stack(cls, steps: Sequence[Estimate]) -> Estimate:

@@ -65,10 +65,11 @@ def progress(items, desc: str, *, enabled: bool = True, unit: str = "trial"):
 
 def held_out(args: argparse.Namespace, info, seqs):
     """(test trials, split name): ``--split``'s held-out part, the model's own on its training data, else all."""
-    if args.split is None and info.trained_on(args.data):
-        print(f"this is the model's training data: evaluating its held-out part ({info.training.get('split')}, "
+    test, split = info.test_part(args.data, seqs, args.split)
+    if args.split is None and split != "all":
+        print(f"this is the model's training data: evaluating its held-out part ({split}, "
               f"seed {info.training.get('seed', 0)})")
-    return info.test_part(args.data, seqs, args.split)
+    return test, split
 
 
 def fusion_params(info, path):
