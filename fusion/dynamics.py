@@ -110,6 +110,7 @@ class PivotModel:
         self.augmented = augmented
         self.n = 4 if augmented else 2
         self._final: dict[tuple[int, int], ca.Function] = {}
+        self._maps: dict[tuple[str, int], ca.Function] = {}
         self._step, self._jac, self._accel = _functions(augmented, params.kappa, params.beta, params.damping, params.gamma,
                                            params.omega_c, params.falls_only)
 
@@ -148,10 +149,23 @@ class PivotModel:
         a, h = self._accel(x, u)
         return float(a), np.asarray(h).ravel()
 
+    def _mapped(self, function: ca.Function, count: int) -> ca.Function:
+        """``function`` over ``count`` columns at once (built once per count)."""
+        key = (function.name(), count)
+        if key not in self._maps:
+            self._maps[key] = function.map(count)
+        return self._maps[key]
+
     def simulate_each(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """One step from each of many states (T, n) with its input (T, 2), in one casadi call."""
-        out = self._step.map(len(states))(np.asarray(states, float).T, np.asarray(inputs, float).T)
+        out = self._mapped(self._step, len(states))(np.asarray(states, float).T, np.asarray(inputs, float).T)
         return np.asarray(out).T
+
+    def step_jacobian_each(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """∂x_{k+1}/∂x_k (T, n, n) at each of many states (T, n) with its input (T, 2), in one casadi call."""
+        t = len(states)
+        _, f = self._mapped(self._jac, t)(np.asarray(states, float).T, np.asarray(inputs, float).T)
+        return np.asarray(f).reshape(self.n, t, self.n).transpose(1, 0, 2)
 
     def simulate_final(self, x0s: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """The state (m, n) after all of ``inputs`` (T, 2) from each of m starts (m, n), in one

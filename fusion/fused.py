@@ -20,7 +20,8 @@ from calibration.recalibrate import Recalibration, RecalibrationMap
 from fusion.data.channels import N_CHANNELS
 from fusion.data.sequences import TrialSequence
 from fusion.dynamics import PivotModel, PivotRecord, PriorParams, grip_force, identify
-from fusion.ekf import Correlation, EkfConfig, PivotEkf
+from fusion.ekf import PivotEkf
+from fusion.state_space import Correlation, EkfConfig
 from fusion.estimate import Estimate
 from fusion.learned.checkpoint import CheckpointInfo
 from fusion.learned.evaluate import score

@@ -33,7 +33,7 @@ from fusion.cli.main import main
 from fusion.data.channels import CHANNELS, N_CHANNELS
 from fusion.data.sequences import TrialSequence, data_hash, load_sequences
 from fusion.dynamics import PriorParams
-from fusion.ekf import EkfConfig
+from fusion.state_space import EkfConfig
 from fusion.estimate import Estimate
 from fusion.fused import FusedEstimator, FusionParams, run_fused
 from fusion.learned import ModelConfig, ModelKind, build, default_model_path, load, predict, save

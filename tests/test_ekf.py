@@ -14,7 +14,8 @@ from filterpy.kalman import KalmanFilter
 from fusion.data.channels import N_CHANNELS
 from fusion.data.sequences import TrialSequence
 from fusion.dynamics import PivotModel, PriorParams
-from fusion.ekf import Correlation, EkfConfig, GripMonitor, PivotEkf
+from fusion.ekf import GripMonitor, PivotEkf
+from fusion.state_space import Correlation, EkfConfig
 from fusion.estimate import Estimate
 from fusion.fused import FusedEstimator, FusionParams, run_fused
 from fusion.learned import ModelConfig, ModelKind, build, predict

@@ -15,6 +15,7 @@ LAYERS = (
     ("fusion.data",),  # the data model
     ("fusion.estimate", "calibration"),  # the one estimate type; calibration maths on any Gaussian estimate
     ("fusion.dynamics", "fusion.torque"),  # what the estimators assume of the object
+    ("fusion.state_space",),  # the one state-space model both fusions solve
     ("fusion.learned", "fusion.factors"),  # the network as a measurement; the prior as gtsam factors
     ("fusion.noise", "fusion.ekf", "fusion.smoother", "fusion.fused"),  # estimation
     ("fusion.control",),

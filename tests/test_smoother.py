@@ -14,7 +14,7 @@ from fusion.data.sequences import TrialSequence
 from fusion.data.timing import DT_S
 from fusion.data.trial import Protocol
 from fusion.dynamics import PivotModel, PriorParams
-from fusion.ekf import EkfConfig
+from fusion.state_space import EkfConfig
 from fusion.estimate import Estimate
 from fusion.fused import FusionParams
 from fusion.sim import select_objects, simulate_trial

@@ -115,7 +115,7 @@ def cmd_model_fit_fusion(args: argparse.Namespace) -> int:
     import json
 
     from fusion.data.sequences import load_sequences
-    from fusion.ekf import Correlation
+    from fusion.state_space import Correlation
     from fusion.fused import fit
     from fusion.learned import load, save
 

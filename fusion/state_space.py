@@ -1,0 +1,193 @@
+"""The state-space model both fusions share: the EKF (:mod:`fusion.ekf`) runs it forward one
+frame at a time, the smoother (:mod:`fusion.smoother`) solves it over a whole trial. One place
+defines the state's layout, its transition and every measurement, so "the same model" is one
+piece of code, not two kept in step.
+
+State x = [α, ω(, κ, β)] (the prior's, :mod:`fusion.dynamics`), then two network-error states
+[b_α, b_ω] with ``Correlation.BIAS``, then the torque ratio's offset b_τ when the torque is used.
+All in SI (rad, rad/s, ratio units).
+
+* Transition: the prior's step for its states (ω clipped at 0: the object only falls), each error
+  state decaying by its ρ. Its Jacobian is the *unclipped* step's: at rest the clip's derivative is
+  zero, which would cut ω and the gains off from every measurement; ω ≥ 0 is a soft constraint.
+* Measurements (rows z = h·x + v, linearised at a state), all functions of arrays (..., dim):
+  the network's α̂, ω̂ (R from its σ̂: :func:`StateSpace.network_variance`), ω = 0 while the grip
+  holds, the pads' torque ratio (R grows with the state's own speed), and the soft constraints
+  ω ≥ 0, α ∈ [0, π] as pseudo-measurements where violated.
+* Outliers: a measurement whose normalised squared residual exceeds the χ² quantile of
+  ``GATE_PROBABILITY`` (:func:`gate_threshold`) is left out — the EKF's NIS gate, and in the
+  smoother a truncated quadratic loss at the same threshold.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from functools import lru_cache
+
+import numpy as np
+from scipy.stats import chi2
+
+from fusion.dynamics import PivotModel
+from fusion.torque import TorqueNoise
+
+GATE_PROBABILITY = 0.9999
+CONSTRAINT_SIGMA_RAD_S = math.radians(1.0)
+ALPHA_CONSTRAINT_SIGMA_RAD = 0.1 * CONSTRAINT_SIGMA_RAD_S
+MIN_VARIANCE = 1e-12  # a variance floor where the model says "exactly" (a zero share, a fixed gain)
+
+
+@lru_cache(maxsize=8)
+def gate_threshold(rows: int) -> float:
+    """The normalised squared residual beyond which a measurement of ``rows`` components is an outlier."""
+    return float(chi2.ppf(GATE_PROBABILITY, rows))
+
+
+class Correlation(enum.Enum):
+    INFLATION = "inflation"
+    BIAS = "bias"
+
+
+@dataclasses.dataclass(frozen=True)
+class EkfConfig:
+    """The measurement model's settings, which both fusions use (the name is the checkpoint's key).
+    ``r_inflation`` multiplies the network's variances of α and ω (≥ 1) in the INFLATION
+    treatment; ``bias_rho`` (per-sample correlation) and ``bias_share`` (share of σ̂² that is
+    correlated) define the BIAS treatment's error states."""
+
+    correlation: Correlation = Correlation.INFLATION
+    r_inflation: tuple[float, float] = (1.0, 1.0)
+    bias_rho: tuple[float, float] = (0.0, 0.0)
+    bias_share: tuple[float, float] = (0.0, 0.0)
+    gate_nis: float = gate_threshold(2)
+    zero_velocity_sigma_deg_s: float = 0.5
+    hold_samples: int = 15
+    torque: TorqueNoise | None = None  # the gravity-torque measurement's noise (None: not used)
+
+
+@dataclasses.dataclass(frozen=True)
+class Rows:
+    """Measurement rows linearised at a state: z − h(x) ≈ h·δ + v. Shapes (..., m, dim) for ``h``
+    and (..., m) for the rest; ``active`` False where a row does not apply (not measured, a
+    constraint not violated), and such a row's other entries are finite and meaningless."""
+
+    h: np.ndarray
+    residual: np.ndarray
+    variance: np.ndarray
+    active: np.ndarray
+
+
+class StateSpace:
+    """The layout, transition and measurements for one trial's initial tilt ``phi0_rad``."""
+
+    def __init__(self, model: PivotModel, config: EkfConfig, *, phi0_rad: float) -> None:
+        self.model, self.config, self.phi0 = model, config, phi0_rad
+        self.unclipped = PivotModel(dataclasses.replace(model.params, falls_only=False), augmented=model.augmented)
+        self.bias = config.correlation is Correlation.BIAS
+        rho = list(config.bias_rho) if self.bias else []
+        self.offset = None if config.torque is None else model.n + len(rho)  # index of b_τ
+        if config.torque is not None:
+            rho.append(config.torque.rho)
+        self.rho = np.asarray(rho, dtype=float)
+        self.dim = model.n + len(rho)
+        self.h_network = np.eye(2, self.dim)
+        if self.bias:
+            self.h_network[:, model.n:model.n + 2] = np.eye(2)  # z = [α, ω] + b + v
+
+    # --- the prior and the transition -------------------------------------------------------
+
+    def initial_mean(self) -> np.ndarray:
+        return np.r_[self.model.initial_state(), np.zeros(self.dim - self.model.n)]
+
+    def initial_covariance(self, network_sigma: np.ndarray | None = None) -> np.ndarray:
+        """P₀; the error states' block is their stationary variance share·σ̂² at the first σ̂
+        (rad, rad/s; None: not yet known, zero)."""
+        n, p = self.model.n, np.zeros((self.dim, self.dim))
+        p[:n, :n] = self.model.initial_covariance()
+        if self.bias and network_sigma is not None:
+            p[n:n + 2, n:n + 2] = np.diag(np.asarray(self.config.bias_share) * network_sigma**2)
+        if self.offset is not None:
+            p[self.offset, self.offset] = self.config.torque.offset_variance
+        return p
+
+    def process_variance(self, network_sigma: np.ndarray) -> np.ndarray:
+        """The diagonal of Q per sample (..., dim) given the network's last σ̂ (..., 2): the prior's
+        noise, the error states' (1 − ρ²)·share·σ̂², the torque offset's step."""
+        sigma = np.asarray(network_sigma, dtype=float)
+        q = np.broadcast_to(np.diag(self.model.process_noise()), (*sigma.shape[:-1], self.model.n))
+        parts = [q]
+        if self.bias:
+            rho, share = np.asarray(self.config.bias_rho), np.asarray(self.config.bias_share)
+            parts.append((1.0 - rho**2) * share * sigma**2)
+        if self.offset is not None:
+            parts.append(np.full((*sigma.shape[:-1], 1), self.config.torque.offset_step_variance))
+        return np.concatenate(parts, axis=-1)
+
+    def transition(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(x_{k+1}, F) from x (dim,) and u = [N, φ0]: the clipped mean, the unclipped Jacobian."""
+        n = self.model.n
+        x_next = np.r_[self.model.step(x[:n], u), self.rho * x[n:]]
+        f = np.zeros((self.dim, self.dim))
+        f[:n, :n] = self.unclipped.step_jacobian(x[:n], u)[1]
+        f[n:, n:] = np.diag(self.rho)
+        return x_next, f
+
+    def transition_each(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`transition` from each of T states (T, dim) with its input (T, 2), in two casadi calls."""
+        n, t = self.model.n, len(x)
+        x_next = np.concatenate([self.model.simulate_each(x[:, :n], u), self.rho * x[:, n:]], axis=1)
+        f = np.zeros((t, self.dim, self.dim))
+        f[:, :n, :n] = self.unclipped.step_jacobian_each(x[:, :n], u)
+        f[:, np.arange(n, self.dim), np.arange(n, self.dim)] = self.rho
+        return x_next, f
+
+    # --- the measurements -------------------------------------------------------------------
+
+    def network_variance(self, variance: np.ndarray) -> np.ndarray:
+        """R's diagonal (..., 2) from the network's σ̂² (..., 2): times the measured integrated
+        autocorrelation (INFLATION), or its white share (BIAS; the rest is the error states')."""
+        if self.bias:
+            return (1.0 - np.asarray(self.config.bias_share)) * variance
+        return variance * np.asarray(self.config.r_inflation)
+
+    def network(self, x: np.ndarray, z: np.ndarray, variance: np.ndarray) -> Rows:
+        """The network's (α̂, ω̂) (..., 2) with its σ̂² (..., 2); a component is measured where both are finite."""
+        active = np.isfinite(z) & np.isfinite(variance)
+        residual = np.where(active, z, 0.0) - x @ self.h_network.T
+        r = np.where(active, self.network_variance(np.where(active, variance, 1.0)), 1.0)
+        return Rows(np.broadcast_to(self.h_network, (*z.shape, self.dim)), residual, r, active)
+
+    def zero_velocity(self, x: np.ndarray, holding: np.ndarray) -> Rows:
+        """ω = 0 (one row) where ``holding`` (...,): the grip holds the object still."""
+        h = np.zeros((*np.shape(holding), 1, self.dim))
+        h[..., 0, 1] = 1.0
+        sigma = math.radians(self.config.zero_velocity_sigma_deg_s)
+        return Rows(h, -x[..., 1:2], np.full(np.shape(holding) + (1,), sigma**2), np.asarray(holding)[..., None])
+
+    def torque(self, x: np.ndarray, ratio: np.ndarray) -> Rows:
+        """The measured torque ratio (...,) (:mod:`fusion.torque`): z = cos(φ0 + α)/cos φ0 + b_τ + v,
+        with R at the state's own speed (one row; inactive without the torque or a ratio)."""
+        ratio = np.asarray(ratio, dtype=float)
+        h = np.zeros((*ratio.shape, 1, self.dim))
+        if self.offset is None:
+            zeros = np.zeros(ratio.shape + (1,))
+            return Rows(h, zeros, zeros + 1.0, np.zeros(ratio.shape + (1,), bool))
+        c = math.cos(self.phi0)
+        alpha, omega, offset = x[..., 0], x[..., 1], x[..., self.offset]
+        h[..., 0, 0] = -np.sin(self.phi0 + alpha) / c
+        h[..., 0, self.offset] = 1.0
+        active = np.isfinite(ratio)
+        residual = np.where(active, ratio, 0.0) - (np.cos(self.phi0 + alpha) / c + offset)
+        return Rows(h, residual[..., None], self.config.torque.white_variance(omega)[..., None], active[..., None])
+
+    def constraints(self, x: np.ndarray) -> Rows:
+        """The soft constraints where violated: ω ≥ 0 (row 0), α ∈ [0, π] (row 1)."""
+        alpha, omega = x[..., 0], x[..., 1]
+        h = np.zeros((*alpha.shape, 2, self.dim))
+        h[..., 0, 1] = h[..., 1, 0] = 1.0
+        alpha_target = np.clip(alpha, 0.0, math.pi)
+        residual = np.stack([np.maximum(-omega, 0.0), alpha_target - alpha], axis=-1)
+        variance = np.broadcast_to(np.array([CONSTRAINT_SIGMA_RAD_S, ALPHA_CONSTRAINT_SIGMA_RAD]) ** 2, residual.shape)
+        active = np.stack([omega < 0.0, alpha != alpha_target], axis=-1)
+        return Rows(h, residual, variance, active)
