@@ -13,7 +13,7 @@ Friction is a deceleration proportional to the grip force: a constant part β·N
 ω ≥ 0 enforced by the estimator (the object only falls) holds the object still while
 κ·cos φ < β·N (stiction) and brakes it while sliding, and a part that strengthens with the
 sliding speed and saturates (γ, ω_c), as pad rubber does. Not the true stick-slip law, but the
-few constants a least-squares fit can find. One sample is integrated by casadi's fixed-step RK4;
+few constants a least-squares fit can find. One sample is integrated by casadi's fixed-step RK4 (``simpleRK``);
 then ω is clipped at zero and α kept from decreasing, since friction can stop the object but not
 lift it back (``falls_only``; off only for the linear reference model in tests).
 The constants come from :func:`identify` on labelled training trials, not from code.
@@ -82,19 +82,27 @@ def _strengthening(omega, omega_c: float):
     return 1.0 - lib.exp(-lib.fmax(omega, 0.0) / omega_c)
 
 
-@lru_cache(maxsize=8)
+def _soft_positive(v, scale: float):
+    """A smooth max(v, 0): scale·log(1 + e^(v/scale)), within scale·log 2 of it, v itself far above 0."""
+    y = v / scale
+    return ca.if_else(y > 30.0, v, scale * ca.log1p(ca.exp(ca.fmin(y, 30.0))))
+
+
+@lru_cache(maxsize=16)
 def _functions(augmented: bool, kappa: float, beta: float, damping: float, gamma: float,
-               omega_c: float, falls_only: bool) -> tuple[ca.Function, ca.Function, ca.Function]:
+               omega_c: float, falls_only: bool, softness: float) -> tuple[ca.Function, ca.Function, ca.Function]:
     n = 4 if augmented else 2
     x, u = ca.SX.sym("x", n), ca.SX.sym("u", 2)
     k, b = (x[2], x[3]) if augmented else (kappa, beta)
     accel = k * ca.cos(u[1] + x[0]) - u[0] * (b + gamma * _strengthening(x[1], omega_c)) - damping * x[1]
-    ode = ca.vertcat(x[1], accel, *([0, 0] if augmented else []))
-    integ = ca.integrator("pivot", "rk", {"x": x, "p": u, "ode": ode}, 0.0, DT_S,
-                          {"number_of_finite_elements": RK_STEPS})
-    xs, us = ca.MX.sym("x", n), ca.MX.sym("u", 2)
-    x_next = integ(x0=xs, p=us)["xf"]
-    if falls_only:  # within a sample at rest, RK4 would let friction pull the object back
+    ode = ca.Function("pivot_ode", [x, u], [ca.vertcat(x[1], accel, *([0, 0] if augmented else []))])
+    # casadi's fixed-step RK4 as one SX expression: mapped over a trial it is a few µs a step
+    xs, us = ca.SX.sym("x", n), ca.SX.sym("u", 2)
+    x_next = ca.simpleRK(ode, RK_STEPS, 4)(xs, us, DT_S)
+    if falls_only and softness > 0.0:  # the clip below, differentiable (ω within softness·log 2 of it)
+        x_next = ca.vertcat(xs[0] + _soft_positive(x_next[0] - xs[0], softness * DT_S),
+                            _soft_positive(x_next[1], softness), x_next[2:])
+    elif falls_only:  # within a sample at rest, RK4 would let friction pull the object back
         x_next = ca.vertcat(ca.fmax(x_next[0], xs[0]), ca.fmax(x_next[1], 0.0), x_next[2:])
     step = ca.Function("pivot_step", [xs, us], [x_next], ["x", "u"], ["x_next"])
     jac = ca.Function("pivot_step_jac", [xs, us], [x_next, ca.jacobian(x_next, xs)], ["x", "u"], ["x_next", "F"])
@@ -105,14 +113,16 @@ def _functions(augmented: bool, kappa: float, beta: float, damping: float, gamma
 class PivotModel:
     """The discrete prior for one set of constants. Build once; every call is one casadi evaluation."""
 
-    def __init__(self, params: PriorParams, *, augmented: bool = False) -> None:
+    def __init__(self, params: PriorParams, *, augmented: bool = False, clip_softness_rad_s: float = 0.0) -> None:
+        """``clip_softness_rad_s`` > 0 replaces the falls-only clip by a smooth one of that scale
+        (the smoother's Gauss-Newton needs a derivative that does not jump where the object stops)."""
         self.params = params
         self.augmented = augmented
         self.n = 4 if augmented else 2
         self._final: dict[tuple[int, int], ca.Function] = {}
         self._maps: dict[tuple[str, int], ca.Function] = {}
         self._step, self._jac, self._accel = _functions(augmented, params.kappa, params.beta, params.damping, params.gamma,
-                                           params.omega_c, params.falls_only)
+                                           params.omega_c, params.falls_only, clip_softness_rad_s)
 
     def initial_state(self) -> np.ndarray:
         """At rest at α = 0 (the trial's start), with the prior gains when augmented."""

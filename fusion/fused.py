@@ -21,13 +21,13 @@ from fusion.data.channels import N_CHANNELS
 from fusion.data.sequences import TrialSequence
 from fusion.dynamics import PivotModel, PivotRecord, PriorParams, grip_force, identify
 from fusion.ekf import PivotEkf
-from fusion.state_space import Correlation, EkfConfig
 from fusion.estimate import Estimate
 from fusion.learned.checkpoint import CheckpointInfo
 from fusion.learned.evaluate import score
 from fusion.learned.models import Estimator
 from fusion.learned.sensor import StreamingSensor, predict
 from fusion.noise import fit_ratio_noise, measure_bias, measure_inflation
+from fusion.state_space import Correlation, EkfConfig
 from fusion.torque import TorqueNoise, measured_ratios, pad_torque
 
 

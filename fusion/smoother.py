@@ -1,19 +1,23 @@
-"""Offline smoothing of logged trials: the network's per-step estimates and the dynamics prior as
-one factor graph (``fusion.factors``), solved either whole (Levenberg–Marquardt, the reference) or
-by gtsam's ``BatchFixedLagSmoother`` with a configurable lag (what a fixed delay allows online).
+"""Offline smoothing of logged trials: the EKF's own state-space model (:mod:`fusion.state_space`)
+solved over the whole trial at once (a batch solve) or with a fixed lag (what a delay of ``lag_s``
+allows online), on gtsam's linear elimination.
 
-With ``params.ekf.torque`` the pads' torque ratio (:mod:`fusion.torque`) joins the graph as the
-EKF takes it: one factor per frame with a ratio, on the state and the ratio's offset b, a 1-vector
-per step (key :func:`offset_key`) chained by its Gauss-Markov step from its stationary prior at the
-first ratio. States are keyed by the plain step index k; gtsam's symbol keys lie above 2⁵⁶, so the
-offsets' never collide with them. Where the EKF gates a ratio on its NIS, the robust smoother
-gives it Tukey's loss (no weight for gross outliers; ``fusion.factors.torque_factor``).
+Gauss-Newton: the trial's residuals and Jacobians in one vectorised pass
+(:class:`fusion.trial_problem.TrialProblem`), one ``JacobianFactor`` per step, gtsam's sequential
+QR for the step (:mod:`fusion.linear_solve`), repeated until the step is below ``STEP_TOLERANCE``
+and the set of active measurements (gates, constraints) no longer changes. The first iteration is
+ungated (a plain least-squares step from any start), the rest gate at the EKF's thresholds, so
+every start reaches the same optimum. The marginal covariances come from the last elimination.
 
-We use the batch fixed-lag smoother: it re-solves the window each step, which is exact and
-stable; the incremental one (iSAM2) is faster per update but users report crashes and
-marginalisation failures with it (gtsam#1795, #1935, #2478). Each step's output is its estimate
-once ``lag_s`` of later data has been seen, with its marginal covariance. That covariance is
-reported as it is; a model recalibrated by ``pivot calibrate`` also carries a map of it
+The fixed-lag smoother keeps a window of the last ``lag_s`` of states: each new frame joins it,
+one Gauss-Newton iteration relinearises and solves the window, and the oldest state leaves with
+its estimate and marginal covariance, marginalised into a linear prior on the next (gtsam's
+partial elimination). At the trial's end the last window is iterated to convergence, so with a
+lag longer than the trial it is the batch solve. We solve the window ourselves rather than
+through ``BatchFixedLagSmoother`` (which re-solves it with Python factor callbacks, seconds a
+trial) or ``IncrementalFixedLagSmoother`` (iSAM2; measured in ``pivot bench fuse``).
+
+A model recalibrated by ``pivot calibrate`` also carries a map of the smoother's covariance
 (``Recalibration.smoother``), from which :func:`calibrated_intervals` reads calibrated intervals.
 """
 
@@ -22,10 +26,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import gtsam
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -36,160 +41,158 @@ from fusion.data.sequences import TrialSequence
 from fusion.data.timing import DT_S
 from fusion.data.trial import Trial
 from fusion.data.trialfile import atomic_write_bytes
-from fusion.dynamics import PivotModel, grip_force
-from fusion.ekf import GripMonitor
 from fusion.estimate import Estimate
-from fusion.factors import (
-    dynamics_factor,
-    measurement_factor,
-    offset_factor,
-    prior_factor,
-    torque_factor,
-    zero_velocity_factor,
-)
 from fusion.fused import FusionParams
 from fusion.learned.models import Estimator
 from fusion.learned.sensor import predict
-from fusion.torque import TorqueNoise, measured_ratios
+from fusion.linear_solve import LinearPrior, marginal_covariances, marginalise_first, solve
+from fusion.trial_problem import TrialProblem
+
+MAX_ITERATIONS = 30
+FREEZE_AFTER = 4
+MIN_DAMPING = 1e-4
+STEP_TOLERANCE = (1e-5, 1e-4)  # converged when no α (rad) and no ω (rad/s) moves more in an iteration
 
 
 @dataclasses.dataclass(frozen=True)
 class SmootherConfig:
     lag_s: float = math.inf  # longer than any trial: the full smoothing solution
-    robust: bool = True
+    robust: bool = True  # gate outliers at the EKF's thresholds (a truncated quadratic loss)
 
     def to_json_dict(self) -> dict[str, Any]:
         """``lag_s`` null for the whole trial (JSON has no infinity)."""
         return {"lag_s": None if math.isinf(self.lag_s) else self.lag_s, "robust": self.robust}
 
 
-def offset_key(k: int) -> int:
-    """The gtsam key of the torque ratio's offset at step k (the state's is k itself)."""
-    return gtsam.symbol("b", k)
+@dataclasses.dataclass(frozen=True)
+class Solution:
+    """The smoothed trajectory: every state (T, dim) and its marginal covariance (T, dim, dim), the
+    Gauss-Newton iterations it took (the last window's, for a fixed lag), whether they converged,
+    and the cost ½·Σ‖whitened residual‖² at the solution's last linearisation."""
+
+    mean: np.ndarray
+    cov: np.ndarray
+    iterations: int
+    converged: bool
+    cost: float
 
 
-class TrialGraph:
-    """The factors of one trial, step by step (built once, used by both solvers): ``steps[k]`` the
-    factors that step k adds, ``variables[k]`` the (key, initial guess) of the variables it adds."""
-
-    def __init__(self, params: FusionParams, net: Estimate, seq: TrialSequence, *, robust: bool) -> None:
-        if seq.phi0_rad is None or seq.gripper_cmd is None:
-            raise ValueError(f"trial {seq.name} lacks φ0 or the gripper command; the smoother needs both")
-        self.model = model = PivotModel(params.prior, augmented=params.augmented)
-        inflation = np.asarray(params.ekf.r_inflation)
-        frames = seq.frames.astype(np.float64)
-        force = grip_force(frames)
-        hold = GripMonitor(params.ekf.hold_samples)
-        q = gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(np.diag(model.process_noise())))
-        zero_sigma = math.radians(params.ekf.zero_velocity_sigma_deg_s)
-        self.steps: list[list] = []
-        self.variables: list[list[tuple[int, np.ndarray]]] = []
-        for k in range(len(force)):
-            factors = []
-            if k == 0:
-                factors.append(prior_factor(0, model.initial_state(), model.initial_covariance()))
-            else:
-                factors.append(dynamics_factor(model, k - 1, k, [force[k - 1], seq.phi0_rad], q))
-            z = net.mean[k, :2]
-            sigmas = np.sqrt(net.cov[k].diagonal()[:2] * inflation)
-            if np.isfinite(z).all() and np.isfinite(sigmas).all():
-                factors.append(measurement_factor(k, z, sigmas, n=model.n, robust=robust))
-            if hold.update(gripper_cmd=seq.gripper_cmd[k], normal_n=force[k]):
-                factors.append(zero_velocity_factor(k, zero_sigma, n=model.n))
-            guess = model.initial_state()
-            if np.isfinite(z).all():
-                guess[:2] = z[0], max(z[1], 0.0)
-            self.steps.append(factors)
-            self.variables.append([(k, guess)])
-        if params.ekf.torque is not None:
-            self._add_torque(params.ekf.torque, measured_ratios(frames, seq.phi0_rad, params.ekf.hold_samples),
-                             seq.phi0_rad, robust=robust)
-
-    def _add_torque(self, noise: TorqueNoise, ratios: np.ndarray, phi0_rad: float, *, robust: bool) -> None:
-        """The ratio's offset from the first frame with a ratio on, and a factor per finite ratio."""
-        if noise.offset_variance <= 0.0:
-            raise ValueError(f"the smoother needs a torque ratio offset with a variance; got {noise}")
-        finite = np.flatnonzero(np.isfinite(ratios))
-        if not finite.size:
-            return
-        first = int(finite[0])
-        for k in range(first, len(ratios)):
-            b = offset_key(k)
-            self.variables[k].append((b, np.zeros(1)))
-            if k == first:
-                self.steps[k].append(prior_factor(b, np.zeros(1), np.array([[noise.offset_variance]])))
-            else:
-                step_sigma = math.sqrt(noise.offset_step_variance)
-                self.steps[k].append(offset_factor(offset_key(k - 1), b, noise.rho, step_sigma))
-            if math.isfinite(ratios[k]):
-                # R grows with the speed; a fixed noise model cannot follow the state's ω as the
-                # EKF's update does, so it takes the network's (the state's guess: ω̂ clipped at 0)
-                omega = float(self.variables[k][0][1][1])
-                self.steps[k].append(torque_factor(k, b, float(ratios[k]), phi0_rad,
-                                                   math.sqrt(noise.white_variance(omega)), n=self.model.n,
-                                                   robust=robust))
-
-    def additions(self, k: int) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
-        """Step k's new factors, and its new variables at their initial guesses."""
-        factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        for f in self.steps[k]:
-            factors.add(f)
-        for key, guess in self.variables[k]:
-            values.insert(key, guess)
-        return factors, values
+def _small(delta: np.ndarray) -> bool:
+    return bool(np.all(np.abs(delta[:, :2]) <= STEP_TOLERANCE))
 
 
-def _lm_params() -> gtsam.LevenbergMarquardtParams:
-    """Converge tightly: both solvers must reach the same optimum, not merely nearby ones."""
-    params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(1e-10)
-    params.setAbsoluteErrorTol(1e-12)
-    params.setMaxIterations(100)
-    return params
+def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Callable[[np.ndarray], tuple],
+                  *, gate: bool, first_gated: bool) -> tuple[np.ndarray, Any, int, bool, float]:
+    """Iterate states x (L, dim) of steps ``start`` … to convergence: (x, last Bayes net,
+    iterations, converged, cost). ``first_gated``: gate from the first iteration on.
+
+    The active set (gates, violated constraints) is re-chosen for ``FREEZE_AFTER`` iterations —
+    re-chosen at every one it can cycle, a constraint on and off at one step — then kept, and from
+    then on a step that raises the cost is taken back and the next one damped (Levenberg's λ, in
+    units of the prior's information), as Levenberg–Marquardt does."""
+    active, damping, kept = None, 0.0, None
+    for iteration in range(1, MAX_ITERATIONS + 1):
+        frozen = iteration > FREEZE_AFTER
+        blocks = problem.linearise(x, start, gate=gate and (first_gated or iteration > 1),
+                                   active=active if frozen else None)
+        if frozen and kept is not None and blocks.cost > kept[1].cost:
+            x, blocks = kept[0], kept[1]  # the step raised the cost: back, and damp harder
+            damping = max(10.0 * damping, MIN_DAMPING)
+        elif frozen:
+            damping = 0.1 * damping if damping > MIN_DAMPING else 0.0
+        delta, bayes_net = solve(blocks, prior(x[0]), damping=damping / problem.prior_sigma**2)
+        kept = (x, blocks) if frozen else None
+        x = x + delta
+        settled = frozen or (active is not None and np.array_equal(blocks.active, active))
+        converged = settled and _small(delta)
+        if converged and frozen:  # the solution must pass its own gates and constraints, or go on with those
+            natural = problem.linearise(x, start, gate=gate and (first_gated or iteration > 1)).active
+            converged = np.array_equal(natural, active)
+            if not converged:  # a new set: its costs are not comparable with the old one's
+                blocks, kept = dataclasses.replace(blocks, active=natural), None
+        if converged or iteration == MAX_ITERATIONS:
+            if damping > 0.0:  # the covariances are the undamped problem's
+                bayes_net = solve(blocks, prior(kept[0][0]))[1]
+            return x, bayes_net, iteration, converged, blocks.cost
+        active = blocks.active
 
 
-def solve_batch(graph: TrialGraph) -> tuple[np.ndarray, np.ndarray]:
-    """Every step at once: the states' (means (T, n), marginal covariances (T, n, n))."""
-    g, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    for k in range(len(graph.steps)):
-        factors, new = graph.additions(k)
-        g.push_back(factors)
-        values.insert(new)
-    result = gtsam.LevenbergMarquardtOptimizer(g, values, _lm_params()).optimize()
-    marginals = gtsam.Marginals(g, result)
-    keys = range(len(graph.steps))
-    return np.array([result.atVector(k) for k in keys]), np.array([marginals.marginalCovariance(k) for k in keys])
+def solve_batch(problem: TrialProblem, start: np.ndarray | None = None, *, gate: bool = True) -> Solution:
+    """Every step at once, from ``start`` (T, dim; default :meth:`TrialProblem.initial_guess`)."""
+    x = problem.initial_guess() if start is None else np.array(start, dtype=float)
+    x, bayes_net, iterations, converged, cost = _gauss_newton(problem, x, 0, problem.prior_rows, gate=gate,
+                                                              first_gated=False)
+    return Solution(mean=x, cov=marginal_covariances(bayes_net, problem.dim), iterations=iterations,
+                    converged=converged, cost=cost)
 
 
-def solve_fixed_lag(graph: TrialGraph, lag_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Step by step through gtsam's BatchFixedLagSmoother; each state as estimated ``lag_s`` later."""
-    smoother = gtsam.BatchFixedLagSmoother(lag_s, _lm_params())
-    n_steps = len(graph.steps)
-    # A state is marginalised once it is lag_s older than the newest; take it one step before that.
-    lag_steps = n_steps if math.isinf(lag_s) else max(int(round(lag_s / DT_S)) - 1, 0)
-    means, covs = [None] * n_steps, [None] * n_steps
-    for k in range(n_steps):
-        factors, values = graph.additions(k)
-        stamps = gtsam.FixedLagSmootherKeyTimestampMap()
-        for key in values.keys():
-            stamps.insert((key, k * DT_S))
-        smoother.update(factors, values, stamps)
-        done = k - lag_steps
-        if done >= 0 or k == n_steps - 1:
-            estimate = smoother.calculateEstimate()
-            marginals = gtsam.Marginals(smoother.getFactors(), estimate)
-            for j in ([done] if k < n_steps - 1 else range(max(done, 0), n_steps)):
-                means[j] = estimate.atVector(j)
-                covs[j] = marginals.marginalCovariance(j)
-    return np.array(means), np.array(covs)
+class FixedLagSmoother:
+    """The fixed-lag smoother over a trial, one :meth:`step` per frame: each returns the states
+    that left the window, (step, mean (dim,), cov (dim, dim)) — the state of ``lag_s`` ago."""
+
+    def __init__(self, problem: TrialProblem, lag_s: float, *, gate: bool = True) -> None:
+        self.problem, self.gate = problem, gate
+        # a state leaves once it is lag_s older than the newest; take it one step before that
+        self.lag_steps = problem.steps if math.isinf(lag_s) else max(int(round(lag_s / DT_S)) - 1, 1)
+        self.start, self.x = 0, np.empty((0, problem.dim))
+        self._prior: LinearPrior | None = None  # None: the trial's own initial prior
+
+    def _prior_rows(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.problem.prior_rows(x0) if self._prior is None else self._prior.at(x0)
+
+    def step(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """Add the next frame, relinearise and solve the window once, and let the oldest state go
+        if the window is longer than the lag."""
+        k = self.start + len(self.x)
+        if k == 0:
+            new = self.problem.initial_guess()[0]
+        else:
+            new = self.problem.space.transition(self.x[-1], self.problem.inputs[k - 1])[0]
+        self.x = np.vstack([self.x, new])
+        blocks = self.problem.linearise(self.x, self.start, gate=self.gate)
+        prior = self._prior_rows(self.x[0])
+        delta, bayes_net = solve(blocks, prior)
+        before, self.x = self.x, self.x + delta
+        if len(self.x) <= self.lag_steps:
+            return []
+        out = [(self.start, self.x[0].copy(), marginal_covariances(bayes_net, self.problem.dim)[0])]
+        self._prior = marginalise_first(blocks, prior, before[1])
+        self.start, self.x = self.start + 1, self.x[1:]
+        return out
+
+    def finish(self) -> tuple[list[tuple[int, np.ndarray, np.ndarray]], int, bool, float]:
+        """The states still in the window at the trial's end, iterated to convergence: (states,
+        iterations, converged, cost)."""
+        x, bayes_net, iterations, converged, cost = _gauss_newton(self.problem, self.x, self.start, self._prior_rows,
+                                                                  gate=self.gate, first_gated=True)
+        cov = marginal_covariances(bayes_net, self.problem.dim)
+        return [(self.start + j, x[j], cov[j]) for j in range(len(x))], iterations, converged, cost
+
+
+def solve_fixed_lag(problem: TrialProblem, lag_s: float, *, gate: bool = True) -> Solution:
+    """Step by step with a window of ``lag_s``; each state as estimated ``lag_s`` later."""
+    smoother = FixedLagSmoother(problem, lag_s, gate=gate)
+    states = [s for _ in range(problem.steps) for s in smoother.step()]
+    rest, iterations, converged, cost = smoother.finish()
+    states += rest
+    return Solution(mean=np.array([s[1] for s in states]), cov=np.array([s[2] for s in states]),
+                    iterations=iterations, converged=converged, cost=cost)
 
 
 def smooth(params: FusionParams, seq: TrialSequence, net: Estimate,
            config: SmootherConfig = SmootherConfig()) -> Estimate:
-    """Smoothed (α, ω) with covariance for a logged trial, given the network's predictions of it."""
-    graph = TrialGraph(params, net, seq, robust=config.robust)
-    means, covs = solve_batch(graph) if math.isinf(config.lag_s) else solve_fixed_lag(graph, config.lag_s)
-    return Estimate(mean=means, cov=covs, joint=True)
+    """Smoothed state [α, ω(, κ, β)] with covariance for a logged trial, given the network's
+    predictions of it (σ̂ as the fusion should take it: see :func:`run_smoothed`)."""
+    problem = TrialProblem(params, net, seq)
+    if math.isinf(config.lag_s):
+        solution = solve_batch(problem, gate=config.robust)
+    else:
+        solution = solve_fixed_lag(problem, config.lag_s, gate=config.robust)
+    if not solution.converged:
+        warnings.warn(f"the smoother did not converge on trial {seq.name} in {MAX_ITERATIONS} iterations; "
+                      "its estimate is the last iterate", RuntimeWarning, stacklevel=2)
+    n = problem.space.model.n
+    return Estimate(mean=solution.mean[:, :n], cov=solution.cov[:, :n, :n], joint=True)
 
 
 def run_smoothed(params: FusionParams, seq: TrialSequence, net: Estimate,

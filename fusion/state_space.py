@@ -81,9 +81,14 @@ class Rows:
 class StateSpace:
     """The layout, transition and measurements for one trial's initial tilt ``phi0_rad``."""
 
-    def __init__(self, model: PivotModel, config: EkfConfig, *, phi0_rad: float) -> None:
+    def __init__(self, model: PivotModel, config: EkfConfig, *, phi0_rad: float,
+                 clip_softness_rad_s: float = 0.0) -> None:
+        """``clip_softness_rad_s`` > 0: :meth:`transition_each` takes the prior with that smooth
+        clip and its exact Jacobian instead (the smoother's Gauss-Newton: see :mod:`fusion.trial_problem`)."""
         self.model, self.config, self.phi0 = model, config, phi0_rad
         self.unclipped = PivotModel(dataclasses.replace(model.params, falls_only=False), augmented=model.augmented)
+        self.softened = None if clip_softness_rad_s <= 0.0 else PivotModel(
+            model.params, augmented=model.augmented, clip_softness_rad_s=clip_softness_rad_s)
         self.bias = config.correlation is Correlation.BIAS
         rho = list(config.bias_rho) if self.bias else []
         self.offset = None if config.torque is None else model.n + len(rho)  # index of b_τ
@@ -134,11 +139,13 @@ class StateSpace:
         return x_next, f
 
     def transition_each(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`transition` from each of T states (T, dim) with its input (T, 2), in two casadi calls."""
+        """:meth:`transition` from each of T states (T, dim) with its input (T, 2), in two casadi
+        calls (with a softened clip: that step and its own Jacobian)."""
         n, t = self.model.n, len(x)
-        x_next = np.concatenate([self.model.simulate_each(x[:, :n], u), self.rho * x[:, n:]], axis=1)
+        mean, jacobian = (self.model, self.unclipped) if self.softened is None else (self.softened, self.softened)
+        x_next = np.concatenate([mean.simulate_each(x[:, :n], u), self.rho * x[:, n:]], axis=1)
         f = np.zeros((t, self.dim, self.dim))
-        f[:, :n, :n] = self.unclipped.step_jacobian_each(x[:, :n], u)
+        f[:, :n, :n] = jacobian.step_jacobian_each(x[:, :n], u)
         f[:, np.arange(n, self.dim), np.arange(n, self.dim)] = self.rho
         return x_next, f
 
@@ -182,12 +189,13 @@ class StateSpace:
         return Rows(h, residual[..., None], self.config.torque.white_variance(omega)[..., None], active[..., None])
 
     def constraints(self, x: np.ndarray) -> Rows:
-        """The soft constraints where violated: ω ≥ 0 (row 0), α ∈ [0, π] (row 1)."""
+        """The soft constraints ω ≥ 0 (row 0: ω = 0) and α ∈ [0, π] (row 1: α at its nearer
+        bound), active where violated."""
         alpha, omega = x[..., 0], x[..., 1]
         h = np.zeros((*alpha.shape, 2, self.dim))
         h[..., 0, 1] = h[..., 1, 0] = 1.0
-        alpha_target = np.clip(alpha, 0.0, math.pi)
-        residual = np.stack([np.maximum(-omega, 0.0), alpha_target - alpha], axis=-1)
+        bound = np.where(alpha < 0.5 * math.pi, 0.0, math.pi)
+        residual = np.stack([-omega, bound - alpha], axis=-1)
         variance = np.broadcast_to(np.array([CONSTRAINT_SIGMA_RAD_S, ALPHA_CONSTRAINT_SIGMA_RAD]) ** 2, residual.shape)
-        active = np.stack([omega < 0.0, alpha != alpha_target], axis=-1)
+        active = np.stack([omega < 0.0, (alpha < 0.0) | (alpha > math.pi)], axis=-1)
         return Rows(h, residual, variance, active)

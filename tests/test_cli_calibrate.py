@@ -33,13 +33,13 @@ from fusion.cli.main import main
 from fusion.data.channels import CHANNELS, N_CHANNELS
 from fusion.data.sequences import TrialSequence, data_hash, load_sequences
 from fusion.dynamics import PriorParams
-from fusion.state_space import EkfConfig
 from fusion.estimate import Estimate
 from fusion.fused import FusedEstimator, FusionParams, run_fused
 from fusion.learned import ModelConfig, ModelKind, build, default_model_path, load, predict, save
 from fusion.learned.checkpoint import FORMAT, META_KEY, VERSION, read_info
 from fusion.learned.evaluate import consistency_reference, score
 from fusion.smoother import smooth
+from fusion.state_space import EkfConfig
 from fusion.studies.calibration import Fusion, fit, rows, run_split, smoother_fusion
 from fusion.studies.parallel import Backend
 

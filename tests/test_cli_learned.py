@@ -87,8 +87,9 @@ def test_bench_fuse_reports_each_stage_and_smoother_throughput(data, torque_free
     assert main(["bench", "fuse", "--data", str(data), "--model", str(torque_free_model), "--trials", "2",
                  "--json", str(tmp_path / "b.json")]) == 0
     rows = {r["stage"]: r for r in json.loads((tmp_path / "b.json").read_text())["rows"]}
-    assert set(rows) == {"network", "ekf", "tick", "smooth_trials"}
-    assert rows["tick"]["p50_ms"] >= rows["network"]["p50_ms"] and rows["smooth_trials"]["per_second"] > 0
+    assert set(rows) == {"network", "ekf", "tick", "smoother_batch", "smoother_fixed_lag_step"}
+    assert rows["tick"]["p50_ms"] >= rows["network"]["p50_ms"] and rows["smoother_batch"]["per_second"] > 0
+    assert rows["smoother_batch"]["mean_iterations"] >= 2 and rows["smoother_fixed_lag_step"]["n"] > 100
 
 
 def test_fine_tuning_starts_from_the_checkpoint_and_keeps_its_normalisation(data, tmp_path):

@@ -15,11 +15,11 @@ from fusion.data.channels import N_CHANNELS
 from fusion.data.sequences import TrialSequence
 from fusion.dynamics import PivotModel, PriorParams
 from fusion.ekf import GripMonitor, PivotEkf
-from fusion.state_space import Correlation, EkfConfig
 from fusion.estimate import Estimate
 from fusion.fused import FusedEstimator, FusionParams, run_fused
 from fusion.learned import ModelConfig, ModelKind, build, predict
 from fusion.noise import measure_bias, measure_inflation
+from fusion.state_space import Correlation, EkfConfig
 
 LINEAR = PriorParams(kappa=0.0, beta=0.0, damping=0.8, kappa_std=0, beta_std=0, sigma_alpha=2e-3, sigma_omega=0.05,
                      sigma_kappa_step=0, sigma_beta_step=0, falls_only=False)

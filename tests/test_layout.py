@@ -16,8 +16,9 @@ LAYERS = (
     ("fusion.estimate", "calibration"),  # the one estimate type; calibration maths on any Gaussian estimate
     ("fusion.dynamics", "fusion.torque"),  # what the estimators assume of the object
     ("fusion.state_space",),  # the one state-space model both fusions solve
-    ("fusion.learned", "fusion.factors"),  # the network as a measurement; the prior as gtsam factors
-    ("fusion.noise", "fusion.ekf", "fusion.smoother", "fusion.fused"),  # estimation
+    ("fusion.learned",),  # the network as a measurement
+    ("fusion.noise", "fusion.ekf", "fusion.fused", "fusion.trial_problem", "fusion.linear_solve",
+     "fusion.smoother"),  # estimation
     ("fusion.control",),
     ("fusion.sim",),  # runs the controller (the closed loop, the Angle-Goal protocol)
     ("fusion.hw",),  # the rig, and hardware-in-the-loop over the simulator

@@ -1,26 +1,32 @@
-"""The offline smoother: on a linear model it is filterpy's RTS smoother; with a lag longer than
-the trial the fixed-lag smoother is the batch solve, with the pads' torque too; the torque pulls
-a lagging network's angle toward the simulated truth."""
+"""The offline smoother: on a linear model it is filterpy's RTS smoother and its covariances are
+gtsam's Marginals; on whole simulated trials with the bundled model the fixed-lag smoother with a
+lag longer than the trial is the batch solve, and every start reaches the same optimum; the
+torque pulls a lagging network's angle toward the simulated truth."""
 
 from __future__ import annotations
 
 import math
 
+import gtsam
 import numpy as np
+import pytest
 from filterpy.kalman import KalmanFilter, rts_smoother
 
+from fusion import linear_solve
 from fusion.data.channels import N_CHANNELS, global_index
 from fusion.data.sequences import TrialSequence
 from fusion.data.timing import DT_S
 from fusion.data.trial import Protocol
 from fusion.dynamics import PivotModel, PriorParams
-from fusion.state_space import EkfConfig
 from fusion.estimate import Estimate
-from fusion.fused import FusionParams
+from fusion.fused import FusionParams, run_fused
+from fusion.learned.sensor import predict
 from fusion.sim import select_objects, simulate_trial
 from fusion.sim.protocols import TrialSpec
-from fusion.smoother import TrialGraph, solve_batch, solve_fixed_lag
+from fusion.smoother import Solution, solve_batch, solve_fixed_lag
+from fusion.state_space import EkfConfig
 from fusion.torque import TorqueNoise
+from fusion.trial_problem import TrialProblem
 
 LINEAR = PriorParams(kappa=0.0, beta=0.0, damping=0.8, kappa_std=0, beta_std=0, sigma_alpha=2e-3, sigma_omega=0.05,
                      sigma_kappa_step=0, sigma_beta_step=0, falls_only=False)
@@ -45,10 +51,14 @@ def _trial(n: int, seed: int = 0) -> tuple[TrialSequence, Estimate, np.ndarray]:
     return seq, net, std
 
 
+def _solve(params: FusionParams, seq: TrialSequence, net: Estimate, *, gate: bool = False) -> Solution:
+    return solve_batch(TrialProblem(params, net, seq), gate=gate)
+
+
 def test_batch_smoother_equals_filterpy_rts_on_a_linear_model():
     seq, net, std = _trial(120)
     params = FusionParams(prior=LINEAR, ekf=EkfConfig(), augmented=False)
-    means, covs = solve_batch(TrialGraph(params, net, seq, robust=False))
+    solution = _solve(params, seq, net)
     model = PivotModel(LINEAR)
     _, a = model.step_jacobian(np.zeros(2), [0.0, 0.0])
     kf = KalmanFilter(dim_x=2, dim_z=2)
@@ -63,41 +73,93 @@ def test_batch_smoother_equals_filterpy_rts_on_a_linear_model():
         xs.append(kf.x.ravel().copy())
         ps.append(kf.P.copy())
     xs_s, ps_s, _, _ = rts_smoother(np.array(xs), np.array(ps), np.array([a] * len(z)), np.array([kf.Q] * len(z)))
-    np.testing.assert_allclose(means, xs_s, rtol=0, atol=1e-6)
-    np.testing.assert_allclose(covs, ps_s, rtol=1e-5, atol=1e-12)
+    assert solution.converged and solution.iterations == 2  # linear: the first step is the answer
+    np.testing.assert_allclose(solution.mean, xs_s, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(solution.cov, ps_s, rtol=1e-6, atol=1e-14)
 
 
-def test_fixed_lag_with_a_long_lag_equals_the_batch_solve():
-    seq, net, _ = _trial(40, seed=1)
-    params = FusionParams(prior=CURVED, ekf=EkfConfig(r_inflation=(3.0, 2.0)), augmented=True)
-    graph = TrialGraph(params, net, seq, robust=True)
-    batch_means, batch_covs = solve_batch(graph)
-    lag_means, lag_covs = solve_fixed_lag(graph, lag_s=100.0)
-    np.testing.assert_allclose(lag_means, batch_means, rtol=1e-5, atol=1e-5)  # κ is weakly observed: flat optimum
-    np.testing.assert_allclose(lag_covs, batch_covs, rtol=1e-4, atol=1e-10)
-
-
-def test_fixed_lag_with_a_long_lag_equals_the_batch_solve_with_the_torque():
-    seq, net, _ = _trial(40, seed=4)
+def test_the_marginal_covariances_are_gtsams_own():
+    """The Bayes net's backward recursion against gtsam.Marginals on the same linear graph."""
+    seq, net, _ = _trial(60, seed=3)
     params = FusionParams(prior=CURVED, ekf=EkfConfig(r_inflation=(3.0, 2.0), torque=TORQUE), augmented=True)
-    graph = TrialGraph(params, net, seq, robust=True)
-    assert sum(len(v) for v in graph.variables) == 40 + 40 - params.ekf.hold_samples  # offsets after the reference
-    batch_means, batch_covs = solve_batch(graph)
-    lag_means, lag_covs = solve_fixed_lag(graph, lag_s=100.0)
-    np.testing.assert_allclose(lag_means, batch_means, rtol=1e-5, atol=1e-5)
-    std = np.sqrt(np.diagonal(batch_covs, axis1=1, axis2=2))
-    scale = std[:, :, None] * std[:, None, :]  # the α–κ terms are tiny beside κ's variance: compare correlations
-    np.testing.assert_allclose(lag_covs / scale, batch_covs / scale, rtol=0, atol=1e-4)
+    problem = TrialProblem(params, net, seq)
+    x = solve_batch(problem).mean
+    blocks = problem.linearise(x, gate=True)
+    graph = linear_solve.graph(blocks, problem.prior_rows(x[0]))
+    _, bayes_net = linear_solve.solve(blocks, problem.prior_rows(x[0]))
+    ours = linear_solve.marginal_covariances(bayes_net, problem.dim)
+    marginals = gtsam.Marginals(graph, gtsam.VectorValues(bayes_net.optimize()))
+    np.testing.assert_allclose(ours, np.array([marginals.marginalCovariance(k) for k in range(problem.steps)]),
+                               rtol=1e-8, atol=1e-14)
+
+
+def _simulated(obj: str, protocol: Protocol, seed: int) -> TrialSequence:
+    spec = TrialSpec(obj=select_objects(obj)[0], protocol=protocol, approach_deg=30.0, perturb_deg=0.0, taped=False,
+                     seed=seed, goal_deg=60.0)
+    return TrialSequence.from_trial(simulate_trial(spec).trial, "pivot")
+
+
+def _assert_same_trajectory(x: np.ndarray, reference: np.ndarray) -> None:
+    """α within 0.01° and ω within 0.1 °/s at every step."""
+    np.testing.assert_allclose(np.degrees(x[:, 0]), np.degrees(reference[:, 0]), rtol=0, atol=1e-2)
+    np.testing.assert_allclose(np.degrees(x[:, 1]), np.degrees(reference[:, 1]), rtol=0, atol=1e-1)
+
+
+@pytest.fixture(scope="module")
+def bundled():
+    from fusion.learned import default_model_path, load
+
+    network, info = load(default_model_path())
+    return network, FusionParams.from_checkpoint(info)
+
+
+@pytest.mark.parametrize("protocol", [Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL])
+def test_fixed_lag_with_a_long_lag_is_the_batch_solve_on_a_full_trial(bundled, protocol):
+    """The bundled model (torque and all) on a whole simulated trial of an unseen object."""
+    network, params = bundled
+    seq = _simulated("spray1", protocol, seed=3)
+    problem = TrialProblem(params, predict(network, seq).mapped(params.network_map), seq)
+    batch, lagged = solve_batch(problem), solve_fixed_lag(problem, lag_s=100.0)
+    assert batch.converged and lagged.converged and problem.steps > 100
+    _assert_same_trajectory(lagged.mean, batch.mean)
+    std = np.sqrt(np.diagonal(batch.cov, axis1=1, axis2=2))
+    np.testing.assert_allclose(np.sqrt(np.diagonal(lagged.cov, axis1=1, axis2=2)) / std, 1.0, atol=1e-3)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 16 is open: from some starts the gates and constraints settle on "
+                                       "another active set (ω 0.19 °/s off at 2 steps; a perturbed Angle-Goal start "
+                                       "does not converge in MAX_ITERATIONS)")
+@pytest.mark.parametrize("protocol", [Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL])
+def test_every_start_reaches_the_same_optimum(bundled, protocol):
+    """The network's trajectory, the EKF's, the fixed-lag smoother's and two perturbed starts: the
+    same smoothed α to 0.01° and ω to 0.1 °/s (a well-posed problem, not a solver's path)."""
+    network, params = bundled
+    seq = _simulated("toothpaste", protocol, seed=7)
+    net = predict(network, seq).mapped(params.network_map)
+    problem = TrialProblem(params, net, seq)
+    reference = solve_batch(problem)
+    guess = problem.initial_guess()
+    ekf = guess.copy()
+    ekf[:, :4] = run_fused(params, seq, predict(network, seq)).mean
+    rng = np.random.default_rng(0)
+    perturbed = [guess + rng.normal(0.0, 1.0, guess.shape) * [0.05, 0.2, 10.0, 1.0, 0.02][: problem.dim]
+                 for _ in range(2)]
+    starts = [ekf, solve_fixed_lag(problem, lag_s=1.0).mean, *perturbed]
+    assert reference.converged
+    for start in starts:
+        other = solve_batch(problem, start)
+        assert other.converged
+        _assert_same_trajectory(other.mean, reference.mean)
 
 
 def test_more_lag_means_less_uncertainty():
     seq, net, _ = _trial(60, seed=2)
     params = FusionParams(prior=CURVED, ekf=EkfConfig(), augmented=True)
-    graph = TrialGraph(params, net, seq, robust=False)
-    _, full = solve_batch(graph)
+    problem = TrialProblem(params, net, seq)
+    full = solve_batch(problem, gate=False).cov
     ratios = []
     for lag_steps in (2, 5):
-        _, short = solve_fixed_lag(graph, lag_s=lag_steps / 60)
+        short = solve_fixed_lag(problem, lag_s=lag_steps / 60, gate=False).cov
         assert np.all(short[:, 0, 0] >= full[:, 0, 0] * (1 - 1e-3))  # never surer than the full smoother
         ratios.append(float(np.mean(short[:-lag_steps, 1, 1] / full[:-lag_steps, 1, 1])))
         assert math.isfinite(short.sum())
@@ -108,18 +170,14 @@ def test_the_torque_pulls_a_lagging_network_toward_the_true_angle():
     """A simulated Angle-Goal pivot (the pads' torque from the physics) and a stand-in network that
     sees 0.6 of the motion, as it lags on an object it never saw: the torque's absolute angle
     brings the smoothed α nearer the truth once the object rests."""
-    spec = TrialSpec(obj=select_objects("earbud")[0], protocol=Protocol.ANGLE_GOAL, approach_deg=30.0, perturb_deg=0.0,
-                     taped=False, seed=5, goal_deg=60.0)
-    seq = TrialSequence.from_trial(simulate_trial(spec).trial, "pivot")
+    seq = _simulated("earbud", Protocol.ANGLE_GOAL, seed=5)
     truth, n = seq.alpha_true_deg, len(seq.alpha_true_deg)
     net = Estimate.from_degrees(alpha_deg=0.6 * truth, omega_deg_s=0.6 * np.gradient(truth, DT_S),
                                 alpha_std_deg=np.full(n, 3.0), omega_std_deg_s=np.full(n, 5.0))
     error = {}
     for torque in (None, TORQUE):
         params = FusionParams(prior=LINEAR, ekf=EkfConfig(r_inflation=(20.0, 10.0), torque=torque), augmented=False)
-        means, _ = solve_batch(TrialGraph(params, net, seq, robust=False))
+        means = _solve(params, seq, net).mean
         error[torque] = np.abs(np.degrees(means[:, 0]) - truth)[-30:].mean()
     assert truth[-1] > 40.0 and error[None] > 0.3 * truth[-1]  # it pivoted, and without the torque the lag stays
-    # Measured on approach-30° pivots of earbud, shampoo and spray1 (seeds 5, 6): 0.69–0.75 of the
-    # error without the torque (a Gauss-Markov offset absorbs part of the ratio's pull at rest).
     assert error[TORQUE] < 0.8 * error[None]

@@ -27,10 +27,11 @@ def cmd_bench_fuse(args: argparse.Namespace) -> int:
     path = args.model or default_model_path()
     model, info = load(path)
     seqs = load_sequences(args.data)[: args.trials]
-    rows = bench_fuse(model, fusion_params(info, path), seqs)
+    rows = bench_fuse(model, fusion_params(info, path), seqs, lag_s=args.lag)
     print(format_table(rows))
     if args.json:
-        write_results(args.json, "bench-fuse", {"model": str(path), "data": str(args.data), "trials": len(seqs)}, rows)
+        write_results(args.json, "bench-fuse", {"model": str(path), "data": str(args.data), "trials": len(seqs),
+                                                "lag_s": args.lag}, rows)
     return 0
 
 
@@ -42,10 +43,12 @@ def add_parsers(sub) -> argparse._SubParsersAction:
     p.add_argument("--seed", type=int, default=0)
     add_json(p, "rows")
     p.set_defaults(func=cmd_bench_infer)
-    p = bench.add_parser("fuse", help="per-tick latency of network + EKF, and smoother throughput, on real trials")
+    p = bench.add_parser("fuse", help="per-tick latency of network + EKF, smoother trials/s and fixed-lag latency per "
+                                      "step, on real trials, one thread")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--model", type=Path, help="checkpoint with fusion parameters (default: the bundled model)")
     p.add_argument("--trials", type=positive, default=10, help="trials to time (default 10)")
+    p.add_argument("--lag", type=float, default=1.0, help="the fixed-lag smoother's lag in seconds (default 1)")
     add_json(p, "rows")
     p.set_defaults(func=cmd_bench_fuse)
     return bench

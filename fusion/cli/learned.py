@@ -115,9 +115,9 @@ def cmd_model_fit_fusion(args: argparse.Namespace) -> int:
     import json
 
     from fusion.data.sequences import load_sequences
-    from fusion.state_space import Correlation
     from fusion.fused import fit
     from fusion.learned import load, save
+    from fusion.state_space import Correlation
 
     one_thread()
     model, info = load(args.model)

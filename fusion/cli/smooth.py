@@ -64,8 +64,8 @@ def cmd_smooth(args: argparse.Namespace) -> int:
 def add_parsers(sub) -> None:
     """Register ``smooth`` on the top-level parsers."""
     p = sub.add_parser("smooth", help="smooth logged trials offline (network + prior, gtsam)",
-                       description="Smooth each trial with the network and the dynamics prior as a gtsam factor "
-                                   "graph; write per-step α, ω and covariance as TRIAL.smoothed.parquet in --out (and, "
+                       description="Smooth each trial with the network and the dynamics prior (the EKF's model, "
+                                   "solved by Gauss-Newton on gtsam's linear elimination); write per-step α, ω and covariance as TRIAL.smoothed.parquet in --out (and, "
                                    "when the model carries a smoother map fitted with the same settings, its calibrated "
                                    "±1σ/±2σ-probability intervals), and print the section MAE against the trial's "
                                    "labels.")
@@ -73,7 +73,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--model", type=Path, help="checkpoint with fusion parameters (default: the bundled model)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--lag", type=float, help="fixed lag in seconds (default: the whole trial, a batch solve)")
-    p.add_argument("--no-robust", action="store_true", help="plain Gaussian measurement factors instead of Huber")
+    p.add_argument("--no-robust", action="store_true", help="no outlier gate (the EKF's NIS gate, a truncated quadratic in the smoother)")
     add_backend_args(p, "the trials")
     add_json(p, "rows")
     p.set_defaults(func=cmd_smooth)

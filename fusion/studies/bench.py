@@ -49,14 +49,17 @@ def bench_infer(*, n_frames: int, seed: int) -> list[dict[str, Any]]:
     return rows
 
 
-def bench_fuse(network: Estimator, params, seqs: list[TrialSequence]) -> list[dict[str, Any]]:
+def bench_fuse(network: Estimator, params, seqs: list[TrialSequence], *, lag_s: float = 1.0) -> list[dict[str, Any]]:
     """Per-tick latency of network + EKF, and of each stage alone, over real trials; then the
-    offline smoother's throughput (batch solve per trial) — all in one run, on one thread."""
+    offline smoother: the batch solve's trials per second (the network's pass not counted) and the
+    fixed-lag smoother's latency per step with ``lag_s`` — all in one run, on one thread."""
     from fusion.fused import FusedEstimator
     from fusion.learned.sensor import predict
-    from fusion.smoother import smooth
+    from fusion.smoother import FixedLagSmoother, solve_batch
+    from fusion.trial_problem import TrialProblem
 
     rows = []
+    budget_ms = DT_S * 1000.0
     with one_thread():
         net_s, ekf_s, tick_s = [], [], []
         for seq in seqs:
@@ -70,14 +73,30 @@ def bench_fuse(network: Estimator, params, seqs: list[TrialSequence]) -> list[di
                 net_s.append(mid - start)
                 ekf_s.append(end - mid)
                 tick_s.append(end - start)
-        budget_ms = DT_S * 1000.0
         for stage, samples in (("network", net_s), ("ekf", ekf_s), ("tick", tick_s)):
             p50, p99 = _percentiles(samples)
             rows.append({"stage": stage, "preset": network.config.kind.value, "p50_ms": p50, "p99_ms": p99,
                          "n": len(samples), "tick_budget_share_p99": p99 / budget_ms})
-        start = time.perf_counter()
-        for seq in seqs:
-            smooth(params, seq, predict(network, seq))
-        elapsed = time.perf_counter() - start
-        rows.append({"stage": "smooth_trials", "per_second": len(seqs) / elapsed, "n": len(seqs)})
+        problems = [TrialProblem(params, predict(network, s).mapped(params.network_map), s) for s in seqs]
+        trial_s, iterations, converged = [], [], []
+        for problem in problems:
+            start = time.perf_counter()
+            solution = solve_batch(problem)
+            trial_s.append(time.perf_counter() - start)
+            iterations.append(solution.iterations)
+            converged.append(solution.converged)
+        p50, p99 = _percentiles(trial_s)
+        rows.append({"stage": "smoother_batch", "per_second": len(seqs) / sum(trial_s), "p50_ms": p50, "p99_ms": p99,
+                     "n": len(seqs), "mean_steps": float(np.mean([p.steps for p in problems])),
+                     "mean_iterations": float(np.mean(iterations)), "converged_share": float(np.mean(converged))})
+        step_s = []
+        for problem in problems:
+            lagged = FixedLagSmoother(problem, lag_s)
+            for _ in range(problem.steps):
+                start = time.perf_counter()
+                lagged.step()
+                step_s.append(time.perf_counter() - start)
+        p50, p99 = _percentiles(step_s)
+        rows.append({"stage": "smoother_fixed_lag_step", "lag_s": lag_s, "p50_ms": p50, "p99_ms": p99,
+                     "n": len(step_s), "tick_budget_share_p99": p99 / budget_ms})
     return rows

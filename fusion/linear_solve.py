@@ -1,0 +1,102 @@
+"""gtsam's linear algebra for a trial's whitened rows (:class:`fusion.trial_problem.Blocks`): one
+``JacobianFactor`` per step (the dynamics from the step before and that frame's measurements),
+eliminated by gtsam's sequential QR into a Bayes net — the Gauss-Newton step, the marginal
+covariances and the marginalisation of the oldest state of a fixed-lag window. States are keyed by
+their step index. Every matrix is already whitened, so each factor's noise is gtsam's unit model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import lru_cache
+
+import gtsam
+import numpy as np
+
+from fusion.trial_problem import Blocks
+
+
+@lru_cache(maxsize=32)
+def _unit(rows: int) -> gtsam.noiseModel.Base:
+    return gtsam.noiseModel.Unit.Create(rows)
+
+
+@dataclasses.dataclass(frozen=True)
+class LinearPrior:
+    """Whitened rows ‖A·(x − x_lin) − b‖² on one state: the trial's initial prior, or what
+    marginalising the states before it left (fixed at the linearisation point ``x_lin``)."""
+
+    a: np.ndarray
+    b: np.ndarray
+    x_lin: np.ndarray
+
+    def at(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(A, b) of the rows in δ = x' − x about a new linearisation point x."""
+        return self.a, self.b - self.a @ (x - self.x_lin)
+
+
+def graph(blocks: Blocks, prior: tuple[np.ndarray, np.ndarray], damping: np.ndarray | None = None) -> gtsam.GaussianFactorGraph:
+    """The blocks as gtsam factors, with ``prior`` (A, b) on the first step's state and, with
+    ``damping`` (dim,), Levenberg's rows √λ·δ = 0 on every state."""
+    g = gtsam.GaussianFactorGraph()
+    dim, start = blocks.a_cur.shape[2], blocks.start
+    a_prev, a_cur, b = blocks.a_prev, blocks.a_cur, blocks.b
+    if damping is not None and np.any(damping > 0.0):
+        length = len(b)
+        a_prev = np.concatenate([a_prev, np.zeros((length, dim, dim))], axis=1)
+        a_cur = np.concatenate([a_cur, np.broadcast_to(np.diag(np.sqrt(damping)), (length, dim, dim))], axis=1)
+        b = np.concatenate([b, np.zeros((length, dim))], axis=1)
+    a0, b0 = prior
+    first = np.vstack([a0, a_cur[0, dim:]]), np.concatenate([b0, b[0, dim:]])
+    g.add(gtsam.JacobianFactor(start, first[0], first[1], _unit(len(first[1]))))
+    rows = b.shape[1]
+    for j in range(1, len(b)):
+        g.add(gtsam.JacobianFactor(start + j - 1, a_prev[j], start + j, a_cur[j], b[j], _unit(rows)))
+    return g
+
+
+def _ordering(keys) -> gtsam.Ordering:
+    ordering = gtsam.Ordering()
+    for k in keys:
+        ordering.push_back(k)
+    return ordering
+
+
+def solve(blocks: Blocks, prior: tuple[np.ndarray, np.ndarray],
+          damping: np.ndarray | None = None) -> tuple[np.ndarray, gtsam.GaussianBayesNet]:
+    """The least-squares step δ (L, dim) of the blocks (damped by ``damping``, see :func:`graph`),
+    and the Bayes net of their elimination oldest first (:func:`marginal_covariances` reads it)."""
+    length, dim = blocks.b.shape[0], blocks.a_cur.shape[2]
+    bayes_net = graph(blocks, prior, damping).eliminateSequential(_ordering(range(blocks.start, blocks.start + length)))
+    return bayes_net.optimize().vector().reshape(length, dim), bayes_net
+
+
+def marginal_covariances(bayes_net: gtsam.GaussianBayesNet, dim: int) -> np.ndarray:
+    """Each state's marginal covariance (L, dim, dim) from a chain eliminated oldest first.
+
+    The conditional of step k is R_k·δ_k + S_k·δ_{k+1} = d_k + e with e ~ N(0, I), so going back
+    from the newest (Σ = (RᵀR)⁻¹), Σ_k = R_k⁻¹R_k⁻ᵀ + G_k·Σ_{k+1}·G_kᵀ with G_k = R_k⁻¹S_k."""
+    length = bayes_net.size()
+    r_inv = np.linalg.inv(np.array([bayes_net.at(i).R() for i in range(length)]))
+    g = np.array([r_inv[i] @ bayes_net.at(i).S() for i in range(length - 1)])
+    own = r_inv @ r_inv.transpose(0, 2, 1)
+    cov = np.empty((length, dim, dim))
+    cov[-1] = own[-1]
+    for i in range(length - 2, -1, -1):
+        cov[i] = own[i] + g[i] @ cov[i + 1] @ g[i].T
+    return cov
+
+
+def marginalise_first(blocks: Blocks, prior: tuple[np.ndarray, np.ndarray], x_next: np.ndarray) -> LinearPrior:
+    """The prior on the second state of ``blocks`` that eliminating the first one leaves: the
+    first state's prior and measurements, and the dynamics rows that tie it to the second."""
+    dim, start = blocks.a_cur.shape[2], blocks.start
+    a0, b0 = prior
+    g = gtsam.GaussianFactorGraph()
+    first_b = np.concatenate([b0, blocks.b[0, dim:]])
+    g.add(gtsam.JacobianFactor(start, np.vstack([a0, blocks.a_cur[0, dim:]]), first_b, _unit(len(first_b))))
+    g.add(gtsam.JacobianFactor(start, blocks.a_prev[1, :dim], start + 1, blocks.a_cur[1, :dim], blocks.b[1, :dim],
+                               _unit(dim)))
+    _, rest = g.eliminatePartialSequential(_ordering([start]))
+    a, b = rest.jacobian()
+    return LinearPrior(a=np.asarray(a), b=np.asarray(b).ravel(), x_lin=np.asarray(x_next, dtype=float).copy())

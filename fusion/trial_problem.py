@@ -1,0 +1,136 @@
+"""One logged trial as a least-squares problem over its states: the state space of
+:mod:`fusion.state_space` (the EKF's own model) with every frame's measurements, linearised at a
+trajectory in one vectorised pass (one casadi call for the T steps and one for their Jacobians,
+numpy for the rows), whitened, ready for gtsam's linear elimination (:mod:`fusion.linear_solve`).
+
+The cost is Σ‖x_{k+1} − f(x_k)‖²_Q + Σ‖z − h(x)‖²_R over the trial, plus the prior at the start.
+Per step there is one block of rows: the dynamics from the step before (the prior's step with its
+falls-only clip softened at ``CLIP_SOFTNESS_RAD_S``, and that step's exact Jacobian) and that frame's measurement rows (the
+network, ω = 0 while the grip holds, the torque ratio with R at the state's own speed, the soft
+constraints where violated). With ``gate`` a measurement whose normalised squared residual exceeds
+the EKF's gate is dropped (a truncated quadratic at the gate's threshold).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from fusion.data.sequences import TrialSequence
+from fusion.dynamics import PivotModel, grip_force
+from fusion.ekf import GripMonitor, one_component_gate
+from fusion.estimate import Estimate
+from fusion.fused import FusionParams
+from fusion.state_space import MIN_VARIANCE, Rows, StateSpace, gate_threshold
+from fusion.torque import measured_ratios
+
+# The falls-only clip, softened at this speed scale, with its exact Jacobian. Measured on simulated
+# trials: with the EKF's linearisation (clipped mean, unclipped Jacobian) Gauss-Newton has no fixed
+# point (κ drifts on, the cost flat), with the hard clip's exact Jacobian it cycles; softened, it converges.
+CLIP_SOFTNESS_RAD_S = 0.01
+
+
+@dataclasses.dataclass(frozen=True)
+class Blocks:
+    """Whitened rows of steps ``start`` … ``start + L − 1``: ‖a_prev·δ_{k−1} + a_cur·δ_k − b‖² per
+    step (L, m, dim; the first step's dynamics rows are zero), the initial prior's rows when the
+    slice starts the trial, and which measurement rows were active (the gates and constraints)."""
+
+    start: int
+    a_prev: np.ndarray
+    a_cur: np.ndarray
+    b: np.ndarray
+    active: np.ndarray
+
+    @property
+    def cost(self) -> float:
+        """½·Σ of the whitened residuals squared: the problem's cost at the linearisation point."""
+        return 0.5 * float(np.sum(self.b**2))
+
+
+class TrialProblem:
+    """The trial's inputs and measurements, fixed once; :meth:`linearise` at any trajectory."""
+
+    def __init__(self, params: FusionParams, net: Estimate, seq: TrialSequence) -> None:
+        if seq.phi0_rad is None or seq.gripper_cmd is None:
+            raise ValueError(f"trial {seq.name} lacks φ0 or the gripper command; the smoother needs both")
+        self.space = StateSpace(PivotModel(params.prior, augmented=params.augmented), params.ekf, phi0_rad=seq.phi0_rad,
+                                clip_softness_rad_s=CLIP_SOFTNESS_RAD_S)
+        frames = seq.frames.astype(np.float64)
+        force = grip_force(frames)
+        self.steps = len(force)
+        self.inputs = np.stack([force, np.full(self.steps, seq.phi0_rad)], axis=1)
+        self.z = np.asarray(net.mean[:, :2], dtype=float)
+        self.variance = np.asarray(net.cov.diagonal(axis1=1, axis2=2)[:, :2], dtype=float)
+        hold = GripMonitor(params.ekf.hold_samples)
+        self.holding = np.array([hold.update(gripper_cmd=c, normal_n=n) for c, n in zip(seq.gripper_cmd, force)])
+        self.ratio = (measured_ratios(frames, seq.phi0_rad, params.ekf.hold_samples) if params.ekf.torque is not None
+                      else np.full(self.steps, np.nan))
+        sigma = _last_known(np.sqrt(np.where(np.isfinite(self.z), self.variance, np.nan)))
+        self.process_sigma = np.sqrt(np.maximum(self.space.process_variance(np.nan_to_num(sigma)), MIN_VARIANCE))
+        p0 = self.space.initial_covariance(np.nan_to_num(sigma[0]) if np.isfinite(sigma[0]).any() else None)
+        self.prior_sigma = np.sqrt(np.maximum(p0.diagonal(), MIN_VARIANCE))
+        self.gates = {2: params.ekf.gate_nis, 1: one_component_gate(params.ekf.gate_nis)}
+
+    @property
+    def dim(self) -> int:
+        return self.space.dim
+
+    def initial_guess(self) -> np.ndarray:
+        """(T, dim): the network's α̂ (in [0, π]) and ω̂ (≥ 0), carried over frames without one; the
+        prior's gains; the error states and the offset zero."""
+        x = np.tile(self.space.initial_mean(), (self.steps, 1))
+        z = np.nan_to_num(_last_known(self.z), nan=0.0)
+        x[:, 0], x[:, 1] = np.clip(z[:, 0], 0.0, math.pi), np.maximum(z[:, 1], 0.0)
+        return x
+
+    def prior_rows(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The initial prior's whitened rows (A, b) at the first state x0."""
+        return np.diag(1.0 / self.prior_sigma), -(x0 - self.space.initial_mean()) / self.prior_sigma
+
+    def measurement_rows(self, x: np.ndarray, start: int, *, gate: bool) -> Rows:
+        """Every measurement row of steps ``start`` … at states x (L, dim), stacked (L, 6, ...)."""
+        steps = slice(start, start + len(x))
+        network, torque = self.space.network(x, self.z[steps], self.variance[steps]), self.space.torque(x, self.ratio[steps])
+        if gate:
+            network, torque = _gated(network, self.gates), _gated(torque, {1: gate_threshold(1)})
+        parts = (network, self.space.zero_velocity(x, self.holding[steps]), torque, self.space.constraints(x))
+        return Rows(*(np.concatenate([getattr(p, f.name) for p in parts], axis=1) for f in dataclasses.fields(Rows)))
+
+    def linearise(self, x: np.ndarray, start: int = 0, *, gate: bool, active: np.ndarray | None = None) -> Blocks:
+        """The whitened rows of steps ``start`` … ``start + len(x) − 1`` at states x (L, dim);
+        ``active`` (L, 6) fixes which measurement rows apply instead of the gates and constraints."""
+        length, dim = x.shape
+        a_prev, a_cur, b = (np.zeros((length, dim, dim)), np.zeros((length, dim, dim)), np.zeros((length, dim)))
+        if length > 1:
+            q = self.process_sigma[start + 1:start + length]
+            predicted, f = self.space.transition_each(x[:-1], self.inputs[start:start + length - 1])
+            a_prev[1:] = -f / q[:, :, None]
+            a_cur[1:] = np.eye(dim) / q[:, :, None]
+            b[1:] = -(x[1:] - predicted) / q
+        rows = self.measurement_rows(x, start, gate=gate)
+        if active is not None:
+            rows = dataclasses.replace(rows, active=active)
+        weight = rows.active / np.sqrt(rows.variance)
+        a_meas = rows.h * weight[..., None]
+        return Blocks(start=start, a_prev=np.concatenate([a_prev, np.zeros_like(a_meas)], axis=1),
+                      a_cur=np.concatenate([a_cur, a_meas], axis=1),
+                      b=np.concatenate([b, rows.residual * weight], axis=1), active=rows.active)
+
+
+def _gated(rows: Rows, gates: dict[int, float]) -> Rows:
+    """``rows`` without the steps whose active rows' normalised squared residual exceeds the gate for that many rows."""
+    count = rows.active.sum(axis=-1)
+    nis = np.sum(np.where(rows.active, rows.residual**2 / rows.variance, 0.0), axis=-1)
+    threshold = np.array([gates.get(int(c), np.inf) for c in range(rows.active.shape[-1] + 1)])[count]
+    return dataclasses.replace(rows, active=rows.active & (nis <= threshold)[..., None])
+
+
+def _last_known(values: np.ndarray) -> np.ndarray:
+    """Each row's values carried forward over the rows where they are NaN (NaN before the first)."""
+    index = np.where(np.isfinite(values), np.arange(len(values))[:, None], 0)
+    np.maximum.accumulate(index, axis=0, out=index)
+    out = values[index, np.arange(values.shape[1])]
+    return out
