@@ -82,15 +82,9 @@ def _strengthening(omega, omega_c: float):
     return 1.0 - lib.exp(-lib.fmax(omega, 0.0) / omega_c)
 
 
-def _soft_positive(v, scale: float):
-    """A smooth max(v, 0): scale·log(1 + e^(v/scale)), within scale·log 2 of it, v itself far above 0."""
-    y = v / scale
-    return ca.if_else(y > 30.0, v, scale * ca.log1p(ca.exp(ca.fmin(y, 30.0))))
-
-
-@lru_cache(maxsize=16)
+@lru_cache(maxsize=8)
 def _functions(augmented: bool, kappa: float, beta: float, damping: float, gamma: float,
-               omega_c: float, falls_only: bool, softness: float) -> tuple[ca.Function, ca.Function, ca.Function]:
+               omega_c: float, falls_only: bool) -> tuple[ca.Function, ca.Function, ca.Function]:
     n = 4 if augmented else 2
     x, u = ca.SX.sym("x", n), ca.SX.sym("u", 2)
     k, b = (x[2], x[3]) if augmented else (kappa, beta)
@@ -99,10 +93,7 @@ def _functions(augmented: bool, kappa: float, beta: float, damping: float, gamma
     # casadi's fixed-step RK4 as one SX expression: mapped over a trial it is a few µs a step
     xs, us = ca.SX.sym("x", n), ca.SX.sym("u", 2)
     x_next = ca.simpleRK(ode, RK_STEPS, 4)(xs, us, DT_S)
-    if falls_only and softness > 0.0:  # the clip below, differentiable (ω within softness·log 2 of it)
-        x_next = ca.vertcat(xs[0] + _soft_positive(x_next[0] - xs[0], softness * DT_S),
-                            _soft_positive(x_next[1], softness), x_next[2:])
-    elif falls_only:  # within a sample at rest, RK4 would let friction pull the object back
+    if falls_only:  # within a sample at rest, RK4 would let friction pull the object back
         x_next = ca.vertcat(ca.fmax(x_next[0], xs[0]), ca.fmax(x_next[1], 0.0), x_next[2:])
     step = ca.Function("pivot_step", [xs, us], [x_next], ["x", "u"], ["x_next"])
     jac = ca.Function("pivot_step_jac", [xs, us], [x_next, ca.jacobian(x_next, xs)], ["x", "u"], ["x_next", "F"])
@@ -113,16 +104,14 @@ def _functions(augmented: bool, kappa: float, beta: float, damping: float, gamma
 class PivotModel:
     """The discrete prior for one set of constants. Build once; every call is one casadi evaluation."""
 
-    def __init__(self, params: PriorParams, *, augmented: bool = False, clip_softness_rad_s: float = 0.0) -> None:
-        """``clip_softness_rad_s`` > 0 replaces the falls-only clip by a smooth one of that scale
-        (the smoother's Gauss-Newton needs a derivative that does not jump where the object stops)."""
+    def __init__(self, params: PriorParams, *, augmented: bool = False) -> None:
         self.params = params
         self.augmented = augmented
         self.n = 4 if augmented else 2
         self._final: dict[tuple[int, int], ca.Function] = {}
         self._maps: dict[tuple[str, int], ca.Function] = {}
         self._step, self._jac, self._accel = _functions(augmented, params.kappa, params.beta, params.damping, params.gamma,
-                                           params.omega_c, params.falls_only, clip_softness_rad_s)
+                                           params.omega_c, params.falls_only)
 
     def initial_state(self) -> np.ndarray:
         """At rest at α = 0 (the trial's start), with the prior gains when augmented."""
@@ -171,11 +160,12 @@ class PivotModel:
         out = self._mapped(self._step, len(states))(np.asarray(states, float).T, np.asarray(inputs, float).T)
         return np.asarray(out).T
 
-    def step_jacobian_each(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        """∂x_{k+1}/∂x_k (T, n, n) at each of many states (T, n) with its input (T, 2), in one casadi call."""
+    def step_jacobian_each(self, states: np.ndarray, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(x_{k+1} (T, n), ∂x_{k+1}/∂x_k (T, n, n)) from each of many states (T, n) with its input
+        (T, 2), in one casadi call."""
         t = len(states)
-        _, f = self._mapped(self._jac, t)(np.asarray(states, float).T, np.asarray(inputs, float).T)
-        return np.asarray(f).reshape(self.n, t, self.n).transpose(1, 0, 2)
+        x_next, f = self._mapped(self._jac, t)(np.asarray(states, float).T, np.asarray(inputs, float).T)
+        return np.asarray(x_next).T, np.asarray(f).reshape(self.n, t, self.n).transpose(1, 0, 2)
 
     def simulate_final(self, x0s: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """The state (m, n) after all of ``inputs`` (T, 2) from each of m starts (m, n), in one

@@ -35,16 +35,20 @@ class LinearPrior:
         return self.a, self.b - self.a @ (x - self.x_lin)
 
 
-def graph(blocks: Blocks, prior: tuple[np.ndarray, np.ndarray], damping: np.ndarray | None = None) -> gtsam.GaussianFactorGraph:
+def graph(blocks: Blocks, prior: tuple[np.ndarray, np.ndarray], damping: float = 0.0) -> gtsam.GaussianFactorGraph:
     """The blocks as gtsam factors, with ``prior`` (A, b) on the first step's state and, with
-    ``damping`` (dim,), Levenberg's rows √λ·δ = 0 on every state."""
+    ``damping`` λ > 0, Marquardt's rows √(λ·diag JᵀJ)·δ = 0 on every state (scaled by each
+    state's own information, so that λ means the same for α, ω and the gains)."""
     g = gtsam.GaussianFactorGraph()
     dim, start = blocks.a_cur.shape[2], blocks.start
     a_prev, a_cur, b = blocks.a_prev, blocks.a_cur, blocks.b
-    if damping is not None and np.any(damping > 0.0):
+    if damping > 0.0:
         length = len(b)
+        information = np.sum(a_cur**2, axis=1)
+        information[:-1] += np.sum(a_prev[1:] ** 2, axis=1)
+        information[0] += np.sum(prior[0] ** 2, axis=0)
         a_prev = np.concatenate([a_prev, np.zeros((length, dim, dim))], axis=1)
-        a_cur = np.concatenate([a_cur, np.broadcast_to(np.diag(np.sqrt(damping)), (length, dim, dim))], axis=1)
+        a_cur = np.concatenate([a_cur, np.sqrt(damping * information)[:, :, None] * np.eye(dim)], axis=1)
         b = np.concatenate([b, np.zeros((length, dim))], axis=1)
     a0, b0 = prior
     first = np.vstack([a0, a_cur[0, dim:]]), np.concatenate([b0, b[0, dim:]])
@@ -63,7 +67,7 @@ def _ordering(keys) -> gtsam.Ordering:
 
 
 def solve(blocks: Blocks, prior: tuple[np.ndarray, np.ndarray],
-          damping: np.ndarray | None = None) -> tuple[np.ndarray, gtsam.GaussianBayesNet]:
+          damping: float = 0.0) -> tuple[np.ndarray, gtsam.GaussianBayesNet]:
     """The least-squares step δ (L, dim) of the blocks (damped by ``damping``, see :func:`graph`),
     and the Bayes net of their elimination oldest first (:func:`marginal_covariances` reads it)."""
     length, dim = blocks.b.shape[0], blocks.a_cur.shape[2]

@@ -50,8 +50,9 @@ from fusion.trial_problem import TrialProblem
 
 MAX_ITERATIONS = 30
 FREEZE_AFTER = 4
-MIN_DAMPING = 1e-4
-STEP_TOLERANCE = (1e-5, 1e-4)  # converged when no α (rad) and no ω (rad/s) moves more in an iteration
+MIN_DAMPING = 1e-3
+STEP_TOLERANCE = (5e-5, 5e-4)  # converged when no α (rad) and no ω (rad/s) moves more in an accepted step
+COST_TOLERANCE = 1e-6  # … or the step lowered the cost by less than this share of it
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,38 +84,36 @@ def _small(delta: np.ndarray) -> bool:
 
 def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Callable[[np.ndarray], tuple],
                   *, gate: bool, first_gated: bool) -> tuple[np.ndarray, Any, int, bool, float]:
-    """Iterate states x (L, dim) of steps ``start`` … to convergence: (x, last Bayes net,
-    iterations, converged, cost). ``first_gated``: gate from the first iteration on.
+    """Iterate states x (L, dim) of steps ``start`` … to convergence: (x, the Bayes net of the
+    undamped problem at x, iterations, converged, cost at x). ``first_gated``: gate from the first
+    iteration on.
 
-    The active set (gates, violated constraints) is re-chosen for ``FREEZE_AFTER`` iterations —
-    re-chosen at every one it can cycle, a constraint on and off at one step — then kept, and from
-    then on a step that raises the cost is taken back and the next one damped (Levenberg's λ, in
-    units of the prior's information), as Levenberg–Marquardt does."""
-    active, damping, kept = None, 0.0, None
+    The linearisation's choices (:class:`~fusion.trial_problem.ActiveSet`: gates, violated
+    constraints, the torque's R at the state's speed, the clip's branches) are re-made at every
+    Gauss-Newton iterate until they repeat or for ``FREEZE_AFTER`` iterations, then held: re-made
+    at every iterate they cycle (the object stopping within one step or the next, a constraint on
+    and off), since the optimum of the clipped problem often sits on such a boundary, which neither
+    choice contains. The smooth least-squares problem the held choices define is then solved by
+    Levenberg–Marquardt (a step that raises the cost is taken back and damped harder by
+    Marquardt's λ, an accepted one relaxes λ) until an accepted step is below ``STEP_TOLERANCE``
+    or lowers the cost by less than ``COST_TOLERANCE`` of it."""
+    choices, damping, kept, frozen, delta = None, 0.0, None, False, None
     for iteration in range(1, MAX_ITERATIONS + 1):
-        frozen = iteration > FREEZE_AFTER
-        blocks = problem.linearise(x, start, gate=gate and (first_gated or iteration > 1),
-                                   active=active if frozen else None)
-        if frozen and kept is not None and blocks.cost > kept[1].cost:
-            x, blocks = kept[0], kept[1]  # the step raised the cost: back, and damp harder
+        gated = gate and (first_gated or iteration > 1)
+        blocks = problem.linearise(x, start, gate=gated, choices=choices if frozen else None)
+        if kept is not None and blocks.cost > kept[1].cost * (1.0 + COST_TOLERANCE):
+            x, blocks = kept  # the step raised the cost: back, and damp harder
             damping = max(10.0 * damping, MIN_DAMPING)
-        elif frozen:
-            damping = 0.1 * damping if damping > MIN_DAMPING else 0.0
-        delta, bayes_net = solve(blocks, prior(x[0]), damping=damping / problem.prior_sigma**2)
-        kept = (x, blocks) if frozen else None
+        elif kept is not None:
+            if _small(delta) or kept[1].cost - blocks.cost <= COST_TOLERANCE * blocks.cost:
+                return x, solve(blocks, prior(x[0]))[1], iteration, True, blocks.cost
+            damping = damping / 3.0 if damping > MIN_DAMPING else 0.0
+        frozen = frozen or iteration > FREEZE_AFTER or (choices is not None and blocks.choices.same_as(choices))
+        delta, _ = solve(blocks, prior(x[0]), damping=damping)
+        kept, choices = ((x, blocks) if frozen else None), blocks.choices
         x = x + delta
-        settled = frozen or (active is not None and np.array_equal(blocks.active, active))
-        converged = settled and _small(delta)
-        if converged and frozen:  # the solution must pass its own gates and constraints, or go on with those
-            natural = problem.linearise(x, start, gate=gate and (first_gated or iteration > 1)).active
-            converged = np.array_equal(natural, active)
-            if not converged:  # a new set: its costs are not comparable with the old one's
-                blocks, kept = dataclasses.replace(blocks, active=natural), None
-        if converged or iteration == MAX_ITERATIONS:
-            if damping > 0.0:  # the covariances are the undamped problem's
-                bayes_net = solve(blocks, prior(kept[0][0]))[1]
-            return x, bayes_net, iteration, converged, blocks.cost
-        active = blocks.active
+    blocks = problem.linearise(x, start, gate=gate, choices=choices)
+    return x, solve(blocks, prior(x[0]))[1], MAX_ITERATIONS, False, blocks.cost
 
 
 def solve_batch(problem: TrialProblem, start: np.ndarray | None = None, *, gate: bool = True) -> Solution:

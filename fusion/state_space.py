@@ -81,14 +81,9 @@ class Rows:
 class StateSpace:
     """The layout, transition and measurements for one trial's initial tilt ``phi0_rad``."""
 
-    def __init__(self, model: PivotModel, config: EkfConfig, *, phi0_rad: float,
-                 clip_softness_rad_s: float = 0.0) -> None:
-        """``clip_softness_rad_s`` > 0: :meth:`transition_each` takes the prior with that smooth
-        clip and its exact Jacobian instead (the smoother's Gauss-Newton: see :mod:`fusion.trial_problem`)."""
+    def __init__(self, model: PivotModel, config: EkfConfig, *, phi0_rad: float) -> None:
         self.model, self.config, self.phi0 = model, config, phi0_rad
         self.unclipped = PivotModel(dataclasses.replace(model.params, falls_only=False), augmented=model.augmented)
-        self.softened = None if clip_softness_rad_s <= 0.0 else PivotModel(
-            model.params, augmented=model.augmented, clip_softness_rad_s=clip_softness_rad_s)
         self.bias = config.correlation is Correlation.BIAS
         rho = list(config.bias_rho) if self.bias else []
         self.offset = None if config.torque is None else model.n + len(rho)  # index of b_τ
@@ -138,16 +133,25 @@ class StateSpace:
         f[n:, n:] = np.diag(self.rho)
         return x_next, f
 
-    def transition_each(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`transition` from each of T states (T, dim) with its input (T, 2), in two casadi
-        calls (with a softened clip: that step and its own Jacobian)."""
-        n, t = self.model.n, len(x)
-        mean, jacobian = (self.model, self.unclipped) if self.softened is None else (self.softened, self.softened)
-        x_next = np.concatenate([mean.simulate_each(x[:, :n], u), self.rho * x[:, n:]], axis=1)
-        f = np.zeros((t, self.dim, self.dim))
-        f[:, :n, :n] = jacobian.step_jacobian_each(x[:, :n], u)
+    def transition_each(self, x: np.ndarray, u: np.ndarray,
+                        stuck: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The falls-only step from each of T states (T, dim) with its input (T, 2), and its exact
+        Jacobian on a branch of the clip: ``stuck`` (T, 2) says where the clip holds α (column 0:
+        α_{k+1} = α_k) and ω (column 1: ω_{k+1} = 0); None: where it does at x. Returns (x_{k+1},
+        F, stuck). One casadi call (the unclipped step and its Jacobian); the branch in numpy."""
+        n = self.model.n
+        free, f_free = self.unclipped.step_jacobian_each(x[:, :n], u)
+        if stuck is None:
+            stuck = np.stack([free[:, 0] < x[:, 0], free[:, 1] < 0.0], axis=1) & self.model.params.falls_only
+        x_next = np.concatenate([free, self.rho * x[:, n:]], axis=1)
+        f = np.zeros((len(x), self.dim, self.dim))
+        f[:, :n, :n] = f_free
         f[:, np.arange(n, self.dim), np.arange(n, self.dim)] = self.rho
-        return x_next, f
+        x_next[stuck[:, 0], 0] = x[stuck[:, 0], 0]
+        f[stuck[:, 0], 0, :] = np.eye(1, self.dim)
+        x_next[stuck[:, 1], 1] = 0.0
+        f[stuck[:, 1], 1, :] = 0.0
+        return x_next, f, stuck
 
     # --- the measurements -------------------------------------------------------------------
 

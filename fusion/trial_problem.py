@@ -4,8 +4,8 @@ trajectory in one vectorised pass (one casadi call for the T steps and one for t
 numpy for the rows), whitened, ready for gtsam's linear elimination (:mod:`fusion.linear_solve`).
 
 The cost is Σ‖x_{k+1} − f(x_k)‖²_Q + Σ‖z − h(x)‖²_R over the trial, plus the prior at the start.
-Per step there is one block of rows: the dynamics from the step before (the prior's step with its
-falls-only clip softened at ``CLIP_SOFTNESS_RAD_S``, and that step's exact Jacobian) and that frame's measurement rows (the
+Per step there is one block of rows: the dynamics from the step before (the prior's falls-only
+step, as in the EKF, with the exact Jacobian of the clip's branch it takes) and that frame's measurement rows (the
 network, ω = 0 while the grip holds, the torque ratio with R at the state's own speed, the soft
 constraints where violated). With ``gate`` a measurement whose normalised squared residual exceeds
 the EKF's gate is dropped (a truncated quadratic at the gate's threshold).
@@ -26,23 +26,34 @@ from fusion.fused import FusionParams
 from fusion.state_space import MIN_VARIANCE, Rows, StateSpace, gate_threshold
 from fusion.torque import measured_ratios
 
-# The falls-only clip, softened at this speed scale, with its exact Jacobian. Measured on simulated
-# trials: with the EKF's linearisation (clipped mean, unclipped Jacobian) Gauss-Newton has no fixed
-# point (κ drifts on, the cost flat), with the hard clip's exact Jacobian it cycles; softened, it converges.
-CLIP_SOFTNESS_RAD_S = 0.01
+
+@dataclasses.dataclass(frozen=True)
+class ActiveSet:
+    """The choices a linearisation makes at a trajectory, which the smoother holds fixed while it
+    iterates: which measurement rows apply (L, 6: the gates, the violated constraints), their
+    variances (L, 6: the torque's R at the state's speed), and the falls-only clip's branch per
+    step (L, 2: holding α, ω; see :meth:`fusion.state_space.StateSpace.transition_each`)."""
+
+    active: np.ndarray
+    variance: np.ndarray
+    stuck: np.ndarray
+
+    def same_as(self, other: ActiveSet) -> bool:
+        """The same rows and branches (the variances aside)."""
+        return bool(np.array_equal(self.active, other.active) and np.array_equal(self.stuck, other.stuck))
 
 
 @dataclasses.dataclass(frozen=True)
 class Blocks:
     """Whitened rows of steps ``start`` … ``start + L − 1``: ‖a_prev·δ_{k−1} + a_cur·δ_k − b‖² per
     step (L, m, dim; the first step's dynamics rows are zero), the initial prior's rows when the
-    slice starts the trial, and which measurement rows were active (the gates and constraints)."""
+    slice starts the trial, and the :class:`ActiveSet` it was made with."""
 
     start: int
     a_prev: np.ndarray
     a_cur: np.ndarray
     b: np.ndarray
-    active: np.ndarray
+    choices: ActiveSet
 
     @property
     def cost(self) -> float:
@@ -56,8 +67,7 @@ class TrialProblem:
     def __init__(self, params: FusionParams, net: Estimate, seq: TrialSequence) -> None:
         if seq.phi0_rad is None or seq.gripper_cmd is None:
             raise ValueError(f"trial {seq.name} lacks φ0 or the gripper command; the smoother needs both")
-        self.space = StateSpace(PivotModel(params.prior, augmented=params.augmented), params.ekf, phi0_rad=seq.phi0_rad,
-                                clip_softness_rad_s=CLIP_SOFTNESS_RAD_S)
+        self.space = StateSpace(PivotModel(params.prior, augmented=params.augmented), params.ekf, phi0_rad=seq.phi0_rad)
         frames = seq.frames.astype(np.float64)
         force = grip_force(frames)
         self.steps = len(force)
@@ -99,25 +109,28 @@ class TrialProblem:
         parts = (network, self.space.zero_velocity(x, self.holding[steps]), torque, self.space.constraints(x))
         return Rows(*(np.concatenate([getattr(p, f.name) for p in parts], axis=1) for f in dataclasses.fields(Rows)))
 
-    def linearise(self, x: np.ndarray, start: int = 0, *, gate: bool, active: np.ndarray | None = None) -> Blocks:
+    def linearise(self, x: np.ndarray, start: int = 0, *, gate: bool, choices: ActiveSet | None = None) -> Blocks:
         """The whitened rows of steps ``start`` … ``start + len(x) − 1`` at states x (L, dim);
-        ``active`` (L, 6) fixes which measurement rows apply instead of the gates and constraints."""
+        ``choices`` fixes the rows, their variances and the clip's branches (else chosen at x)."""
         length, dim = x.shape
         a_prev, a_cur, b = (np.zeros((length, dim, dim)), np.zeros((length, dim, dim)), np.zeros((length, dim)))
+        stuck = np.zeros((length, 2), bool)  # of the step into each state (none into the first)
         if length > 1:
             q = self.process_sigma[start + 1:start + length]
-            predicted, f = self.space.transition_each(x[:-1], self.inputs[start:start + length - 1])
+            predicted, f, stuck[1:] = self.space.transition_each(x[:-1], self.inputs[start:start + length - 1],
+                                                                None if choices is None else choices.stuck[1:])
             a_prev[1:] = -f / q[:, :, None]
             a_cur[1:] = np.eye(dim) / q[:, :, None]
             b[1:] = -(x[1:] - predicted) / q
         rows = self.measurement_rows(x, start, gate=gate)
-        if active is not None:
-            rows = dataclasses.replace(rows, active=active)
+        if choices is not None:
+            rows = dataclasses.replace(rows, active=choices.active, variance=choices.variance)
         weight = rows.active / np.sqrt(rows.variance)
         a_meas = rows.h * weight[..., None]
         return Blocks(start=start, a_prev=np.concatenate([a_prev, np.zeros_like(a_meas)], axis=1),
                       a_cur=np.concatenate([a_cur, a_meas], axis=1),
-                      b=np.concatenate([b, rows.residual * weight], axis=1), active=rows.active)
+                      b=np.concatenate([b, rows.residual * weight], axis=1),
+                      choices=ActiveSet(active=rows.active, variance=rows.variance, stuck=stuck))
 
 
 def _gated(rows: Rows, gates: dict[int, float]) -> Rows:
