@@ -16,19 +16,32 @@ treatments, both measured on training trials rather than guessed:
   network's fast information while the slow error is estimated, not averaged away. Measured on
   the bundled model it is more accurate but less consistent than INFLATION (README), hence not
   the default.
+
+Out of the training range the prior can be confidently wrong (a heavy object falls where the prior's
+friction holds it), and since R is inflated for the network's correlated errors, the filter would
+follow the wrong prior for seconds with a covariance that does not say so (or, with a tight R, gate
+the network out step after step). :class:`PriorFitMonitor` tests the prior's fit on the network's
+innovations over a short window and, where it fails, inflates the state's covariance to the
+disagreement, so the filter falls back toward the network, honestly uncertain (``PriorFallback``).
 Everything in rad / rad/s: the network's estimate in, the fused :class:`~fusion.estimate.Estimate` out.
 """
 
 from __future__ import annotations
 
+import collections
+import dataclasses
+
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
+from fusion.data.timing import SAMPLE_RATE_HZ
 from fusion.dynamics import PivotModel
 from fusion.estimate import Estimate
-from fusion.state_space import EkfConfig, Rows, StateSpace, gate_threshold
+from fusion.state_space import GATE_PROBABILITY, EkfConfig, Rows, StateSpace, gate_threshold
 from fusion.torque import TorqueReference
+
+FALLBACK_WINDOW_S = 0.5  # the prior-fit test's window (s): the IS hold, a third of a typical slide
 
 
 class _PriorEkf(ExtendedKalmanFilter):
@@ -62,6 +75,48 @@ class GripMonitor:
         return self._run >= self.hold_samples
 
 
+@dataclasses.dataclass(frozen=True)
+class PriorFallback:
+    """The prior-fit test on the network's innovations y (m measured components per frame):
+    ν = yᵀ·(H·P⁻·Hᵀ + R₁)⁻¹·y against one frame's spread R₁ (the network's own σ̂², not R, whose
+    inflation is for the information in many correlated frames), which is χ²(m) where the model
+    fits. The prior fails where more than half of the last ``window_samples`` frames have ν beyond
+    the χ²(m) quantile of ``probability`` (a median: one outlier is the NIS gate's, not this test's),
+    and then for the rest of the trial: the object does not change, and a matched filter's
+    innovations look consistent while the prior's error, released, would come back."""
+
+    window_samples: int = round(FALLBACK_WINDOW_S * SAMPLE_RATE_HZ)
+    probability: float = GATE_PROBABILITY
+
+
+class PriorFitMonitor:
+    """While the prior fails its fit test (:class:`PriorFallback`), covariance matching on the
+    diagonal (Mehra's innovation-based adaptive estimation): each measured component's predicted
+    variance is raised to y_i² − R₁_i, the prior's error that this frame's innovation shows beyond
+    the network's own spread. Then K = P⁻/(P⁻ + R) lets the network in, under the NIS gate; once
+    the filter has caught up, y_i² ≤ R₁_i + P⁻_ii and nothing is added. Where the test passes, the
+    filter is untouched."""
+
+    def __init__(self, fallback: PriorFallback) -> None:
+        self.half = fallback.window_samples / 2
+        self._bounds = {m: float(chi2.ppf(fallback.probability, m)) for m in (1, 2)}
+        self._window: collections.deque[bool] = collections.deque(maxlen=fallback.window_samples)
+        self._above = 0  # frames in the window beyond the bound
+        self.failing = False
+
+    def inflation(self, *, residual: np.ndarray, prior_cov: np.ndarray, frame_var: np.ndarray) -> np.ndarray:
+        """The variance to add to each measured component (m,) this frame (zero while the prior
+        fits), given its innovation (m,), H·P⁻·Hᵀ (m, m) and one frame's network variance (m,)."""
+        if not self.failing:
+            above = float(residual @ np.linalg.solve(prior_cov + np.diag(frame_var), residual)) > self._bounds[len(residual)]
+            self._above += above - (self._window[0] if len(self._window) == self._window.maxlen else 0)
+            self._window.append(above)
+            self.failing = self._above > self.half
+        if not self.failing:
+            return np.zeros(len(residual))
+        return np.maximum(0.0, residual**2 - frame_var - prior_cov.diagonal())
+
+
 def one_component_gate(gate_nis: float) -> float:
     """The gate of an update of α or ω alone, at the same probability as ``gate_nis`` is for both."""
     return float(chi2.ppf(chi2.cdf(gate_nis, 2), 1))
@@ -70,7 +125,9 @@ def one_component_gate(gate_nis: float) -> float:
 class PivotEkf:
     """The filter over one trial, one :meth:`step` per frame."""
 
-    def __init__(self, model: PivotModel, config: EkfConfig, *, phi0_rad: float) -> None:
+    def __init__(self, model: PivotModel, config: EkfConfig, *, phi0_rad: float,
+                 fallback: PriorFallback | None = PriorFallback()) -> None:
+        """``fallback``: the prior-fit test and covariance matching (:class:`PriorFitMonitor`); None: off."""
         self.model, self.config, self.phi0 = model, config, phi0_rad
         self.space = StateSpace(model, config, phi0_rad=phi0_rad)
         self.kf = _PriorEkf(self.space)
@@ -82,6 +139,7 @@ class PivotEkf:
         self._reference = TorqueReference(phi0_rad, config.hold_samples)
         self._first = True
         self._gates = {2: config.gate_nis, 1: one_component_gate(config.gate_nis)}
+        self._fit = None if fallback is None else PriorFitMonitor(fallback)
 
     def step(self, network: Estimate | None, *, normal_n: float, gripper_cmd: float,
              torque_nmm: float = float("nan")) -> Estimate:
@@ -104,11 +162,14 @@ class PivotEkf:
             self.kf.Q = np.diag(self.space.process_variance(np.zeros(2) if known is None else known))
             self.kf.predict()
         self._first = False
-        nis, gated = self._update_gated(self.space.network(self._x(), z, var), self._gates)
+        rows = self.space.network(self._x(), z, var)
+        falling_back = self._fit is not None and self._match_covariance(rows, var)
+        nis, gated = self._update_gated(rows, self._gates)
         if self._hold.update(gripper_cmd=gripper_cmd, normal_n=normal_n):
             self._update(self.space.zero_velocity(self._x(), np.array(True)))
-        self._update_gated(self.space.torque(self._x(), np.array(self._reference.ratio(torque_nmm))),
-                           {1: gate_threshold(1)})
+        ratio = self._reference.ratio(torque_nmm)  # kept up to date while falling back, but not used then:
+        if not falling_back:  # cos(φ0 + α) linearised at a state that far off can push α the wrong way
+            self._update_gated(self.space.torque(self._x(), np.array(ratio)), {1: gate_threshold(1)})
         self._constrain()
         n = self.model.n
         return Estimate(mean=self.kf.x.ravel()[:n].copy(), cov=self.kf.P[:n, :n].copy(), nis=nis, gated=gated,
@@ -116,6 +177,20 @@ class PivotEkf:
 
     def _x(self) -> np.ndarray:
         return self.kf.x.ravel()
+
+    def _match_covariance(self, rows: Rows, var: np.ndarray) -> bool:
+        """Raise P⁻ of α, ω while the prior fails its fit test (:class:`PriorFitMonitor`); whether
+        it fails. One frame's network variance: σ̂² with INFLATION; with BIAS, R's white share (the
+        correlated share is the error states', already in H·P⁻·Hᵀ)."""
+        active = rows.active
+        if not active.any():
+            return self._fit.failing
+        h = rows.h[active]
+        frame_var = rows.variance[active] if self.space.bias else var[active]
+        extra = self._fit.inflation(residual=rows.residual[active], prior_cov=h @ self.kf.P @ h.T, frame_var=frame_var)
+        index = np.flatnonzero(active)  # α, ω are the state's first two entries, as the rows' first two
+        self.kf.P[index, index] += extra
+        return self._fit.failing
 
     def _update_gated(self, rows: Rows, gates: dict[int, float]) -> tuple[float, bool]:
         """Update with ``rows``' active ones unless their NIS exceeds the gate for that many rows;

@@ -20,7 +20,7 @@ from calibration.recalibrate import Recalibration, RecalibrationMap
 from fusion.data.channels import N_CHANNELS
 from fusion.data.sequences import TrialSequence
 from fusion.dynamics import PivotModel, PivotRecord, PriorParams, grip_force, identify
-from fusion.ekf import PivotEkf
+from fusion.ekf import PivotEkf, PriorFallback
 from fusion.state_space import Correlation, EkfConfig
 from fusion.estimate import Estimate
 from fusion.learned.checkpoint import CheckpointInfo
@@ -132,18 +132,20 @@ def _choose_noise_scale(params: FusionParams, seqs: Sequence[TrialSequence],
     return best or candidates[0]
 
 
-def _filter(params: FusionParams, phi0_rad: float) -> PivotEkf:
-    return PivotEkf(PivotModel(params.prior, augmented=params.augmented), params.ekf, phi0_rad=phi0_rad)
+def _filter(params: FusionParams, phi0_rad: float, fallback: PriorFallback | None = PriorFallback()) -> PivotEkf:
+    return PivotEkf(PivotModel(params.prior, augmented=params.augmented), params.ekf, phi0_rad=phi0_rad,
+                    fallback=fallback)
 
 
-def run_fused(params: FusionParams, seq: TrialSequence, net: Estimate) -> Estimate:
+def run_fused(params: FusionParams, seq: TrialSequence, net: Estimate, *,
+              fallback: PriorFallback | None = PriorFallback()) -> Estimate:
     """The EKF over a logged trial, given the network's raw estimate of it (its batch pass equals
     its streaming one, so this is what the online loop would have estimated); σ̂ is mapped by
-    ``params.network_map`` first, as :class:`FusedEstimator` does. Returns the prior's state per frame,
-    with the NIS."""
+    ``params.network_map`` first, as :class:`FusedEstimator` does. ``fallback``: the filter's
+    prior-fit fallback (None: off, for comparisons). Returns the prior's state per frame, with the NIS."""
     if seq.phi0_rad is None or seq.gripper_cmd is None:
         raise ValueError(f"trial {seq.name} lacks φ0 or the gripper command; the EKF needs both")
-    ekf = _filter(params, seq.phi0_rad)
+    ekf = _filter(params, seq.phi0_rad, fallback)
     net = net.mapped(params.network_map)
     frames = seq.frames.astype(np.float64)
     return Estimate.stack([ekf.step(net.at(t), normal_n=n, gripper_cmd=c, torque_nmm=tq)

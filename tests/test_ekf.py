@@ -1,5 +1,5 @@
 """The EKF against filterpy's linear KalmanFilter, its constraints, gating, the grip monitor, the
-measured R inflation, and the streaming fused estimator against the logged-trial run."""
+measured R inflation, the prior-fit fallback, and the streaming fused estimator against the logged-trial run."""
 
 from __future__ import annotations
 
@@ -10,15 +10,17 @@ import numpy as np
 import pytest
 import torch
 from filterpy.kalman import KalmanFilter
+from scipy.stats import chi2
 
 from fusion.data.channels import N_CHANNELS
 from fusion.data.sequences import TrialSequence
 from fusion.dynamics import PivotModel, PriorParams
-from fusion.ekf import GripMonitor, PivotEkf
+from fusion.ekf import GripMonitor, PivotEkf, PriorFallback, PriorFitMonitor
 from fusion.state_space import Correlation, EkfConfig
 from fusion.estimate import Estimate
 from fusion.fused import FusedEstimator, FusionParams, run_fused
 from fusion.learned import ModelConfig, ModelKind, build, predict
+from fusion.learned.evaluate import NEES_BOUND_95
 from fusion.noise import measure_bias, measure_inflation
 
 LINEAR = PriorParams(kappa=0.0, beta=0.0, damping=0.8, kappa_std=0, beta_std=0, sigma_alpha=2e-3, sigma_omega=0.05,
@@ -228,3 +230,92 @@ def test_a_corrupt_frame_online_is_a_predict_only_step_not_a_crash():
     assert fused.network is not None and math.isfinite(fused.alpha_deg)
     with pytest.raises(ValueError, match="142 channels"):
         online.step(np.zeros(100), gripper_cmd=88)
+
+
+# --- the prior-fit fallback ------------------------------------------------------------------
+
+# a confident prior that says friction holds the object (κ = 0, β·N brakes it), on a trial where it slides
+HOLDS = PriorParams(kappa=0.0, beta=2.0, damping=0.0, kappa_std=0, beta_std=0, sigma_alpha=1e-4, sigma_omega=1e-3,
+                    sigma_kappa_step=0, sigma_beta_step=0)
+SLIDE_RAD_S = 0.8
+NETWORK_SIGMA = (math.radians(1.0), math.radians(5.0))  # the network's σ̂ of α, ω (rad, rad/s), honest here
+
+
+def _slide(fallback, *, n: int = 240, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(α error (deg), NEES, gated) per frame of the EKF with the ``HOLDS`` prior on a steady slide
+    at ``SLIDE_RAD_S``, measured by a network that is right within its σ̂."""
+    rng = np.random.default_rng(seed)
+    ekf = PivotEkf(PivotModel(HOLDS), EkfConfig(), phi0_rad=0.0, fallback=fallback)
+    errors, nees, gated = [], [], []
+    for k in range(n):
+        truth = np.array([SLIDE_RAD_S * k / 60, SLIDE_RAD_S])
+        z = truth + rng.normal(0.0, NETWORK_SIGMA)
+        est = ekf.step(Estimate(mean=z, cov=np.diag(np.square(NETWORK_SIGMA))), normal_n=1.0, gripper_cmd=100.0 - k)
+        e = est.mean - truth
+        errors.append(math.degrees(e[0]))
+        nees.append(float(e @ np.linalg.solve(est.cov, e)))
+        gated.append(est.gated)
+    return np.array(errors), np.array(nees), np.array(gated)
+
+
+def test_a_wrong_prior_locks_the_network_out_without_the_fallback():
+    """The old behaviour: every update gated, the estimate the prior's, its covariance blind to it."""
+    errors, nees, gated = _slide(None)
+    assert gated.all()
+    assert abs(errors[-1]) > 0.9 * math.degrees(SLIDE_RAD_S * 239 / 60)  # the prior's "held still"
+    assert np.mean(nees <= NEES_BOUND_95) < 0.05
+
+
+def test_with_the_fallback_the_ekf_follows_the_network_and_its_covariance_covers_the_error():
+    fallback = PriorFallback()
+    errors, nees, gated = _slide(fallback)
+    settled = slice(2 * fallback.window_samples, None)  # the test needs a full window, then the filter catches up
+    sigma_deg = math.degrees(NETWORK_SIGMA[0])
+    assert np.mean(np.abs(errors[settled])) < 2.0 * sigma_deg
+    assert np.max(np.abs(errors[settled])) < 5.0 * sigma_deg
+    assert np.mean(gated[settled]) < 0.25
+    assert np.mean(nees[settled] <= NEES_BOUND_95) > 0.75
+
+
+def test_the_fallback_never_triggers_on_a_consistent_trial():
+    """A trial drawn from the filter's own model (a damped slide, measurements with their stated
+    variance): the EKF with the fallback is the one without it to the last bit, and filterpy's KF."""
+    model = PivotModel(dataclasses.replace(LINEAR, sigma_alpha=1e-4, sigma_omega=1e-3))
+    rng = np.random.default_rng(11)
+    q, r = model.process_noise(), np.diag([1e-4, 2.5e-3])
+    x = np.array([0.3, 0.4])  # rad, rad/s: a slide under way, ω > 0 throughout (no constraint applies)
+    with_fallback, without = PivotEkf(model, NO_GATE, phi0_rad=0.0), PivotEkf(model, NO_GATE, phi0_rad=0.0, fallback=None)
+    for ekf in (with_fallback, without):
+        ekf.kf.x = x.reshape(-1, 1).copy()
+    _, a = model.step_jacobian(np.zeros(2), [0.0, 0.0])
+    kf = KalmanFilter(dim_x=2, dim_z=2)
+    kf.F, kf.H, kf.Q, kf.x, kf.P = a, np.eye(2), q, x.reshape(-1, 1).copy(), model.initial_covariance()
+    for k in range(300):
+        if k:
+            x = a @ x + rng.multivariate_normal(np.zeros(2), q)
+            kf.predict()
+        net = Estimate(mean=x + rng.multivariate_normal(np.zeros(2), r), cov=r)
+        got = with_fallback.step(net, normal_n=1.0, gripper_cmd=100.0 - k)
+        plain = without.step(net, normal_n=1.0, gripper_cmd=100.0 - k)
+        kf.update(net.mean.reshape(-1, 1), R=r)
+        np.testing.assert_array_equal(got.mean, plain.mean)
+        np.testing.assert_array_equal(got.cov, plain.cov)
+        np.testing.assert_allclose(got.mean, kf.x.ravel(), rtol=0, atol=1e-9)
+    assert not with_fallback._fit.failing
+
+
+def test_the_fit_test_needs_half_the_window_beyond_its_bound_and_then_holds_for_the_trial():
+    fallback = PriorFallback(window_samples=4)
+    monitor = PriorFitMonitor(fallback)
+    bound = chi2.ppf(fallback.probability, 1)
+    one = {"prior_cov": np.zeros((1, 1)), "frame_var": np.ones(1)}  # ν = y²
+    far, near = np.array([10.0 * math.sqrt(bound)]), np.array([0.99 * math.sqrt(bound)])
+    assert monitor.inflation(residual=np.array([1e3]), **one)[0] == 0.0  # one outlier: the NIS gate's
+    for _ in range(8):  # just inside the bound: fits
+        assert monitor.inflation(residual=near, **one)[0] == 0.0
+    assert monitor.inflation(residual=far, **one)[0] == 0.0  # one of the last four beyond the bound
+    assert monitor.inflation(residual=far, **one)[0] == 0.0  # two: not more than half
+    extra = monitor.inflation(residual=far, **one)
+    assert monitor.failing and extra[0] == pytest.approx(100.0 * bound - 1.0)  # y² − R₁ − H·P⁻·Hᵀ
+    assert monitor.inflation(residual=np.array([0.5]), **one)[0] == 0.0  # y² ≤ R₁: nothing to add
+    assert monitor.failing
