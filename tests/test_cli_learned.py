@@ -92,6 +92,19 @@ def test_bench_fuse_reports_each_stage_and_smoother_throughput(data, torque_free
     assert rows["smoother_batch"]["mean_iterations"] >= 2 and rows["smoother_fixed_lag_step"]["n"] > 100
 
 
+def test_bench_out_of_range_scores_network_and_ekf_on_fresh_objects(tmp_path):
+    """Per object, the EKF/network ratio is its own two MAEs' ratio; the summary's shares count those rows."""
+    assert main(["bench", "out-of-range", "--objects", "2", "--trials-per-object", "2", "--no-progress",
+                 "--json", str(tmp_path / "o.json")]) == 0
+    rows = json.loads((tmp_path / "o.json").read_text())["rows"]
+    objects = [r for r in rows if r["object"].startswith("oor")]
+    assert len(objects) == 2
+    for r in objects:
+        for section in ("DR", "SS"):
+            assert r[f"ekf_ratio_{section}"] == pytest.approx(r[f"ekf_alpha_mae_deg_{section}"]
+                                                               / r[f"lstm_alpha_mae_deg_{section}"])
+
+
 def test_fine_tuning_starts_from_the_checkpoint_and_keeps_its_normalisation(data, tmp_path):
     """--init: the same architecture and input normalisation, weights moved from the start point,
     and the record says where it started."""
