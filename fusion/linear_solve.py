@@ -66,13 +66,23 @@ def _ordering(keys) -> gtsam.Ordering:
     return ordering
 
 
-def solve(blocks: Blocks, prior: tuple[np.ndarray, np.ndarray],
-          damping: float = 0.0) -> tuple[np.ndarray, gtsam.GaussianBayesNet]:
+def solve(blocks: Blocks, prior: tuple[np.ndarray, np.ndarray], damping: float = 0.0, *,
+          newest_first: bool = False) -> tuple[np.ndarray, gtsam.GaussianBayesNet]:
     """The least-squares step δ (L, dim) of the blocks (damped by ``damping``, see :func:`graph`),
-    and the Bayes net of their elimination oldest first (:func:`marginal_covariances` reads it)."""
+    and the Bayes net of their elimination, oldest first (:func:`marginal_covariances` reads it)
+    or ``newest_first`` (then its last conditional is the oldest state's marginal:
+    :func:`oldest_marginal`)."""
     length, dim = blocks.b.shape[0], blocks.a_cur.shape[2]
-    bayes_net = graph(blocks, prior, damping).eliminateSequential(_ordering(range(blocks.start, blocks.start + length)))
+    keys = range(blocks.start, blocks.start + length)
+    bayes_net = graph(blocks, prior, damping).eliminateSequential(_ordering(reversed(keys) if newest_first else keys))
     return bayes_net.optimize().vector().reshape(length, dim), bayes_net
+
+
+def oldest_marginal(bayes_net: gtsam.GaussianBayesNet) -> np.ndarray:
+    """The oldest state's marginal covariance (dim, dim) from a chain eliminated newest first:
+    its conditional has no parents, R·δ = d + e, so Σ = (RᵀR)⁻¹."""
+    r_inv = np.linalg.inv(bayes_net.at(bayes_net.size() - 1).R())
+    return r_inv @ r_inv.T
 
 
 def marginal_covariances(bayes_net: gtsam.GaussianBayesNet, dim: int) -> np.ndarray:

@@ -45,7 +45,7 @@ from fusion.estimate import Estimate
 from fusion.fused import FusionParams
 from fusion.learned.models import Estimator
 from fusion.learned.sensor import predict
-from fusion.linear_solve import LinearPrior, marginal_covariances, marginalise_first, solve
+from fusion.linear_solve import LinearPrior, marginal_covariances, marginalise_first, oldest_marginal, solve
 from fusion.trial_problem import TrialProblem
 
 MAX_ITERATIONS = 30
@@ -146,15 +146,15 @@ class FixedLagSmoother:
         if k == 0:
             new = self.problem.initial_guess()[0]
         else:
-            new = self.problem.space.transition(self.x[-1], self.problem.inputs[k - 1])[0]
+            new = self.problem.space.predict(self.x[-1], self.problem.inputs[k - 1])
         self.x = np.vstack([self.x, new])
         blocks = self.problem.linearise(self.x, self.start, gate=self.gate)
         prior = self._prior_rows(self.x[0])
-        delta, bayes_net = solve(blocks, prior)
+        delta, bayes_net = solve(blocks, prior, newest_first=True)
         before, self.x = self.x, self.x + delta
         if len(self.x) <= self.lag_steps:
             return []
-        out = [(self.start, self.x[0].copy(), marginal_covariances(bayes_net, self.problem.dim)[0])]
+        out = [(self.start, self.x[0].copy(), oldest_marginal(bayes_net))]
         self._prior = marginalise_first(blocks, prior, before[1])
         self.start, self.x = self.start + 1, self.x[1:]
         return out

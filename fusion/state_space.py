@@ -133,6 +133,11 @@ class StateSpace:
         f[n:, n:] = np.diag(self.rho)
         return x_next, f
 
+    def predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """x_{k+1} (dim,) from x (dim,) and u: :meth:`transition`'s mean alone, in one casadi call."""
+        n = self.model.n
+        return np.r_[self.model.step(x[:n], u), self.rho * x[n:]]
+
     def transition_each(self, x: np.ndarray, u: np.ndarray,
                         stuck: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The falls-only step from each of T states (T, dim) with its input (T, 2), and its exact
