@@ -2,20 +2,22 @@
 solved over the whole trial at once (a batch solve) or with a fixed lag (what a delay of ``lag_s``
 allows online), on gtsam's linear elimination.
 
-Gauss-Newton: the trial's residuals and Jacobians in one vectorised pass
+Each iteration: the trial's residuals and Jacobians in one vectorised pass
 (:class:`fusion.trial_problem.TrialProblem`), one ``JacobianFactor`` per step, gtsam's sequential
-QR for the step (:mod:`fusion.linear_solve`), repeated until the step is below ``STEP_TOLERANCE``
-and the set of active measurements (gates, constraints) no longer changes. The first iteration is
-ungated (a plain least-squares step from any start), the rest gate at the EKF's thresholds, so
-every start reaches the same optimum. The marginal covariances come from the last elimination.
+QR for the step (:mod:`fusion.linear_solve`). The linearisation's discrete choices (gates,
+violated constraints, the falls-only clip's branch) are made for a few Gauss-Newton iterations,
+the first ungated, then held while Levenberg–Marquardt solves the smooth problem they define
+(:func:`_gauss_newton`). The clipped problem is not convex in which steps stick: from different
+starts the held choices can differ at a few steps and so can the optimum (measured: within 0.2°,
+costs within 0.1 %). The marginal covariances come from the elimination at the solution.
 
 The fixed-lag smoother keeps a window of the last ``lag_s`` of states: each new frame joins it,
 one Gauss-Newton iteration relinearises and solves the window, and the oldest state leaves with
 its estimate and marginal covariance, marginalised into a linear prior on the next (gtsam's
 partial elimination). At the trial's end the last window is iterated to convergence, so with a
 lag longer than the trial it is the batch solve. We solve the window ourselves rather than
-through ``BatchFixedLagSmoother`` (which re-solves it with Python factor callbacks, seconds a
-trial) or ``IncrementalFixedLagSmoother`` (iSAM2; measured in ``pivot bench fuse``).
+through gtsam's ``BatchFixedLagSmoother`` (which re-solves it with Python factor callbacks,
+seconds a trial); its ``IncrementalFixedLagSmoother`` (iSAM2) has not been measured on this model.
 
 A model recalibrated by ``pivot calibrate`` also carries a map of the smoother's covariance
 (``Recalibration.smoother``), from which :func:`calibrated_intervals` reads calibrated intervals.
