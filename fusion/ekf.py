@@ -213,8 +213,10 @@ class PivotEkf:
 
     def _constrain(self) -> None:
         """The soft constraints, ω ≥ 0 first, each checked at the state the one before left."""
+        rows = self.space.constraints(self._x())
         for row in range(2):
-            rows = self.space.constraints(self._x())
+            if row and rows.active[0]:  # the ω update moved α: check it again
+                rows = self.space.constraints(self._x())
             if rows.active[row]:
                 self._apply(rows.h[row:row + 1], rows.residual[row:row + 1], np.diag(rows.variance[row:row + 1]))
 

@@ -125,13 +125,16 @@ class StateSpace:
         return np.concatenate(parts, axis=-1)
 
     def transition(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(x_{k+1}, F) from x (dim,) and u = [N, φ0]: the clipped mean, the unclipped Jacobian."""
+        """(x_{k+1}, F) from x (dim,) and u = [N, φ0]: the clipped mean, the unclipped Jacobian, in
+        one casadi call (the unclipped step and its Jacobian; the clip in numpy, as the prior's)."""
         n = self.model.n
-        x_next = np.r_[self.model.step(x[:n], u), self.rho * x[n:]]
+        free, f_free = self.unclipped.step_jacobian(x[:n], u)
+        if self.model.params.falls_only:
+            free[0], free[1] = max(free[0], x[0]), max(free[1], 0.0)
         f = np.zeros((self.dim, self.dim))
-        f[:n, :n] = self.unclipped.step_jacobian(x[:n], u)[1]
+        f[:n, :n] = f_free
         f[n:, n:] = np.diag(self.rho)
-        return x_next, f
+        return np.r_[free, self.rho * x[n:]], f
 
     def predict(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """x_{k+1} (dim,) from x (dim,) and u: :meth:`transition`'s mean alone, in one casadi call."""
