@@ -48,7 +48,7 @@ from fusion.fused import FusionParams
 from fusion.learned.models import Estimator
 from fusion.learned.sensor import predict
 from fusion.linear_solve import LinearPrior, marginal_covariances, marginalise_first, oldest_marginal, solve
-from fusion.trial_problem import TrialProblem
+from fusion.trial_problem import ActiveSet, Blocks, TrialProblem
 
 MAX_ITERATIONS = 30
 FREEZE_AFTER = 4
@@ -71,13 +71,14 @@ class SmootherConfig:
 class Solution:
     """The smoothed trajectory: every state (T, dim) and its marginal covariance (T, dim, dim), the
     Gauss-Newton iterations it took (the last window's, for a fixed lag), whether they converged,
-    and the cost ½·Σ‖whitened residual‖² at the solution's last linearisation."""
+    the cost ½·Σ‖whitened residual‖² at the solution, and the choices it held (batch)."""
 
     mean: np.ndarray
     cov: np.ndarray
     iterations: int
     converged: bool
     cost: float
+    choices: ActiveSet | None = None  # the batch solve's held choices
 
 
 def _small(delta: np.ndarray) -> bool:
@@ -85,9 +86,9 @@ def _small(delta: np.ndarray) -> bool:
 
 
 def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Callable[[np.ndarray], tuple],
-                  *, gate: bool, first_gated: bool) -> tuple[np.ndarray, Any, int, bool, float]:
+                  *, gate: bool, first_gated: bool) -> tuple[np.ndarray, Any, int, bool, Blocks]:
     """Iterate states x (L, dim) of steps ``start`` … to convergence: (x, the Bayes net of the
-    undamped problem at x, iterations, converged, cost at x). ``first_gated``: gate from the first
+    undamped problem at x, iterations, converged, the blocks at x under the held choices). ``first_gated``: gate from the first
     iteration on.
 
     The linearisation's choices (:class:`~fusion.trial_problem.ActiveSet`: gates, violated
@@ -102,29 +103,30 @@ def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Calla
     choices, damping, kept, frozen, delta = None, 0.0, None, False, None
     for iteration in range(1, MAX_ITERATIONS + 1):
         gated = gate and (first_gated or iteration > 1)
-        blocks = problem.linearise(x, start, gate=gated, choices=choices if frozen else None)
+        blocks = problem.linearise(x, start, gate=gated, choices=choices if frozen else None,
+                                   prior=prior(x[0]))
         if kept is not None and blocks.cost > kept[1].cost * (1.0 + COST_TOLERANCE):
             x, blocks = kept  # the step raised the cost: back, and damp harder
             damping = max(10.0 * damping, MIN_DAMPING)
         elif kept is not None:
             if _small(delta) or kept[1].cost - blocks.cost <= COST_TOLERANCE * blocks.cost:
-                return x, solve(blocks, prior(x[0]))[1], iteration, True, blocks.cost
+                return x, solve(blocks, prior(x[0]))[1], iteration, True, blocks
             damping = damping / 3.0 if damping > MIN_DAMPING else 0.0
         frozen = frozen or iteration > FREEZE_AFTER or (choices is not None and blocks.choices.same_as(choices))
         delta, _ = solve(blocks, prior(x[0]), damping=damping)
         kept, choices = ((x, blocks) if frozen else None), blocks.choices
         x = x + delta
-    blocks = problem.linearise(x, start, gate=gate, choices=choices)
-    return x, solve(blocks, prior(x[0]))[1], MAX_ITERATIONS, False, blocks.cost
+    blocks = problem.linearise(x, start, gate=gate, choices=choices, prior=prior(x[0]))
+    return x, solve(blocks, prior(x[0]))[1], MAX_ITERATIONS, False, blocks
 
 
 def solve_batch(problem: TrialProblem, start: np.ndarray | None = None, *, gate: bool = True) -> Solution:
     """Every step at once, from ``start`` (T, dim; default :meth:`TrialProblem.initial_guess`)."""
     x = problem.initial_guess() if start is None else np.array(start, dtype=float)
-    x, bayes_net, iterations, converged, cost = _gauss_newton(problem, x, 0, problem.prior_rows, gate=gate,
-                                                              first_gated=False)
+    x, bayes_net, iterations, converged, blocks = _gauss_newton(problem, x, 0, problem.prior_rows, gate=gate,
+                                                                first_gated=False)
     return Solution(mean=x, cov=marginal_covariances(bayes_net, problem.dim), iterations=iterations,
-                    converged=converged, cost=cost)
+                    converged=converged, cost=blocks.cost, choices=blocks.choices)
 
 
 class FixedLagSmoother:
@@ -164,10 +166,10 @@ class FixedLagSmoother:
     def finish(self) -> tuple[list[tuple[int, np.ndarray, np.ndarray]], int, bool, float]:
         """The states still in the window at the trial's end, iterated to convergence: (states,
         iterations, converged, cost)."""
-        x, bayes_net, iterations, converged, cost = _gauss_newton(self.problem, self.x, self.start, self._prior_rows,
-                                                                  gate=self.gate, first_gated=True)
+        x, bayes_net, iterations, converged, blocks = _gauss_newton(self.problem, self.x, self.start, self._prior_rows,
+                                                                    gate=self.gate, first_gated=True)
         cov = marginal_covariances(bayes_net, self.problem.dim)
-        return [(self.start + j, x[j], cov[j]) for j in range(len(x))], iterations, converged, cost
+        return [(self.start + j, x[j], cov[j]) for j in range(len(x))], iterations, converged, blocks.cost
 
 
 def solve_fixed_lag(problem: TrialProblem, lag_s: float, *, gate: bool = True) -> Solution:

@@ -54,11 +54,12 @@ class Blocks:
     a_cur: np.ndarray
     b: np.ndarray
     choices: ActiveSet
+    prior_cost: float = 0.0  # ½‖b‖² of the prior on the first state, when given to linearise
 
     @property
     def cost(self) -> float:
         """½·Σ of the whitened residuals squared: the problem's cost at the linearisation point."""
-        return 0.5 * float(np.sum(self.b**2))
+        return 0.5 * float(np.sum(self.b**2)) + self.prior_cost
 
 
 class TrialProblem:
@@ -109,9 +110,11 @@ class TrialProblem:
         parts = (network, self.space.zero_velocity(x, self.holding[steps]), torque, self.space.constraints(x))
         return Rows(*(np.concatenate([getattr(p, f.name) for p in parts], axis=1) for f in dataclasses.fields(Rows)))
 
-    def linearise(self, x: np.ndarray, start: int = 0, *, gate: bool, choices: ActiveSet | None = None) -> Blocks:
+    def linearise(self, x: np.ndarray, start: int = 0, *, gate: bool, choices: ActiveSet | None = None,
+                  prior: tuple[np.ndarray, np.ndarray] | None = None) -> Blocks:
         """The whitened rows of steps ``start`` … ``start + len(x) − 1`` at states x (L, dim);
-        ``choices`` fixes the rows, their variances and the clip's branches (else chosen at x)."""
+        ``choices`` fixes the rows, their variances and the clip's branches (else chosen at x);
+        ``prior`` (A, b) on the first state counts in the cost."""
         length, dim = x.shape
         a_prev, a_cur, b = (np.zeros((length, dim, dim)), np.zeros((length, dim, dim)), np.zeros((length, dim)))
         stuck = np.zeros((length, 2), bool)  # of the step into each state (none into the first)
@@ -130,7 +133,8 @@ class TrialProblem:
         return Blocks(start=start, a_prev=np.concatenate([a_prev, np.zeros_like(a_meas)], axis=1),
                       a_cur=np.concatenate([a_cur, a_meas], axis=1),
                       b=np.concatenate([b, rows.residual * weight], axis=1),
-                      choices=ActiveSet(active=rows.active, variance=rows.variance, stuck=stuck))
+                      choices=ActiveSet(active=rows.active, variance=rows.variance, stuck=stuck),
+                      prior_cost=0.0 if prior is None else 0.5 * float(np.sum(prior[1] ** 2)))
 
 
 def _gated(rows: Rows, gates: dict[int, float]) -> Rows:

@@ -17,7 +17,7 @@ LAYERS = (
     ("fusion.dynamics", "fusion.torque"),  # what the estimators assume of the object
     ("fusion.state_space",),  # the one state-space model both fusions solve
     ("fusion.learned",),  # the network as a measurement
-    ("fusion.noise", "fusion.ekf", "fusion.fused", "fusion.trial_problem", "fusion.linear_solve",
+    ("fusion.noise", "fusion.ekf", "fusion.fused", "fusion.trial_problem", "fusion.linear_solve", "fusion.trial_factors",
      "fusion.smoother"),  # estimation
     ("fusion.control",),
     ("fusion.sim",),  # runs the controller (the closed loop, the Angle-Goal protocol)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter, rts_smoother
 
-from fusion import linear_solve
+from fusion import linear_solve, trial_factors
 from fusion.data.channels import N_CHANNELS, global_index
 from fusion.data.sequences import TrialSequence
 from fusion.data.timing import DT_S
@@ -127,6 +127,26 @@ def test_fixed_lag_with_a_long_lag_is_the_batch_solve_on_a_full_trial(bundled, p
     np.testing.assert_allclose(np.degrees(lagged.mean[:, 1]), np.degrees(batch.mean[:, 1]), rtol=0, atol=0.5)
     std = np.sqrt(np.diagonal(batch.cov, axis1=1, axis2=2))
     np.testing.assert_allclose(np.sqrt(np.diagonal(lagged.cov, axis1=1, axis2=2)) / std, 1.0, atol=1e-2)
+
+
+def test_the_fast_path_is_the_custom_factor_graph(bundled):
+    """The vectorised rows against gtsam's own nonlinear machinery on the same problem: the same
+    cost at the smoothed trajectory, and gtsam's Levenberg–Marquardt, started there on the graph of
+    Python CustomFactors with the same held choices, finds nothing better nor elsewhere."""
+    network, params = bundled
+    seq = _simulated("shampoo", Protocol.ANGLE_GOAL, seed=2)
+    problem = TrialProblem(params, predict(network, seq).mapped(params.network_map), seq)
+    fast = solve_batch(problem)
+    graph = trial_factors.trial_graph(problem, fast.choices)
+    assert graph.error(trial_factors.values_of(fast.mean)) == pytest.approx(fast.cost, rel=1e-9)
+    lm = gtsam.LevenbergMarquardtParams()
+    lm.setRelativeErrorTol(1e-12)
+    lm.setAbsoluteErrorTol(1e-14)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, trial_factors.values_of(fast.mean), lm).optimize()
+    assert graph.error(result) >= fast.cost * (1.0 - 1e-5)
+    x = np.array([result.atVector(k) for k in range(problem.steps)])
+    np.testing.assert_allclose(np.degrees(x[:, 0]), np.degrees(fast.mean[:, 0]), rtol=0, atol=0.05)
+    np.testing.assert_allclose(np.degrees(x[:, 1]), np.degrees(fast.mean[:, 1]), rtol=0, atol=0.5)
 
 
 @pytest.mark.xfail(strict=True, reason="issue 16 is open: the gates', constraints' and clip's choices are held once "

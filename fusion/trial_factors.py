@@ -1,0 +1,64 @@
+"""The trial's least-squares problem (:class:`fusion.trial_problem.TrialProblem`) as gtsam nonlinear
+factors, for gtsam's own nonlinear solvers: Levenberg–Marquardt on the whole graph (the reference
+the vectorised smoother is tested against) and the incremental fixed-lag smoother (iSAM2,
+measured in ``pivot bench fuse``). One ``CustomFactor`` per step on the states k−1 and k (the
+first on state 0 alone, with the initial prior): the same whitened rows, evaluated through a
+Python callback at every linearisation — exact, and slow. States are keyed by step index.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gtsam
+import numpy as np
+
+from fusion.trial_problem import ActiveSet, TrialProblem
+
+
+def _held(choices: ActiveSet | None, steps: slice) -> ActiveSet | None:
+    return None if choices is None else ActiveSet(*(getattr(choices, f.name)[steps]
+                                                   for f in dataclasses.fields(ActiveSet)))
+
+
+def step_factor(problem: TrialProblem, k: int, choices: ActiveSet | None = None) -> gtsam.CustomFactor:
+    """Step k's rows — the dynamics from step k−1 and frame k's measurements, or for k = 0 the
+    initial prior and frame 0's — with ``choices`` (the trial's, :class:`ActiveSet`) held, or made
+    at each evaluation (None). Gated at the EKF's thresholds."""
+    dim = problem.dim
+    held = _held(choices, slice(max(k - 1, 0), k + 1))
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        if k == 0:
+            x = values.atVector(0)[None, :]
+            blocks = problem.linearise(x, 0, gate=True, choices=held)
+            a0, b0 = problem.prior_rows(x[0])
+            a, b = np.vstack([a0, blocks.a_cur[0, dim:]]), np.concatenate([b0, blocks.b[0, dim:]])
+            if jacobians is not None:
+                jacobians[0] = a
+            return -b
+        x = np.stack([values.atVector(k - 1), values.atVector(k)])
+        blocks = problem.linearise(x, k - 1, gate=True, choices=held)
+        if jacobians is not None:
+            jacobians[0], jacobians[1] = blocks.a_prev[1], blocks.a_cur[1]
+        return -blocks.b[1]
+
+    rows = dim + problem.measurement_rows(np.zeros((1, dim)), 0, gate=False).h.shape[1]  # the prior's or the dynamics'
+    keys = [0] if k == 0 else [k - 1, k]
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(rows), keys, error)
+
+
+def trial_graph(problem: TrialProblem, choices: ActiveSet | None = None) -> gtsam.NonlinearFactorGraph:
+    """Every step's factor (:func:`step_factor`)."""
+    graph = gtsam.NonlinearFactorGraph()
+    for k in range(problem.steps):
+        graph.add(step_factor(problem, k, choices))
+    return graph
+
+
+def values_of(x: np.ndarray) -> gtsam.Values:
+    """States (T, dim) as gtsam Values keyed by step."""
+    values = gtsam.Values()
+    for k, state in enumerate(x):
+        values.insert(k, np.asarray(state, dtype=float))
+    return values
