@@ -163,21 +163,22 @@ class FixedLagSmoother:
         self.start, self.x = self.start + 1, self.x[1:]
         return out
 
-    def finish(self) -> tuple[list[tuple[int, np.ndarray, np.ndarray]], int, bool, float]:
-        """The states still in the window at the trial's end, iterated to convergence: (states,
-        iterations, converged, cost)."""
+    def finish(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """The states still in the window at the trial's end, iterated to convergence; that last
+        solve's (iterations, converged, cost) are left in ``final``."""
         x, bayes_net, iterations, converged, blocks = _gauss_newton(self.problem, self.x, self.start, self._prior_rows,
                                                                     gate=self.gate, first_gated=True)
+        self.final = (iterations, converged, blocks.cost)
         cov = marginal_covariances(bayes_net, self.problem.dim)
-        return [(self.start + j, x[j], cov[j]) for j in range(len(x))], iterations, converged, blocks.cost
+        return [(self.start + j, x[j], cov[j]) for j in range(len(x))]
 
 
 def solve_fixed_lag(problem: TrialProblem, lag_s: float, *, gate: bool = True) -> Solution:
     """Step by step with a window of ``lag_s``; each state as estimated ``lag_s`` later."""
     smoother = FixedLagSmoother(problem, lag_s, gate=gate)
     states = [s for _ in range(problem.steps) for s in smoother.step()]
-    rest, iterations, converged, cost = smoother.finish()
-    states += rest
+    states += smoother.finish()
+    iterations, converged, cost = smoother.final
     return Solution(mean=np.array([s[1] for s in states]), cov=np.array([s[2] for s in states]),
                     iterations=iterations, converged=converged, cost=cost)
 

@@ -13,6 +13,7 @@ import dataclasses
 import gtsam
 import numpy as np
 
+from fusion.data.timing import DT_S
 from fusion.trial_problem import ActiveSet, TrialProblem
 
 
@@ -62,3 +63,35 @@ def values_of(x: np.ndarray) -> gtsam.Values:
     for k, state in enumerate(x):
         values.insert(k, np.asarray(state, dtype=float))
     return values
+
+
+class Isam2FixedLag:
+    """gtsam's ``IncrementalFixedLagSmoother`` (iSAM2) over the trial's :func:`step_factor` factors
+    (choices made at each evaluation), with :class:`fusion.smoother.FixedLagSmoother`'s interface
+    for comparison: :meth:`step` per frame returns the states that leave the lag, (step, mean,
+    None: no covariance), :meth:`finish` the rest."""
+
+    def __init__(self, problem: TrialProblem, lag_s: float) -> None:
+        self.problem, self.k = problem, 0
+        self.lag_steps = max(int(round(lag_s / DT_S)) - 1, 1)
+        self.smoother = gtsam.IncrementalFixedLagSmoother(lag_s, gtsam.ISAM2Params())
+        self._last: np.ndarray | None = None
+
+    def step(self) -> list[tuple[int, np.ndarray, None]]:
+        """Add the next frame's factor and state (predicted from the last estimate) and update."""
+        k, problem = self.k, self.problem
+        factors, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), gtsam.FixedLagSmootherKeyTimestampMap()
+        factors.add(step_factor(problem, k))
+        values.insert(k, problem.initial_guess()[0] if k == 0 else problem.space.predict(self._last, problem.inputs[k - 1]))
+        stamps.insert((k, k * DT_S))
+        self.smoother.update(factors, values, stamps)
+        estimate = self.smoother.calculateEstimate()
+        self._last = estimate.atVector(k)
+        self.k += 1
+        done = k - self.lag_steps
+        return [(done, estimate.atVector(done), None)] if done >= 0 else []
+
+    def finish(self) -> list[tuple[int, np.ndarray, None]]:
+        """The states still within the lag at the trial's end."""
+        estimate = self.smoother.calculateEstimate()
+        return [(j, estimate.atVector(j), None) for j in range(max(self.k - self.lag_steps, 0), self.k)]

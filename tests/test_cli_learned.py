@@ -87,9 +87,10 @@ def test_bench_fuse_reports_each_stage_and_smoother_throughput(data, torque_free
     assert main(["bench", "fuse", "--data", str(data), "--model", str(torque_free_model), "--trials", "2",
                  "--json", str(tmp_path / "b.json")]) == 0
     rows = {r["stage"]: r for r in json.loads((tmp_path / "b.json").read_text())["rows"]}
-    assert set(rows) == {"network", "ekf", "tick", "smoother_batch", "smoother_fixed_lag_step"}
+    assert set(rows) == {"network", "ekf", "tick", "smoother_batch", "smoother_fixed_lag_step", "isam2_fixed_lag_step"}
     assert rows["tick"]["p50_ms"] >= rows["network"]["p50_ms"] and rows["smoother_batch"]["per_second"] > 0
     assert rows["smoother_batch"]["mean_iterations"] >= 2 and rows["smoother_fixed_lag_step"]["n"] > 100
+    assert rows["isam2_fixed_lag_step"]["n"] == rows["smoother_fixed_lag_step"]["n"]
 
 
 def test_bench_out_of_range_scores_network_and_ekf_on_fresh_objects(tmp_path):

@@ -51,11 +51,13 @@ def bench_infer(*, n_frames: int, seed: int) -> list[dict[str, Any]]:
 
 def bench_fuse(network: Estimator, params, seqs: list[TrialSequence], *, lag_s: float = 1.0) -> list[dict[str, Any]]:
     """Per-tick latency of network + EKF, and of each stage alone, over real trials; then the
-    offline smoother: the batch solve's trials per second (the network's pass not counted) and the
-    fixed-lag smoother's latency per step with ``lag_s`` — all in one run, on one thread."""
+    offline smoother: the batch solve's trials per second (the network's pass not counted), and
+    the latency per step with ``lag_s`` of our fixed-lag smoother and of gtsam's iSAM2 one on the
+    same factors, with how far each lands from the batch solve — all in one run, on one thread."""
     from fusion.fused import FusedEstimator
     from fusion.learned.sensor import predict
     from fusion.smoother import FixedLagSmoother, solve_batch
+    from fusion.trial_factors import Isam2FixedLag
     from fusion.trial_problem import TrialProblem
 
     rows = []
@@ -78,25 +80,32 @@ def bench_fuse(network: Estimator, params, seqs: list[TrialSequence], *, lag_s: 
             rows.append({"stage": stage, "preset": network.config.kind.value, "p50_ms": p50, "p99_ms": p99,
                          "n": len(samples), "tick_budget_share_p99": p99 / budget_ms})
         problems = [TrialProblem(params, predict(network, s).mapped(params.network_map), s) for s in seqs]
-        trial_s, iterations, converged = [], [], []
+        trial_s, iterations, converged, batches = [], [], [], []
         for problem in problems:
             start = time.perf_counter()
             solution = solve_batch(problem)
             trial_s.append(time.perf_counter() - start)
+            batches.append(solution.mean)
             iterations.append(solution.iterations)
             converged.append(solution.converged)
         p50, p99 = _percentiles(trial_s)
         rows.append({"stage": "smoother_batch", "per_second": len(seqs) / sum(trial_s), "p50_ms": p50, "p99_ms": p99,
                      "n": len(seqs), "mean_steps": float(np.mean([p.steps for p in problems])),
                      "mean_iterations": float(np.mean(iterations)), "converged_share": float(np.mean(converged))})
-        step_s = []
-        for problem in problems:
-            lagged = FixedLagSmoother(problem, lag_s)
-            for _ in range(problem.steps):
-                start = time.perf_counter()
-                lagged.step()
-                step_s.append(time.perf_counter() - start)
-        p50, p99 = _percentiles(step_s)
-        rows.append({"stage": "smoother_fixed_lag_step", "lag_s": lag_s, "p50_ms": p50, "p99_ms": p99,
-                     "n": len(step_s), "tick_budget_share_p99": p99 / budget_ms})
+        for stage, smoother in (("smoother_fixed_lag_step", FixedLagSmoother), ("isam2_fixed_lag_step", Isam2FixedLag)):
+            step_s, gaps = [], []
+            for problem, batch in zip(problems, batches):
+                lagged, states = smoother(problem, lag_s), []
+                for _ in range(problem.steps):
+                    start = time.perf_counter()
+                    states += lagged.step()
+                    step_s.append(time.perf_counter() - start)
+                states += lagged.finish()
+                means = np.array([mean for _, mean, _ in sorted(states, key=lambda s: s[0])])
+                gaps.append(np.degrees(np.abs(means[:, :2] - batch[:, :2])).max(axis=0))
+            p50, p99 = _percentiles(step_s)
+            rows.append({"stage": stage, "lag_s": lag_s, "p50_ms": p50, "p99_ms": p99, "n": len(step_s),
+                         "tick_budget_share_p99": p99 / budget_ms,
+                         "max_alpha_gap_to_batch_deg": float(max(g[0] for g in gaps)),
+                         "max_omega_gap_to_batch_deg_s": float(max(g[1] for g in gaps))})
     return rows
