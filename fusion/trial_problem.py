@@ -1,14 +1,17 @@
 """One logged trial as a least-squares problem over its states: the state space of
 :mod:`fusion.state_space` (the EKF's own model) with every frame's measurements, linearised at a
-trajectory in one vectorised pass (one casadi call for the T steps and one for their Jacobians,
-numpy for the rows), whitened, ready for gtsam's linear elimination (:mod:`fusion.linear_solve`).
+trajectory in one vectorised pass (one casadi call for the T steps' unclipped step and Jacobian,
+numpy for the clip's branches and the rows), whitened, ready for gtsam's linear elimination
+(:mod:`fusion.linear_solve`).
 
 The cost is Σ‖x_{k+1} − f(x_k)‖²_Q + Σ‖z − h(x)‖²_R over the trial, plus the prior at the start.
 Per step there is one block of rows: the dynamics from the step before (the prior's falls-only
-step, as in the EKF, with the exact Jacobian of the clip's branch it takes) and that frame's measurement rows (the
-network, ω = 0 while the grip holds, the torque ratio with R at the state's own speed, the soft
-constraints where violated). With ``gate`` a measurement whose normalised squared residual exceeds
-the EKF's gate is dropped (a truncated quadratic at the gate's threshold).
+step, as in the EKF, with the exact Jacobian of the clip's branch it takes) and that frame's
+measurement rows (the network, ω = 0 while the grip holds, the torque ratio with R at the
+state's own speed, the soft constraints where violated). With ``gate`` a measurement whose
+normalised squared residual exceeds the EKF's gate is dropped (a truncated quadratic at the
+gate's threshold). Which branch, which rows and which R: an :class:`ActiveSet`, made at the
+trajectory or held fixed by the caller.
 """
 
 from __future__ import annotations
