@@ -8,8 +8,10 @@ QR for the step (:mod:`fusion.linear_solve`). The linearisation's discrete choic
 violated constraints, the falls-only clip's branch) are made for a few Gauss-Newton iterations,
 the first ungated, then held while Levenberg–Marquardt solves the smooth problem they define
 (:func:`_gauss_newton`). The clipped problem is not convex in which steps stick: from different
-starts the held choices can differ at a few steps and so can the optimum (measured: within 0.2°,
-costs within 0.1 %). The marginal covariances come from the elimination at the solution.
+starts the held choices can differ and so can the optimum (measured: within 0.2° on toothpaste
+and spray1 trials, costs within 0.1 %; up to 7° on pill and shampoo trials, where a graduated
+start from a rounded clip did not help either). The marginal covariances come from the
+elimination at the solution.
 
 The fixed-lag smoother keeps a window of the last ``lag_s`` of states: each new frame joins it,
 one Gauss-Newton iteration relinearises and solves the window, and the oldest state leaves with

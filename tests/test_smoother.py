@@ -149,9 +149,9 @@ def test_the_fast_path_is_the_custom_factor_graph(bundled):
     np.testing.assert_allclose(np.degrees(x[:, 1]), np.degrees(fast.mean[:, 1]), rtol=0, atol=0.5)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 16 is open: the gates', constraints' and clip's choices are held once "
-                                       "made, and different starts make them differently at a few steps (measured: "
-                                       "α up to 0.16° apart on Rotate-To-Stop, 0.25° on Angle-Goal)")
+@pytest.mark.xfail(strict=True, reason="issue 16 is open: the clipped problem is not convex in which steps stick "
+                                       "and different starts find different local optima (measured here: α up to "
+                                       "0.16° apart on Rotate-To-Stop, 0.25° on Angle-Goal; on pill trials up to 7°)")
 @pytest.mark.parametrize("protocol", [Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL])
 def test_every_start_reaches_the_same_optimum(bundled, protocol):
     """The network's trajectory, the EKF's, the fixed-lag smoother's and two perturbed starts: the
