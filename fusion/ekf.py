@@ -38,7 +38,7 @@ from scipy.stats import chi2
 from fusion.data.timing import SAMPLE_RATE_HZ
 from fusion.dynamics import PivotModel
 from fusion.estimate import Estimate
-from fusion.state_space import GATE_PROBABILITY, EkfConfig, Rows, StateSpace, gate_threshold
+from fusion.state_space import GATE_PROBABILITY, EkfConfig, Rows, StateSpace
 from fusion.torque import TorqueReference
 
 FALLBACK_WINDOW_S = 0.5  # the prior-fit test's window (s): the IS hold, a third of a typical slide
@@ -117,11 +117,6 @@ class PriorFitMonitor:
         return np.maximum(0.0, residual**2 - frame_var - prior_cov.diagonal())
 
 
-def one_component_gate(gate_nis: float) -> float:
-    """The gate of an update of α or ω alone, at the same probability as ``gate_nis`` is for both."""
-    return float(chi2.ppf(chi2.cdf(gate_nis, 2), 1))
-
-
 class PivotEkf:
     """The filter over one trial, one :meth:`step` per frame."""
 
@@ -138,7 +133,6 @@ class PivotEkf:
         self._hold = GripMonitor(config.hold_samples)
         self._reference = TorqueReference(phi0_rad, config.hold_samples)
         self._first = True
-        self._gates = {2: config.gate_nis, 1: one_component_gate(config.gate_nis)}
         self._fit = None if fallback is None else PriorFitMonitor(fallback)
 
     def step(self, network: Estimate | None, *, normal_n: float, gripper_cmd: float,
@@ -164,12 +158,12 @@ class PivotEkf:
         self._first = False
         rows = self.space.network(self._x(), z, var)
         falling_back = self._fit is not None and self._match_covariance(rows, var)
-        nis, gated = self._update_gated(rows, self._gates)
+        nis, gated = self._update_gated(rows, self.space.network_gates)
         if self._hold.update(gripper_cmd=gripper_cmd, normal_n=normal_n):
             self._update(self.space.zero_velocity(self._x(), np.array(True)))
         ratio = self._reference.ratio(torque_nmm)  # kept up to date while falling back, but not used then:
         if not falling_back:  # cos(φ0 + α) linearised at a state that far off can push α the wrong way
-            self._update_gated(self.space.torque(self._x(), np.array(ratio)), {1: gate_threshold(1)})
+            self._update_gated(self.space.torque(self._x(), np.array(ratio)), self.space.torque_gates)
         self._constrain()
         n = self.model.n
         return Estimate(mean=self.kf.x.ravel()[:n].copy(), cov=self.kf.P[:n, :n].copy(), nis=nis, gated=gated,

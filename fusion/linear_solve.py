@@ -50,9 +50,8 @@ def graph(blocks: Blocks, prior: tuple[np.ndarray, np.ndarray], damping: float =
         a_prev = np.concatenate([a_prev, np.zeros((length, dim, dim))], axis=1)
         a_cur = np.concatenate([a_cur, np.sqrt(damping * information)[:, :, None] * np.eye(dim)], axis=1)
         b = np.concatenate([b, np.zeros((length, dim))], axis=1)
-    a0, b0 = prior
-    first = np.vstack([a0, a_cur[0, dim:]]), np.concatenate([b0, b[0, dim:]])
-    g.add(gtsam.JacobianFactor(start, first[0], first[1], _unit(len(first[1]))))
+    a0, b0 = dataclasses.replace(blocks, a_cur=a_cur, b=b).first_rows(prior)
+    g.add(gtsam.JacobianFactor(start, a0, b0, _unit(len(b0))))
     rows = b.shape[1]
     for j in range(1, len(b)):
         g.add(gtsam.JacobianFactor(start + j - 1, a_prev[j], start + j, a_cur[j], b[j], _unit(rows)))
@@ -105,10 +104,9 @@ def marginalise_first(blocks: Blocks, prior: tuple[np.ndarray, np.ndarray], x_ne
     """The prior on the second state of ``blocks`` that eliminating the first one leaves: the
     first state's prior and measurements, and the dynamics rows that tie it to the second."""
     dim, start = blocks.a_cur.shape[2], blocks.start
-    a0, b0 = prior
+    a0, b0 = blocks.first_rows(prior)
     g = gtsam.GaussianFactorGraph()
-    first_b = np.concatenate([b0, blocks.b[0, dim:]])
-    g.add(gtsam.JacobianFactor(start, np.vstack([a0, blocks.a_cur[0, dim:]]), first_b, _unit(len(first_b))))
+    g.add(gtsam.JacobianFactor(start, a0, b0, _unit(len(b0))))
     g.add(gtsam.JacobianFactor(start, blocks.a_prev[1, :dim], start + 1, blocks.a_cur[1, :dim], blocks.b[1, :dim],
                                _unit(dim)))
     _, rest = g.eliminatePartialSequential(_ordering([start]))

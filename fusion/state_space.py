@@ -91,6 +91,10 @@ class StateSpace:
             rho.append(config.torque.rho)
         self.rho = np.asarray(rho, dtype=float)
         self.dim = model.n + len(rho)
+        # the NIS gates by the number of rows measured: the network's (both components at
+        # ``gate_nis``, one alone at the same probability) and the torque ratio's
+        self.network_gates = {2: config.gate_nis, 1: float(chi2.ppf(chi2.cdf(config.gate_nis, 2), 1))}
+        self.torque_gates = {1: gate_threshold(1)}
         self.h_network = np.eye(2, self.dim)
         if self.bias:
             self.h_network[:, model.n:model.n + 2] = np.eye(2)  # z = [α, ω] + b + v

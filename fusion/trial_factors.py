@@ -26,15 +26,12 @@ def step_factor(problem: TrialProblem, k: int, choices: ActiveSet | None = None)
     """Step k's rows — the dynamics from step k−1 and frame k's measurements, or for k = 0 the
     initial prior and frame 0's — with ``choices`` (the trial's, :class:`ActiveSet`) held, or made
     at each evaluation (None). Gated at the EKF's thresholds."""
-    dim = problem.dim
     held = _held(choices, slice(max(k - 1, 0), k + 1))
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         if k == 0:
             x = values.atVector(0)[None, :]
-            blocks = problem.linearise(x, 0, gate=True, choices=held)
-            a0, b0 = problem.prior_rows(x[0])
-            a, b = np.vstack([a0, blocks.a_cur[0, dim:]]), np.concatenate([b0, blocks.b[0, dim:]])
+            a, b = problem.linearise(x, 0, gate=True, choices=held).first_rows(problem.prior_rows(x[0]))
             if jacobians is not None:
                 jacobians[0] = a
             return -b
@@ -44,9 +41,8 @@ def step_factor(problem: TrialProblem, k: int, choices: ActiveSet | None = None)
             jacobians[0], jacobians[1] = blocks.a_prev[1], blocks.a_cur[1]
         return -blocks.b[1]
 
-    rows = dim + problem.measurement_rows(np.zeros((1, dim)), 0, gate=False).h.shape[1]  # the prior's or the dynamics'
     keys = [0] if k == 0 else [k - 1, k]
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(rows), keys, error)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(problem.rows_per_step), keys, error)
 
 
 def trial_graph(problem: TrialProblem, choices: ActiveSet | None = None) -> gtsam.NonlinearFactorGraph:

@@ -17,16 +17,17 @@ trajectory or held fixed by the caller.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
 
 from fusion.data.sequences import TrialSequence
 from fusion.dynamics import PivotModel, grip_force
-from fusion.ekf import GripMonitor, one_component_gate
+from fusion.ekf import GripMonitor
 from fusion.estimate import Estimate
 from fusion.fused import FusionParams
-from fusion.state_space import MIN_VARIANCE, Rows, StateSpace, gate_threshold
+from fusion.state_space import MIN_VARIANCE, Rows, StateSpace
 from fusion.torque import measured_ratios
 
 
@@ -59,6 +60,12 @@ class Blocks:
     choices: ActiveSet
     prior_cost: float = 0.0  # ½‖b‖² of the prior on the first state, when given to linearise
 
+    def first_rows(self, prior: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """(A, b) on the first state: ``prior``'s rows (A, b) and the first step's measurement rows
+        (it has no dynamics rows)."""
+        dim = self.a_cur.shape[2]
+        return np.vstack([prior[0], self.a_cur[0, dim:]]), np.concatenate([prior[1], self.b[0, dim:]])
+
     @property
     def cost(self) -> float:
         """½·Σ of the whitened residuals squared: the problem's cost at the linearisation point."""
@@ -86,11 +93,15 @@ class TrialProblem:
         self.process_sigma = np.sqrt(np.maximum(self.space.process_variance(np.nan_to_num(sigma)), MIN_VARIANCE))
         p0 = self.space.initial_covariance(np.nan_to_num(sigma[0]) if np.isfinite(sigma[0]).any() else None)
         self.prior_sigma = np.sqrt(np.maximum(p0.diagonal(), MIN_VARIANCE))
-        self.gates = {2: params.ekf.gate_nis, 1: one_component_gate(params.ekf.gate_nis)}
 
     @property
     def dim(self) -> int:
         return self.space.dim
+
+    @functools.cached_property
+    def rows_per_step(self) -> int:
+        """Rows of one step's block: the dynamics' (or the initial prior's) and the measurements'."""
+        return self.dim + self.measurement_rows(self.initial_guess()[:1], 0, gate=False).h.shape[1]
 
     def initial_guess(self) -> np.ndarray:
         """(T, dim): the network's α̂ (in [0, π]) and ω̂ (≥ 0), carried over frames without one; the
@@ -109,7 +120,7 @@ class TrialProblem:
         steps = slice(start, start + len(x))
         network, torque = self.space.network(x, self.z[steps], self.variance[steps]), self.space.torque(x, self.ratio[steps])
         if gate:
-            network, torque = _gated(network, self.gates), _gated(torque, {1: gate_threshold(1)})
+            network, torque = _gated(network, self.space.network_gates), _gated(torque, self.space.torque_gates)
         parts = (network, self.space.zero_velocity(x, self.holding[steps]), torque, self.space.constraints(x))
         return Rows(*(np.concatenate([getattr(p, f.name) for p in parts], axis=1) for f in dataclasses.fields(Rows)))
 
@@ -152,5 +163,4 @@ def _last_known(values: np.ndarray) -> np.ndarray:
     """Each row's values carried forward over the rows where they are NaN (NaN before the first)."""
     index = np.where(np.isfinite(values), np.arange(len(values))[:, None], 0)
     np.maximum.accumulate(index, axis=0, out=index)
-    out = values[index, np.arange(values.shape[1])]
-    return out
+    return values[index, np.arange(values.shape[1])]
