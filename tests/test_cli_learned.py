@@ -119,9 +119,50 @@ def test_fine_tuning_starts_from_the_checkpoint_and_keeps_its_normalisation(data
     assert main(["train", "--data", str(data), "--init", str(base), "--split", "object:earbud", "--epochs", "1",
                  "--lr", "1e-4", "--out", str(tuned), "--no-progress"]) == 0
     (m0, i0), (m1, i1) = load(base), load(tuned)
-    assert m1.config == m0.config and i1.training["init"]["model"] == str(base)
+    assert m1.config == m0.config and i1.channels == i0.channels and i1.training["init"]["model"] == str(base)
     torch.testing.assert_close(m1.input_mean, m0.input_mean)
     torch.testing.assert_close(m1.input_std, m0.input_std)
     moved = [not torch.equal(a, b) for (n, a), (_, b) in zip(m0.state_dict().items(), m1.state_dict().items())
              if not n.startswith("input_")]
     assert any(moved) and i1.training["train"]["lr"] == 1e-4
+
+
+@pytest.fixture(scope="module")
+def swapped_model(tmp_path_factory):
+    """The bundled model with two channels swapped in its header's layout (its weights untouched)."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file, save_file
+
+    from fusion.learned import default_model_path
+    from fusion.learned.checkpoint import META_KEY
+
+    with safe_open(str(default_model_path()), framework="pt") as f:
+        header = json.loads(f.metadata()[META_KEY])
+    header["channels"][0], header["channels"][1] = header["channels"][1], header["channels"][0]
+    path = tmp_path_factory.mktemp("swapped") / "swapped.safetensors"
+    save_file(load_file(str(default_model_path())), str(path), metadata={META_KEY: json.dumps(header)})
+    return path
+
+
+@pytest.mark.parametrize("command", [
+    ["evaluate", "--model", "{model}", "--data", "{data}"],
+    ["train", "--data", "{data}", "--init", "{model}", "--epochs", "1", "--out", "{out}", "--no-progress"],
+    ["model", "fit-fusion", "{model}", "--data", "{data}", "--out", "{out}"],
+    ["bench", "fuse", "--data", "{data}", "--model", "{model}", "--trials", "1"],
+    ["smooth", "{trial}", "--model", "{model}", "--out", "{out}"],
+    ["calibrate", "--data", "{data}", "--model", "{model}", "--out", "{out}", "--no-progress"],
+    ["control", "--sim", "--model", "{model}", "--goal", "30", "--no-progress"],
+    ["control", "--sim", "--mlp-model", "{model}", "--goal", "30", "--no-progress"],
+    ["control", "--hil", "--model", "{model}", "--goal", "30", "--no-progress"],
+], ids=["evaluate", "train-init", "fit-fusion", "bench-fuse", "smooth", "calibrate", "control-sim", "control-sim-mlp",
+        "control-hil"])
+def test_every_command_refuses_a_model_whose_channel_layout_is_not_the_data(data, swapped_model, tmp_path, capsys,
+                                                                           command):
+    """The layout is checked where every model is loaded: no command runs it, none writes anything."""
+    out = tmp_path / "out.safetensors"
+    fill = {"model": str(swapped_model), "data": str(data), "out": str(out), "trial": str(sorted(data.glob("*.parquet"))[0])}
+    assert main([arg.format(**fill) for arg in command]) == 2
+    err = capsys.readouterr().err
+    assert f"{swapped_model}: the model's input layout is not the data's (the same channels in another order)" in err
+    assert "which the model reads as 's0_gfY' and the data holds as 's0_gfX'" in err
+    assert not out.exists()

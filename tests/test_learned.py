@@ -8,7 +8,8 @@ import json
 import numpy as np
 import pytest
 import torch
-from safetensors.torch import save_file
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 from torch import nn
 
 from fusion.data.channels import CHANNELS, N_CHANNELS
@@ -29,7 +30,7 @@ from fusion.learned import (
     save,
     train,
 )
-from fusion.learned.checkpoint import META_KEY, check_layout, read_info
+from fusion.learned.checkpoint import META_KEY, read_info
 from fusion.learned.data import crop_collate, input_statistics
 from fusion.learned.evaluate import section_errors
 
@@ -172,9 +173,6 @@ def test_checkpoint_round_trip_and_refusals(tmp_path):
     x = torch.randn(1, 20, N_CHANNELS)
     with torch.inference_mode():
         torch.testing.assert_close(loaded(x), model(x))
-    check_layout(info, path)  # the data's own layout passes
-    with pytest.raises(CheckpointError, match="expects 142 input channels, the data has 141"):
-        check_layout(info, path, channels=CHANNELS[:-1])
     with pytest.raises(CheckpointError, match="no such model file"):
         load(tmp_path / "missing.safetensors")
     (tmp_path / "junk.safetensors").write_bytes(b"not a model")
@@ -187,6 +185,36 @@ def test_checkpoint_round_trip_and_refusals(tmp_path):
     save_file({"w": torch.zeros(1)}, str(tmp_path / "future.safetensors"), metadata={META_KEY: header})
     with pytest.raises(CheckpointError, match="version 99"):
         read_info(tmp_path / "future.safetensors")
+
+
+def _rewritten(path, out, *, channels=None, tensors=None):
+    """A copy of the checkpoint ``path`` with its header's channels or its tensors replaced."""
+    with safe_open(str(path), framework="pt") as f:
+        header = json.loads(f.metadata()[META_KEY])
+    header["channels"] = list(channels) if channels is not None else header["channels"]
+    save_file(tensors if tensors is not None else load_file(str(path)), str(out), metadata={META_KEY: json.dumps(header)})
+    return out
+
+
+def test_load_refuses_another_channel_layout_and_non_finite_weights(tmp_path):
+    """The loader every command goes through: a header whose layout is not the data's (two channels
+    swapped, one missing) and NaN or infinite weights are refused, saying what differs."""
+    path = save(build(tiny(ModelKind.MLP)).eval(), tmp_path / "m.safetensors", training={})
+    swapped = list(CHANNELS)
+    swapped[3], swapped[5] = swapped[5], swapped[3]
+    with pytest.raises(CheckpointError, match=r"same channels in another order\): 2 of 142 columns differ, first "
+                                              r"column 3, which the model reads as 's0_gtZ' and the data holds as "
+                                              r"'s0_gtX'; retrain it with `pivot train`") as err:
+        load(_rewritten(path, tmp_path / "swapped.safetensors", channels=swapped))
+    assert str(tmp_path / "swapped.safetensors") in str(err.value)
+    with pytest.raises(CheckpointError, match="expects 141 input channels, the data has 142"):
+        load(_rewritten(path, tmp_path / "short.safetensors", channels=CHANNELS[:-1]))
+    for bad in (float("nan"), float("inf")):
+        tensors = load_file(str(path))
+        tensors["input_std"][7] = bad
+        with pytest.raises(CheckpointError, match="1 weight tensor\\(s\\) hold NaN or infinity, first 'input_std'"):
+            load(_rewritten(path, tmp_path / "nan.safetensors", tensors=tensors))
+    assert load(_rewritten(path, tmp_path / "same.safetensors"))[1].channels == CHANNELS
 
 
 class PaperRegressionLstm(nn.Module):

@@ -91,14 +91,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from fusion.data.sequences import data_hash
     from fusion.fused import FusionParams
     from fusion.learned import default_model_path, load, save
-    from fusion.learned.checkpoint import check_layout, git_commit
+    from fusion.learned.checkpoint import git_commit
     from fusion.studies.calibration import fit, rows, run_split
 
     one_thread()
     kind = MapKind(METHODS[args.method])
     path = args.model or default_model_path()
     model, info = load(path)
-    check_layout(info, path)
     seqs = _calibration_trials(args, info, path)
     test = _test_trials(args, info) if args.test else None
     # the maps are fitted on the raw network and the fusions as fitted, whatever map the model carries now

@@ -94,7 +94,6 @@ def _report_evaluation(model, seqs, *, estimator: str, split: str, json_out, con
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from fusion.data.sequences import load_sequences
     from fusion.learned import default_model_path, load
-    from fusion.learned.checkpoint import check_layout
 
     one_thread()
     fuse = tuple(dict.fromkeys(f.strip() for f in args.fuse.split(",")))
@@ -103,7 +102,6 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise ValueError(f"--fuse takes {', '.join(FUSE_CHOICES)} (comma-separated), got {unknown}")
     path = args.model or default_model_path()
     model, info = load(path)
-    check_layout(info, path)
     params = fusion_params(info, path) if set(fuse) - {"none"} else None
     test, split = held_out(args, info, load_sequences(args.data))
     return _report_evaluation(model, test, estimator=model.config.kind.value, split=split, json_out=args.json,

@@ -15,7 +15,6 @@ def cmd_smooth(args: argparse.Namespace) -> int:
     from fusion.data.sequences import TrialSequence
     from fusion.data.trialfile import read_trial
     from fusion.learned import default_model_path, load
-    from fusion.learned.checkpoint import check_layout
     from fusion.learned.evaluate import SECTION_COLUMNS, score
     from fusion.smoother import SmootherConfig, output_map_for, smooth_network, write_smoothed
     from fusion.studies.parallel import JobsFailed
@@ -28,7 +27,6 @@ def cmd_smooth(args: argparse.Namespace) -> int:
     pool = backend(args)
     path = args.model or default_model_path()
     model, info = load(path)
-    check_layout(info, path)
     params = fusion_params(info, path)
     config = SmootherConfig(lag_s=args.lag if args.lag is not None else float("inf"), robust=not args.no_robust)
     output_map, why_not = output_map_for(params.recalibration, config)

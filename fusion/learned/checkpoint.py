@@ -132,24 +132,43 @@ def read_info(path: Path) -> CheckpointInfo:
 
 
 def load(path: Path) -> tuple[Estimator, CheckpointInfo]:
-    """The model (eval mode) and its header."""
+    """The model (eval mode) and its header; the one way a model is loaded, so every command refuses
+    a model whose input layout is not the data's or whose weights are not finite."""
     info = read_info(path)
+    _check_layout(path, info.channels)
     model = build(info.config)
+    tensors = load_file(str(path))
+    _check_finite(path, tensors)
     try:
-        model.load_state_dict(load_file(str(path)))
+        model.load_state_dict(tensors)
     except RuntimeError as err:
         raise CheckpointError(f"{path}: weights do not fit the stored architecture ({err})") from None
     return model.eval(), info
 
 
-def check_layout(info: CheckpointInfo, path: Path, *, channels: tuple[str, ...] = CHANNELS) -> None:
-    """Refuse a model whose input channels are not the data's."""
-    if info.channels != tuple(channels):
-        first = next((i for i, (a, b) in enumerate(zip(info.channels, channels)) if a != b), min(len(info.channels), len(channels)))
-        raise CheckpointError(
-            f"{path}: the model expects {len(info.channels)} input channels, the data has {len(channels)}; they first "
-            f"differ at column {first} ({info.channels[first] if first < len(info.channels) else 'none'} vs "
-            f"{channels[first] if first < len(channels) else 'none'}). Retrain on this data's layout.")
+def _check_layout(path: Path, channels: tuple[str, ...]) -> None:
+    """Refuse a model whose input channels (its header's) are not the data's (:data:`CHANNELS`), in
+    number or in order: its weights read each column as the channel it was trained on."""
+    if channels == CHANNELS:
+        return
+    fix = "retrain it with `pivot train` on trial files in this layout (fusion.data.channels.CHANNELS)"
+    if len(channels) != len(CHANNELS):
+        raise CheckpointError(f"{path}: the model expects {len(channels)} input channels, the data has "
+                              f"{len(CHANNELS)}; {fix}")
+    differ = [i for i, (a, b) in enumerate(zip(channels, CHANNELS)) if a != b]
+    how = "the same channels in another order" if set(channels) == set(CHANNELS) else "other channels"
+    raise CheckpointError(
+        f"{path}: the model's input layout is not the data's ({how}): {len(differ)} of {len(CHANNELS)} columns differ, "
+        f"first column {differ[0]}, which the model reads as {channels[differ[0]]!r} and the data holds as "
+        f"{CHANNELS[differ[0]]!r}; {fix}")
+
+
+def _check_finite(path: Path, tensors: dict[str, torch.Tensor]) -> None:
+    """Refuse NaN or infinite weights or normalisation buffers: the model would output NaN."""
+    bad = [name for name, t in sorted(tensors.items()) if t.is_floating_point() and not torch.isfinite(t).all()]
+    if bad:
+        raise CheckpointError(f"{path}: {len(bad)} weight tensor(s) hold NaN or infinity, first {bad[0]!r}; the file is "
+                              "damaged or its training diverged: restore it or retrain")
 
 
 def import_paper(state_dict_path: Path, out: Path) -> Path:
