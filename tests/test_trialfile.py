@@ -182,6 +182,25 @@ def test_truncated_file_is_refused(tmp_path):
     _expect_refused(path, "not a readable Parquet file, it may be truncated")
 
 
+def test_a_flipped_bit_inside_a_page_is_refused_naming_the_file(tmp_path):
+    """Bit rot in a column's values: without page checksums it would read as a slightly different number."""
+    path = tmp_path / "t.parquet"
+    write_trial(make_trial(n=40), path)
+    chunk = pq.ParquetFile(path).metadata.row_group(0).column(1 + channels.index("s0_gfZ"))
+    data = bytearray(path.read_bytes())
+    data[chunk.data_page_offset + chunk.total_compressed_size - 8] ^= 0x01  # a low mantissa bit of the last value
+    path.write_bytes(bytes(data))
+    _expect_refused(path, "is damaged: a page's checksum does not match its contents")
+
+
+def test_a_file_written_without_page_checksums_still_reads(tmp_path):
+    """Files written before the checksums: the same table without them reads back the same trial."""
+    trial, path = make_trial(n=30), tmp_path / "t.parquet"
+    write_trial(trial, path)
+    pq.write_table(pq.read_table(path), tmp_path / "old.parquet", compression="snappy", use_dictionary=False)
+    assert_trials_equal(read_trial(tmp_path / "old.parquet"), trial)
+
+
 def test_file_without_metadata_is_refused(tmp_path):
     path = _write_raw(tmp_path / "plain.parquet", _columns(make_trial(n=5)), meta=None)
     _expect_refused(path, "has no 'pivot_fusion' metadata")

@@ -4,7 +4,8 @@ Layout (DESIGN.md, "Data sets and files"): one row per 60 Hz sample; columns ``t
 tactile channels by name in :data:`fusion.data.channels.CHANNELS` order, then the series the trial has
 (:meth:`fusion.data.trial.Trial.series`, ``extra_<name>`` for extra columns), all float64. The
 :class:`~fusion.data.trial.TrialMeta` is JSON under the schema-metadata key :data:`META_KEY`, so the
-file alone says where the trial came from.
+file alone says where the trial came from. Every page carries a CRC32 that the reader verifies, so a
+changed byte is refused rather than read as data (files written without them still read).
 """
 
 from __future__ import annotations
@@ -64,8 +65,9 @@ def write_trial(trial: Trial, path: Path) -> None:
         metadata={META_KEY: meta_json.encode()},
     )
     sink = pa.BufferOutputStream()
-    # Plain encoding: sensor noise defeats dictionaries, and trying them only costs time.
-    pq.write_table(table, sink, compression="snappy", use_dictionary=False)
+    # Plain encoding: sensor noise defeats dictionaries, and trying them only costs time. A CRC per
+    # page lets read_trial tell bit rot from data.
+    pq.write_table(table, sink, compression="snappy", use_dictionary=False, write_page_checksum=True)
     atomic_write_bytes(path, sink.getvalue().to_pybytes())
 
 
@@ -76,11 +78,16 @@ def read_trial(path: Path) -> Trial:
         raise TrialFileError(f"{path}: no such trial file; check the path (trial files end in .parquet)")
     if not path.is_file():
         raise TrialFileError(f"{path}: is not a file; pass one .parquet trial file (use fusion.data.dataset for folders)")
-    try:
-        with pq.ParquetFile(path) as parquet:
+    try:  # pages written with a checksum are verified; older files, without, are read as before
+        with pq.ParquetFile(path, page_checksum_verification=True) as parquet:
             table = parquet.read()
     except (pa.ArrowException, OSError) as err:
         reason = str(err).splitlines()[0][:_REASON_CHARS]  # arrow may append a whole schema dump
+        if "checksum" in reason.lower():
+            raise TrialFileError(
+                f"{path}: is damaged: a page's checksum does not match its contents ({reason}); the file changed "
+                "on disk or in a copy, so restore it from a backup or write it again"
+            ) from None
         raise TrialFileError(
             f"{path}: not a readable Parquet file, it may be truncated or of another format ({reason}); "
             "write it again with write_trial"
