@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import re
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -138,6 +140,21 @@ def test_a_failed_write_keeps_the_old_file_and_no_partial_one(tmp_path, monkeypa
         atomic_write_bytes(path, b"new contents")
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["t.parquet"]
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o002, 0o077], ids=oct)
+def test_files_are_created_with_the_mode_the_umask_allows(tmp_path, umask):
+    """Trial files and manifests are made like any other file (0o666 less the umask), not private to their writer."""
+    from fusion.data.dataset import MANIFEST_NAME, write_manifest
+
+    old = os.umask(umask)
+    try:
+        write_trial(make_trial(n=5), tmp_path / "t.parquet")
+        write_manifest(tmp_path, [], config={}, created_by="test")
+    finally:
+        os.umask(old)
+    for name in ("t.parquet", MANIFEST_NAME):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o666 & ~umask, name
 
 
 def test_writer_refuses_what_the_reader_would_refuse(tmp_path):
