@@ -77,6 +77,26 @@ def test_simulate_refuses_to_overwrite_without_the_flag(tmp_path, capsys):
     assert main(args + ["--seed", "2", "--overwrite"]) == 0
 
 
+def test_simulate_overwrite_deletes_only_the_trials_its_manifest_lists(tmp_path, capsys):
+    """Other files in the folder, Parquet or not, are not its trials: --overwrite leaves them alone."""
+    out = tmp_path / "D"
+    args = ["simulate", "--trials", "2", "--objects", "pill", "--out", str(out), "--no-progress"]
+    assert main(args) == 0
+    old = [e.file for e in read_manifest(out)[1]]
+    (out / "results.parquet").write_bytes(b"someone else's table")
+    assert main(args[:2] + ["1"] + args[3:] + ["--seed", "2", "--overwrite"]) == 0
+    new = [e.file for e in read_manifest(out)[1]]
+    assert len(new) == 1 and sorted(p.name for p in out.iterdir()) == sorted({*new, MANIFEST_NAME, "results.parquet"})
+    assert (out / "results.parquet").read_bytes() == b"someone else's table"
+    assert set(old) - set(new)  # a trial of the old data set that the new one did not write again is gone
+    (out / MANIFEST_NAME).unlink()  # no manifest: which of the Parquet files are trials is unknown
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    capsys.readouterr()
+    assert main(args + ["--overwrite"]) == 2
+    assert "no manifest.json" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
 def test_dataset_info_counts_every_file(tmp_path, dataset):
     out, _ = dataset
     js = tmp_path / "J2.json"

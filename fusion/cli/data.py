@@ -158,7 +158,8 @@ def add_parsers(sub) -> None:
                         "default: the paper's held-out objects, which the bundled models never saw)")
     p.add_argument("--save-objects", type=Path, metavar="FILE",
                    help="write the random objects as an object file (readable by --object-file)")
-    p.add_argument("--overwrite", action="store_true", help="replace a data set already in --out")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the data set in --out: delete the trials its manifest lists and the manifest, nothing else")
     add_sim_settings(p)
     add_json(p, "counts")
     add_run(p)

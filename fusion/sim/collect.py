@@ -16,7 +16,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from fusion.data.dataset import MANIFEST_NAME, ManifestEntry, trial_paths, write_manifest
+from fusion.data.dataset import MANIFEST_NAME, ManifestEntry, read_manifest, write_manifest
 from fusion.data.trialfile import write_trial
 from fusion.sim.config import SimConfig
 from fusion.sim.episode import simulate_trial
@@ -89,10 +89,16 @@ def collect(specs: Sequence[TrialSpec], out_dir: Path, *, config: SimConfig, wor
 
 
 def _prepare(out_dir: Path, *, overwrite: bool) -> None:
-    if (out_dir / MANIFEST_NAME).exists() or any(out_dir.glob("*.parquet")):
+    """Make ``out_dir`` ready for a new data set; with ``overwrite``, delete the old one's listed trials
+    and its manifest, and nothing else (a folder of ``*.parquet`` without a manifest is refused)."""
+    manifest = out_dir / MANIFEST_NAME
+    if manifest.exists() or any(out_dir.glob("*.parquet")):
         if not overwrite:
             raise FileExistsError(f"{out_dir} already holds a data set; choose another --out or pass --overwrite")
-        for path in trial_paths(out_dir):
-            path.unlink()
-        (out_dir / MANIFEST_NAME).unlink(missing_ok=True)
+        if not manifest.exists():
+            raise FileExistsError(f"{out_dir} holds *.parquet files but no {MANIFEST_NAME}: which of them are trials "
+                                  "is unknown, so --overwrite deletes none; remove them yourself or choose another --out")
+        for entry in read_manifest(out_dir)[1]:
+            (out_dir / entry.file).unlink(missing_ok=True)
+        manifest.unlink()
     out_dir.mkdir(parents=True, exist_ok=True)
