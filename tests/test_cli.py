@@ -206,3 +206,32 @@ def test_results_json_to_stdout(tmp_path, capsys, dataset):
     text = capsys.readouterr().out
     doc = json.loads(text[text.index("{"):])
     assert doc["kind"] == "dataset-info" and doc["version"] == 1
+
+
+def test_dataset_recover_never_replaces_the_recording_and_asks_before_replacing_a_file(tmp_path, capsys):
+    import numpy as np
+
+    from fusion.data.trial import Protocol, TrialMeta
+    from fusion.hw.recorder import TrialRecorder
+
+    recording = tmp_path / "r.arrows"
+    with TrialRecorder(recording, meta=TrialMeta(object_name="pill", protocol=Protocol.ANGLE_GOAL, source="rig")) as rec:
+        for k in range(3):
+            rec.frame(t_s=k / 60, tactile=np.full(142, float(k)), gripper_pos=100.0, gripper_cmd=100.0, width_mm=52.0,
+                      alpha_cam_deg=float(k))
+    raw = recording.read_bytes()
+    for same in (recording, tmp_path / "sub" / ".." / "r.arrows"):  # the recording itself, however spelt
+        for extra in ([], ["--overwrite"]):
+            assert main(["dataset", "recover", str(recording), "--out", str(same), *extra]) == 2
+            assert "is the recording itself" in capsys.readouterr().err
+    assert recording.read_bytes() == raw
+    out = tmp_path / "t.parquet"
+    out.write_bytes(b"an earlier trial")
+    assert main(["dataset", "recover", str(recording), "--out", str(out)]) == 2
+    assert f"{out} already exists; pass --overwrite to replace it" in capsys.readouterr().err
+    assert out.read_bytes() == b"an earlier trial"
+    assert main(["dataset", "recover", str(recording), "--out", str(out), "--overwrite"]) == 0
+    assert read_trial(out).n_samples == 3 and recording.read_bytes() == raw
+    assert main(["dataset", "recover", str(recording)]) == 0  # the default: beside it, .parquet
+    assert main(["dataset", "recover", str(recording)]) == 2
+    assert f"{tmp_path / 'r.parquet'} already exists" in capsys.readouterr().err

@@ -166,3 +166,35 @@ def test_every_command_refuses_a_model_whose_channel_layout_is_not_the_data(data
     assert f"{swapped_model}: the model's input layout is not the data's (the same channels in another order)" in err
     assert "which the model reads as 's0_gfY' and the data holds as 's0_gfX'" in err
     assert not out.exists()
+
+
+def test_train_and_import_paper_replace_a_checkpoint_only_with_overwrite(data, tmp_path, capsys):
+    """Refused before any training; never onto the input itself."""
+    import torch
+    from torch import nn
+
+    out = tmp_path / "m.safetensors"
+    out.write_bytes(b"a checkpoint worth keeping")
+    train = ["train", "--data", str(data), "--model", "mlp", "--epochs", "1", "--out", str(out), "--no-progress"]
+    assert main(train) == 2
+    captured = capsys.readouterr()
+    assert f"{out} already exists; pass --overwrite to replace it" in captured.err and "training" not in captured.out
+    assert out.read_bytes() == b"a checkpoint worth keeping"
+    assert main([*train, "--overwrite"]) == 0
+    assert out.read_bytes() != b"a checkpoint worth keeping"
+    assert main([*train, "--init", str(out), "--overwrite"]) == 2  # fine-tuning in place would lose its start
+    assert "is the --init checkpoint itself" in capsys.readouterr().err
+
+    paper = tmp_path / "paper.pt"
+    torch.save({"lstm.weight_ih_l0": torch.zeros(16, 142), "lstm.weight_hh_l0": torch.zeros(16, 4),
+                "lstm.bias_ih_l0": torch.zeros(16), "lstm.bias_hh_l0": torch.zeros(16),
+                **{f"{name}.{p}": getattr(layer, p).detach() for name, layer in
+                   (("output_linear", nn.Linear(4, 3)), ("output_linear_final", nn.Linear(3, 2)))
+                   for p in ("weight", "bias")}}, paper)
+    trained = out.read_bytes()
+    assert main(["model", "import-paper", str(paper), "--out", str(out)]) == 2
+    assert f"{out} already exists; pass --overwrite" in capsys.readouterr().err and out.read_bytes() == trained
+    assert main(["model", "import-paper", str(paper), "--out", str(paper), "--overwrite"]) == 2
+    assert "is the state_dict itself" in capsys.readouterr().err
+    assert main(["model", "import-paper", str(paper), "--out", str(out), "--overwrite"]) == 0
+    assert out.read_bytes() != trained

@@ -88,6 +88,22 @@ def recalibration(info):
     return None if info.recalibration is None else Recalibration.from_json_dict(info.recalibration)
 
 
+def add_overwrite(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--overwrite", action="store_true", help=f"replace {what} if it exists (never the input itself)")
+
+
+def new_output(path: Path, *, overwrite: bool, source: Path | None = None, what: str = "input") -> Path:
+    """``path``, checked before any work is done: never the input file ``source`` (``what`` names it),
+    and not a file that exists unless ``--overwrite`` was given."""
+    path = Path(path)
+    if source is not None and (path.resolve() == Path(source).resolve()
+                               or (path.exists() and Path(source).exists() and path.samefile(source))):
+        raise ValueError(f"{path} is the {what} itself; writing there would destroy it, so choose another --out")
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} already exists; pass --overwrite to replace it, or choose another --out")
+    return path
+
+
 def one_thread() -> None:
     """This command's torch on one thread (:mod:`fusion.learned.threads` says why)."""
     from fusion.learned.threads import one_thread

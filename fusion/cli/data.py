@@ -6,7 +6,17 @@ import argparse
 import time
 from pathlib import Path
 
-from fusion.cli._args import add_json, add_objects, add_run, add_sim_settings, column, objects, positive
+from fusion.cli._args import (
+    add_json,
+    add_objects,
+    add_overwrite,
+    add_run,
+    add_sim_settings,
+    column,
+    new_output,
+    objects,
+    positive,
+)
 from fusion.data.trial import Protocol
 from fusion.studies.results import format_table, write_results
 
@@ -123,9 +133,11 @@ def cmd_dataset_import_bag(args: argparse.Namespace) -> int:
 
 
 def cmd_dataset_recover(args: argparse.Namespace) -> int:
-    from fusion.hw.recorder import recover
+    from fusion.hw.recorder import default_trial_path, recover
 
-    print(f"recovered {args.partial} -> {recover(args.partial, trial_path=args.out)}")
+    out = new_output(args.out or default_trial_path(args.partial), overwrite=args.overwrite, source=args.partial,
+                     what="recording")
+    print(f"recovered {args.partial} -> {recover(args.partial, trial_path=out)}")
     return 0
 
 
@@ -207,6 +219,7 @@ def add_parsers(sub) -> None:
                       description="Every complete record is kept, a torn last record dropped.")
     p.add_argument("partial", type=Path, help="the recording the rig's loop was writing")
     p.add_argument("--out", type=Path, help="trial file to write (default: beside it, .parquet)")
+    add_overwrite(p, "the trial file")
     p.set_defaults(func=cmd_dataset_recover)
 
     p = sub.add_parser("plot", help="plot one trial file (α, ω, gripper, tactile; sections shaded)")

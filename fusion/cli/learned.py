@@ -7,9 +7,11 @@ from pathlib import Path
 
 from fusion.cli._args import (
     add_json,
+    add_overwrite,
     fusion_params,
     held_out,
     model_kinds,
+    new_output,
     one_thread,
     positive,
     progress,
@@ -34,6 +36,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from fusion.data.sequences import Split, data_hash, load_sequences
     from fusion.learned import ModelKind, Outputs, Preset, TrainConfig, VarianceLoss, load, preset, save, train
 
+    new_output(args.out, overwrite=args.overwrite, source=args.init, what="--init checkpoint")
     split = Split(args.split)
     seqs = load_sequences(args.data)
     train_seqs, test_seqs = split.parts(seqs, seed=args.seed)
@@ -155,7 +158,8 @@ def cmd_model_info(args: argparse.Namespace) -> int:
 def cmd_model_import(args: argparse.Namespace) -> int:
     from fusion.learned import import_paper
 
-    print(f"model written to {import_paper(args.state_dict, args.out)}")
+    out = new_output(args.out, overwrite=args.overwrite, source=args.state_dict, what="state_dict")
+    print(f"model written to {import_paper(args.state_dict, out)}")
     return 0
 
 
@@ -178,6 +182,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--init", type=Path, help="fine-tune this checkpoint (its architecture; --model/--preset are "
                    f"ignored; default {FINE_TUNE_EPOCHS} epochs)")
     p.add_argument("--out", type=Path, required=True, help="checkpoint to write (.safetensors)")
+    add_overwrite(p, "the checkpoint")
     add_json(p, "held-out evaluation")
     p.add_argument("--seed", type=int, default=0, help="weights, batches and the random split (default: 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -211,4 +216,5 @@ def add_parsers(sub) -> None:
     p = model.add_parser("import-paper", help="convert the paper's RegressionLSTM state_dict into a checkpoint")
     p.add_argument("state_dict", type=Path)
     p.add_argument("--out", type=Path, required=True)
+    add_overwrite(p, "the checkpoint")
     p.set_defaults(func=cmd_model_import)

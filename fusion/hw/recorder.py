@@ -277,8 +277,13 @@ def recover(partial_path: Path, *, trial_path: Path | None = None) -> Path:
     return _convert(Path(partial_path), trial_path)
 
 
+def default_trial_path(recording: Path) -> Path:
+    """Where a recording's trial file goes unless told: beside it, with ``.parquet``."""
+    return Path(recording).with_suffix(".parquet")
+
+
 def _convert(path: Path, trial_path: Path | None) -> Path:
-    out = Path(trial_path) if trial_path is not None else path.with_suffix(".parquet")
+    out = Path(trial_path) if trial_path is not None else default_trial_path(path)
     write_trial(recording_to_trial(read_recording(path)), out)
     return out
 
