@@ -53,8 +53,10 @@ def _csv_data(n: int = 40, seed: int = 0) -> np.ndarray:
 
 
 def _write_csv(path: Path, data: np.ndarray, *, header: list[str] | None = None) -> Path:
-    lines = [",".join(header)] if header is not None else []
-    lines += [",".join(f"{v:.17g}" for v in row) for row in data]
+    """A CSV as the published ones are: a header row (by default the column numbers, as
+    ``pandas.DataFrame(data).to_csv(path, index=False)`` writes it), then the data."""
+    header = [str(c) for c in range(data.shape[1])] if header is None else header
+    lines = [",".join(header)] + [",".join(f"{v:.17g}" for v in row) for row in data]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -236,11 +238,13 @@ def test_summarize_against_hand_built_trials(tmp_path):
 # --- published CSV import ----------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("header", [False, True])
-def test_import_csv_keeps_channels_labels_and_extras(tmp_path, header):
+@pytest.mark.parametrize("names", [False, True], ids=["numbered-header", "named-header"])
+def test_import_csv_keeps_channels_labels_and_extras(tmp_path, names):
+    """The first row is the header, numbers or names, as the authors' loader (pandas' defaults) reads it."""
     data = _csv_data(n=45)
-    src = _write_csv(tmp_path / "csv" / "spray2_017.csv", data, header=_header() if header else None)
+    src = _write_csv(tmp_path / "csv" / "spray2_017.csv", data, header=_header() if names else None)
     paths = import_csv(src, tmp_path / "out")
+    assert read_trial(paths[0]).n_samples == 45
     assert paths == [tmp_path / "out" / "spray2_017.parquet"]
     trial = read_trial(paths[0])
     np.testing.assert_array_equal(trial.tactile, data[:, :N_CHANNELS])
@@ -294,7 +298,7 @@ def test_import_csv_refuses_bad_column_choices(tmp_path):
         import_csv(src, tmp_path / "out", omega_column=149)
     with pytest.raises(DatasetError, match="both name column 148"):
         import_csv(src, tmp_path / "out", angle_column=-1)
-    with pytest.raises(DatasetError, match="'vel_filt' is a column name, but the file has no header row"):
+    with pytest.raises(DatasetError, match=r"'vel_filt': no such column; the label columns are \['142', '143'"):
         import_csv(src, tmp_path / "out", omega_column="vel_filt")
     named = _write_csv(tmp_path / "named.csv", _csv_data(n=5), header=_header())
     with pytest.raises(DatasetError, match="'speed': no such column; the label columns are"):
@@ -307,7 +311,8 @@ def test_import_csv_refuses_bad_column_choices(tmp_path):
     [
         (lambda lines: [ln.rsplit(",", 1)[0] for ln in lines],
          r"expected 149 = 142 tactile \+ 7 label columns, found 148 on line 1; angle_column/omega_column"),
-        (lambda lines: lines[:4] + [lines[4].rsplit(",", 1)[0]] + lines[5:], "line 5 has 148 cells, expected 149"),
+        (lambda lines: lines[:4] + [lines[4].rsplit(",", 1)[0]] + lines[5:],
+         "line 5 has 148 cells, expected 149 like the header"),
         (lambda lines: _set_cell(lines, line=3, column=10, text="abc"),
          r"line 3, column 10 \(s0_p0_dZ\) holds 'abc', not a number"),
         (lambda lines: _set_cell(lines, line=7, column=144, text="nan"),
@@ -322,6 +327,30 @@ def test_import_csv_refuses_a_bad_file(tmp_path, edit, problem):
     with pytest.raises(DatasetError, match=problem) as info:
         import_csv(path, tmp_path / "out")
     assert str(path.name) in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("names", "edit", "problem"),
+    [
+        (False, lambda lines: lines[1:], r"the header \(line 1, read as the authors' loader reads it\) must be the "
+         r"column numbers 0\.\.148 or 149 column names, but holds other numbers \(column 0: '.*'\): a data row, so "
+         "the file has lost its header"),
+        (False, lambda lines: _set_cell(lines[1:], line=1, column=7, text="1.2e"),
+         r"but mixes numbers and text \(column 7, s0_target_grip_force: '1\.2e'\): a damaged header, or a damaged "
+         "data row"),
+        (True, lambda lines: _set_cell(lines, line=1, column=145, text="7"),
+         r"but mixes numbers and text \(column 145, label_3: '7'\): a damaged header"),
+        (False, lambda lines: _set_cell(lines, line=1, column=3, text="3.0"), r"holds other numbers \(column 3: '3\.0'\)"),
+    ],
+    ids=["no-header", "damaged-data-row", "number-among-names", "not-the-column-numbers"],
+)
+def test_import_csv_refuses_a_first_row_that_is_not_a_header(tmp_path, names, edit, problem):
+    """The first row is always the header: one that is not (a data row, damaged) is refused, not dropped."""
+    path = _write_csv(tmp_path / "bad.csv", _csv_data(n=8), header=_header() if names else None)
+    path.write_text("\n".join(edit(path.read_text().splitlines())) + "\n")
+    with pytest.raises(DatasetError, match=problem) as info:
+        import_csv(path, tmp_path / "out")
+    assert str(path) in str(info.value)
 
 
 def test_import_csv_header_only_is_refused(tmp_path):

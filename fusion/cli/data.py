@@ -195,8 +195,9 @@ def add_parsers(sub) -> None:
 
     ds = sub.add_parser("dataset", help="data set tools").add_subparsers(dest="dataset_command", required=True, metavar="COMMAND")
     p = ds.add_parser("import-csv", help="import the published data set's CSV files",
-                      description="One CSV per trial: the 142 tactile channels, then 7 label columns "
-                                  "(angle 5th from the end, angular velocity last).")
+                      description="One CSV per trial: a header row (the column numbers 0..148 or names), then "
+                                  "the 142 tactile channels and 7 label columns per row (angle 5th from the end, "
+                                  "angular velocity last).")
     p.add_argument("src", type=Path, help="a CSV file or a folder of them")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--angle-column", type=column, default=-5, help="angle column: index or header name (default: -5)")

@@ -1,9 +1,10 @@
-"""The published data set's CSVs imported as trial files: per row the 142 tactile channels, then
-the 7 label columns."""
+"""The published data set's CSVs imported as trial files: a header row, then per row the 142 tactile
+channels and the 7 label columns."""
 
 from __future__ import annotations
 
 import csv
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,7 @@ CSV_COLUMNS = N_CHANNELS + CSV_LABEL_COLUMNS
 CSV_ANGLE_COLUMN = -5
 CSV_OMEGA_COLUMN = -1
 CSV_LABEL_PREFIX = "label_"  # the other label columns become Trial.extra["label_<k>"], k = 0..6
+COLUMN_NUMBERS = [str(c) for c in range(CSV_COLUMNS)]  # the published files' header, as DataFrame.to_csv writes it
 
 
 def import_csv(
@@ -36,15 +38,18 @@ def import_csv(
     Writes ``<csv stem>.parquet`` per CSV and a manifest; returns the written paths, sorted.
     ``angle_column``/``omega_column`` pick α (deg) and ω (deg/s) among the 7 label columns, by
     index into the row (default -5 and -1) or by header name; the other 5 labels are kept as
-    ``Trial.extra["label_<k>"]`` with k their position among the label columns (0..6). A first row
-    with any non-numeric cell is a header. The object name is ``object_name`` if given, else the
+    ``Trial.extra["label_<k>"]`` with k their position among the label columns (0..6). The first row
+    is always the header, as the authors' loader (pandas' ``read_csv`` defaults) reads it: the column
+    numbers 0..148 (what ``DataFrame.to_csv`` writes, as in the published files) or 149 column names;
+    any other first row (a data row, a number among names) is refused, since taking it as the header
+    would silently drop a sample. The object name is ``object_name`` if given, else the
     file stem up to its first ``_`` (``toothpaste_012.csv`` → ``toothpaste``). If some CSVs fail,
     the others are still written and listed, then :class:`DatasetError` names every failure.
     """
     src, out_dir = Path(src), Path(out_dir)
     # Indices can be checked once, before any file is read; header names only per file.
     by_index = [
-        _label_index(src, spec, header=None, what=what)
+        _label_index(src, spec, header=(), what=what)
         for spec, what in ((angle_column, "angle_column"), (omega_column, "omega_column"))
         if not isinstance(spec, str)
     ]
@@ -108,22 +113,19 @@ def _csv_trial(path: Path, *, angle_column: int | str, omega_column: int | str, 
         raise DatasetError(f"{path}: cannot be read as a text CSV ({err})") from None
     if not numbered:
         raise DatasetError(f"{path}: the file is empty")
-    header = None
-    if not all(_is_number(cell) for cell in numbered[0][1]):
-        header = [cell.strip() for cell in numbered[0][1]]
     if len(numbered[0][1]) != CSV_COLUMNS:
         raise DatasetError(
             f"{path}: expected {CSV_COLUMNS} = {N_CHANNELS} tactile + {CSV_LABEL_COLUMNS} label columns, found "
             f"{len(numbered[0][1])} on line {numbered[0][0]}; angle_column/omega_column only choose among the label "
             "columns, so remove any index or extra columns first"
         )
-    if header is not None:
-        numbered = numbered[1:]
+    header = _header(path, line=numbered[0][0], cells=numbered[0][1])
+    numbered = numbered[1:]
     if not numbered:
         raise DatasetError(f"{path}: has a header row but no data rows")
     for line, row in numbered:
         if len(row) != CSV_COLUMNS:
-            raise DatasetError(f"{path}: line {line} has {len(row)} cells, expected {CSV_COLUMNS} like the first row")
+            raise DatasetError(f"{path}: line {line} has {len(row)} cells, expected {CSV_COLUMNS} like the header")
     try:
         data = np.array([[float(cell) for cell in row] for _, row in numbered], dtype=np.float64)
     except ValueError:
@@ -144,7 +146,7 @@ def _csv_trial(path: Path, *, angle_column: int | str, omega_column: int | str, 
         object_name=object_name or path.stem.split("_", 1)[0] or path.stem,
         protocol=Protocol.IMPORTED,
         source=f"csv:{path.name}",
-        config={"angle_column": angle, "omega_column": omega, "header": header is not None},
+        config={"angle_column": angle, "omega_column": omega},
     )
     labels = range(N_CHANNELS, CSV_COLUMNS)
     return Trial(
@@ -157,11 +159,31 @@ def _csv_trial(path: Path, *, angle_column: int | str, omega_column: int | str, 
     )
 
 
-def _label_index(path: Path, spec: int | str, *, header: list[str] | None, what: str) -> int:
+def _header(path: Path, *, line: int, cells: list[str]) -> list[str]:
+    """The header row's names (stripped): the column numbers 0..148, or names none of which is a number."""
+    names = [cell.strip() for cell in cells]
+    numeric = [_is_number(name) for name in names]
+    if names == COLUMN_NUMBERS or not any(numeric):
+        return names
+    what = (f"the header (line {line}, read as the authors' loader reads it) must be the column numbers "
+            f"0..{CSV_COLUMNS - 1} or {CSV_COLUMNS} column names")
+    if all(numeric):
+        c = next(c for c, name in enumerate(names) if name != COLUMN_NUMBERS[c])
+        raise DatasetError(
+            f"{path}: {what}, but holds other numbers (column {c}: {names[c]!r}): a data row, so the file has lost "
+            f"its header; add the header row back (0,1,...,{CSV_COLUMNS - 1})"
+        )
+    minority = sum(numeric) * 2 < len(names)  # report the odd one out: a number among names, or text among numbers
+    c = next(c for c, is_number in enumerate(numeric) if is_number == minority)
+    raise DatasetError(
+        f"{path}: {what}, but mixes numbers and text (column {c}, {_csv_column_name(c)}: {names[c]!r}): a damaged "
+        "header, or a damaged data row in its place; restore the header row"
+    )
+
+
+def _label_index(path: Path, spec: int | str, *, header: Sequence[str], what: str) -> int:
     """The 0-based column of a label chosen by index into the row or by header name."""
     if isinstance(spec, str):
-        if header is None:
-            raise DatasetError(f"{path}: {what}={spec!r} is a column name, but the file has no header row; give an index")
         if spec not in header:
             raise DatasetError(f"{path}: {what}={spec!r}: no such column; the label columns are {header[N_CHANNELS:]}")
         index = header.index(spec)
