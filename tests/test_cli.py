@@ -235,3 +235,17 @@ def test_dataset_recover_never_replaces_the_recording_and_asks_before_replacing_
     assert main(["dataset", "recover", str(recording)]) == 0  # the default: beside it, .parquet
     assert main(["dataset", "recover", str(recording)]) == 2
     assert f"{tmp_path / 'r.parquet'} already exists" in capsys.readouterr().err
+
+
+def test_dataset_import_csv_imports_a_published_style_file(tmp_path, capsys):
+    """A CSV as DataFrame.to_csv(index=False) writes it: the column numbers, then one row per sample."""
+    import numpy as np
+
+    data = np.random.default_rng(1).normal(size=(6, 149))
+    src = tmp_path / "pill_003.csv"
+    src.write_text("\n".join([",".join(str(c) for c in range(149)), *(",".join(f"{v:.17g}" for v in row) for row in data)]))
+    assert main(["dataset", "import-csv", str(src), "--out", str(tmp_path / "out")]) == 0
+    assert "imported 1 trial(s)" in capsys.readouterr().out
+    trial = read_trial(tmp_path / "out" / "pill_003.parquet")
+    assert trial.n_samples == 6 and trial.meta.object_name == "pill"
+    assert (trial.alpha_deg == data[:, -5]).all() and (trial.omega_deg_s == data[:, -1]).all()

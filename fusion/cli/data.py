@@ -105,7 +105,7 @@ def cmd_sim_check(args: argparse.Namespace) -> int:
 
 
 def cmd_dataset_import(args: argparse.Namespace) -> int:
-    from fusion.data.dataset import import_csv
+    from fusion.data.csv_import import import_csv
 
     written = import_csv(args.src, args.out, angle_column=args.angle_column, omega_column=args.omega_column,
                          object_name=args.object)
