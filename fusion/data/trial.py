@@ -113,7 +113,10 @@ class Trial:
         return cols
 
     def relative_labels(self) -> tuple[np.ndarray, np.ndarray]:
-        """(α, ω) labels with α taken relative to the first sample, as the paper's loader did."""
+        """(α, ω) labels with α taken relative to the first sample, as the paper's loader did. Its
+        loader also subtracted the first ω from the whole trial; we keep ω as labelled: the label
+        filter's first ω is its start-up transient (up to 19 °/s on simulated trials, 1 °/s median),
+        and subtracting it would put that offset on every frame, the object at rest included."""
         return self.alpha_deg - self.alpha_deg[0], self.omega_deg_s
 
 
