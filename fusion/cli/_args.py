@@ -4,6 +4,7 @@ progress bars, and the model's own held-out part."""
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 
@@ -22,13 +23,61 @@ def positive(text: str) -> int:
     return value
 
 
+def seed(text: str) -> int:
+    """A random seed: numpy's generators take non-negative integers only."""
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"a seed is a non-negative integer, got {value}")
+    return value
+
+
+def object_names(text: str) -> str:
+    """'all' or comma-separated object names: at least one name (an empty list has nothing to run)."""
+    if not any(name.strip() for name in text.split(",")):
+        raise argparse.ArgumentTypeError(f"no object named in {text!r}; give 'all' or comma-separated names "
+                                         "(pivot simulate --list-objects)")
+    return text
+
+
+def output_file(text: str) -> Path:
+    """A file the command writes ('-': standard output), refused now if it cannot be written, not at
+    the end of a run whose results would then be lost. Missing folders are made when it is written."""
+    path = Path(text)
+    if text != "-":
+        if path.is_dir():
+            raise argparse.ArgumentTypeError(f"{path} is a folder; give a file name")
+        _check_writable(path)
+    return path
+
+
+def output_folder(text: str) -> Path:
+    """A folder the command writes into (made if missing), refused now if it cannot be written."""
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{path} is a file, not a folder")
+    _check_writable(path)
+    return path
+
+
+def _check_writable(path: Path) -> None:
+    if path.exists():
+        if not os.access(path, os.W_OK | (os.X_OK if path.is_dir() else 0)):
+            raise argparse.ArgumentTypeError(f"cannot write {path}: permission denied")
+        return
+    parent = next(p for p in path.absolute().parents if p.exists())  # the nearest folder that exists
+    if not parent.is_dir():
+        raise argparse.ArgumentTypeError(f"cannot write {path}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"cannot write {path}: no permission to create files in {parent}")
+
+
 def add_objects(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--objects", default="all", help="'all' or comma-separated names (default: all)")
+    p.add_argument("--objects", type=object_names, default="all", help="'all' or comma-separated names (default: all)")
     p.add_argument("--object-file", type=Path, help="TOML file of [[object]] tables (see fusion/sim/objects.py)")
 
 
 def add_json(p: argparse.ArgumentParser, what: str) -> None:
-    p.add_argument("--json", type=Path, help=f"write the {what} as results JSON ('-' for stdout)")
+    p.add_argument("--json", type=output_file, help=f"write the {what} as results JSON ('-' for stdout)")
 
 
 def add_sim_settings(p: argparse.ArgumentParser) -> None:
@@ -38,7 +87,7 @@ def add_sim_settings(p: argparse.ArgumentParser) -> None:
 
 
 def add_run(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seed", type=int, default=0, help="same seed, same result (default: 0)")
+    p.add_argument("--seed", type=seed, default=0, help="same seed, same result (default: 0)")
     p.add_argument("--workers", type=positive, default=1, help="processes to simulate with (default: 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 

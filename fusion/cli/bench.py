@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from fusion.cli._args import add_json, add_run, fusion_params, positive
+from fusion.cli._args import add_json, add_run, fusion_params, positive, seed
 from fusion.studies.results import format_table, write_results
 
 
@@ -70,7 +70,7 @@ def add_parsers(sub) -> argparse._SubParsersAction:
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_command", required=True, metavar="COMMAND")
     p = bench.add_parser("infer", help="streaming network latency per frame, small vs paper preset, one thread")
     p.add_argument("--frames", type=positive, default=600, help="frames timed per preset (default 600)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=seed, default=0)
     add_json(p, "rows")
     p.set_defaults(func=cmd_bench_infer)
     p = bench.add_parser("fuse", help="per-tick latency of network + EKF, smoother trials/s and fixed-lag latency per "
@@ -85,7 +85,7 @@ def add_parsers(sub) -> argparse._SubParsersAction:
                                               "objects outside the training range (fusion/studies/out_of_range.py)")
     p.add_argument("--model", type=Path, help="checkpoint with fusion parameters (default: the bundled model)")
     p.add_argument("--objects", type=positive, default=100, help="random out-of-range objects (default 100)")
-    p.add_argument("--object-seed", type=int, default=0, help="seed of the objects (default 0)")
+    p.add_argument("--object-seed", type=seed, default=0, help="seed of the objects (default 0)")
     p.add_argument("--trials-per-object", type=positive, default=4,
                    help="trials per object, the two protocols in turn (default 4)")
     p.add_argument("--worst", type=positive, default=10, help="objects printed, worst EKF/network ratio first (default 10)")

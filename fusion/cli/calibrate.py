@@ -16,7 +16,7 @@ import argparse
 import functools
 from pathlib import Path
 
-from fusion.cli._args import add_backend_args, backend, one_thread, progress
+from fusion.cli._args import add_backend_args, backend, one_thread, output_file, output_folder, progress
 from fusion.studies.results import format_table, write_results
 
 METHODS = {"isotonic": "isotonic", "scaling": "variance_scaling"}  # CLI name → calibration.MapKind value
@@ -163,14 +163,14 @@ def add_parsers(sub) -> None:
     p.add_argument("--model", type=Path, help="checkpoint to recalibrate (default: the bundled model); it is only "
                                               "overwritten when --out names it")
     p.add_argument("--data", type=Path, required=True, help="calibration trials (not the model's training data)")
-    p.add_argument("--out", type=Path, required=True, help="recalibrated checkpoint to write")
+    p.add_argument("--out", type=output_file, required=True, help="recalibrated checkpoint to write")
     p.add_argument("--method", choices=list(METHODS), default="isotonic",
                    help="isotonic: Kuleshov's isotonic map of the CDF (default); scaling: one σ factor per output")
     p.add_argument("--test", type=Path, help="test trials for before/after (the model's training data: its "
                                              "held-out part)")
     p.add_argument("--objects", help="calibrate on these objects' trials only (comma-separated; default all)")
-    p.add_argument("--plots", type=Path, help="folder for reliability-diagram PNGs (of --test if given)")
-    p.add_argument("--json", type=Path, help="write the rows as results JSON ('-' for stdout)")
+    p.add_argument("--plots", type=output_folder, help="folder for reliability-diagram PNGs (of --test if given)")
+    p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_backend_args(p, "the EKF's and the smoother's trials")
     p.set_defaults(func=cmd_calibrate)

@@ -9,10 +9,13 @@ import contextlib
 import time
 from pathlib import Path
 
-from fusion.cli._args import one_thread
+from fusion.cli._args import object_names, one_thread, output_file, output_folder, positive, seed
 from fusion.cli._args import progress as bars
 from fusion.studies.results import format_table, write_results
 
+# The pivot angle α lies in [0°, 180°] (DESIGN.md, Estimation: the object only falls, and the simulator
+# stops it at either end), so a goal must lie strictly inside: 0 is met before the loop starts, 180 never.
+GOAL_RANGE_DEG = (0.0, 180.0)
 SUMMARY_COLUMNS = ["estimator", "policy", "object", "n_trials", "te_deg_mean", "te_deg_std", "fr", "creeps_mean"]
 
 
@@ -37,6 +40,20 @@ def _floats(text: str) -> list[float]:
         return [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise ValueError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def _goals(text: str) -> list[float]:
+    """``--goal``: comma-separated angles, deg, each finite and strictly inside :data:`GOAL_RANGE_DEG`."""
+    low, high = GOAL_RANGE_DEG
+    try:
+        values = _floats(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    bad = [v for v in values if not low < v < high]  # NaN fails every comparison
+    if bad or not values:
+        raise argparse.ArgumentTypeError(f"goal angles lie strictly between {low:g} and {high:g} deg (the pivot's "
+                                         f"range), got {text!r}")
+    return values
 
 
 def _setup(args: argparse.Namespace):
@@ -91,7 +108,7 @@ def cmd_control(args: argparse.Namespace) -> int:
     objects = load_objects(args.object_file) if args.object_file else select_objects(args.object)
     pairs = [(e, p) for e in estimators for p in policies]
     setup, _, path = _setup(args)
-    specs = control_specs(objects, goals=_floats(args.goal), approaches=_floats(args.approach), repeats=args.trials,
+    specs = control_specs(objects, goals=args.goal, approaches=_floats(args.approach), repeats=args.trials,
                           seed=args.seed)
     runner = None
     if args.hil:
@@ -121,7 +138,7 @@ def cmd_control(args: argparse.Namespace) -> int:
         print(f"plot written to {plot_closed_loop(firsts, args.plot)}")
     if args.json:
         write_results(args.json, "control", {"model": str(path), "mode": "hil" if args.hil else "sim",
-                                             "goal_deg": _floats(args.goal), "approach_deg": _floats(args.approach),
+                                             "goal_deg": args.goal, "approach_deg": _floats(args.approach),
                                              "trials": args.trials, "seed": args.seed}, rows)
     return 0
 
@@ -148,7 +165,7 @@ def _control_rig(args: argparse.Namespace, estimators, policies) -> int:
     from fusion.hw.recorder import TrialRecorder
     from fusion.hw.rig import RigConfig, open_rig, run_pivot
 
-    if len(estimators) != 1 or len(policies) != 1 or len(_floats(args.goal)) != 1:
+    if len(estimators) != 1 or len(policies) != 1 or len(args.goal) != 1:
         raise ValueError("on the rig, give one --estimator, one --policy and one --goal per trial")
     if estimators[0] is EstimatorKind.ORACLE:
         raise ValueError("the rig has no ground truth for the oracle estimator; choose lstm, mlp or fused")
@@ -158,7 +175,7 @@ def _control_rig(args: argparse.Namespace, estimators, policies) -> int:
     args.close_pipeline = args.close_pipeline or config.close_pipeline
     setup, _, path = _setup(args)
     make = setup.factory(estimators[0], policies[0])
-    goal, plan = _floats(args.goal)[0], config.trial
+    goal, plan = args.goal[0], config.trial
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     recording = config.record_dir / f"{stamp}_{plan.object_name}_goal{goal:g}.arrows"
     meta = TrialMeta(object_name=plan.object_name, protocol=Protocol.ANGLE_GOAL, source="rig", goal_deg=goal,
@@ -290,7 +307,7 @@ def _add_models(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overshoot-risk", type=_probability,
                    help="risk-aware: the chance of stopping beyond goal + ε it accepts (default: stop on the "
                         "predicted median; the prediction's spread is wider than its errors, see README)")
-    p.add_argument("--seed", type=int, default=0, help="same seed, same trials (default: 0)")
+    p.add_argument("--seed", type=seed, default=0, help="same seed, same trials (default: 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -310,17 +327,22 @@ def add_parsers(sub, bench) -> None:
                    help="--hil: Modbus RTU over loopback TCP or over a pseudo-terminal serial pair (default tcp)")
     p.add_argument("--config", type=Path, help="--rig: the rig's TOML file (see examples/rig.toml)")
     p.add_argument("--yes", action="store_true", help="--rig: do not wait for Enter before gripping the object")
-    p.add_argument("--object", default="toothpaste", help="object name(s), comma-separated (default: toothpaste)")
+    p.add_argument("--object", type=object_names, default="toothpaste",
+                   help="object name(s), comma-separated (default: toothpaste)")
     p.add_argument("--object-file", type=Path, help="TOML file of [[object]] tables instead of --object")
-    p.add_argument("--goal", required=True, help="goal angle(s), deg, comma-separated")
+    p.add_argument("--goal", type=_goals, required=True,
+                   help=f"goal angle(s), deg, comma-separated, strictly between {GOAL_RANGE_DEG[0]:g} and "
+                        f"{GOAL_RANGE_DEG[1]:g}")
     p.add_argument("--approach", default="0",
                    help="approach angle(s), deg, comma-separated (default 0; a negative first one as --approach=-30,0)")
     p.add_argument("--estimator", default="fused", help="oracle, lstm, mlp, fused (comma-separated; default fused)")
     p.add_argument("--policy", default="risk-aware", help="paper, risk-aware (comma-separated; default risk-aware)")
-    p.add_argument("--trials", type=int, default=1, help="trials per object × approach × goal and pair (default 1)")
-    p.add_argument("--plot", type=Path, help="PNG: α truth / estimate ± 2σ / raw network, gripper, close commands")
-    p.add_argument("--save-trials", type=Path, help="folder to write the closed-loop trial files to")
-    p.add_argument("--json", type=Path, help="write the rows as results JSON ('-' for stdout)")
+    p.add_argument("--trials", type=positive, default=1,
+                   help="trials per object × approach × goal and pair (default 1)")
+    p.add_argument("--plot", type=output_file,
+                   help="PNG: α truth / estimate ± 2σ / raw network, gripper, close commands")
+    p.add_argument("--save-trials", type=output_folder, help="folder to write the closed-loop trial files to")
+    p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
     _add_models(p)
     p.set_defaults(func=cmd_control)
 
@@ -328,7 +350,7 @@ def add_parsers(sub, bench) -> None:
                        description="From Angle-Goal trials (simulated or logged on the rig): the numbers the "
                                    "risk-aware controller predicts the stop with.")
     p.add_argument("--data", type=Path, required=True, help="data set folder with Angle-Goal trials")
-    p.add_argument("--out", type=Path, required=True, help="JSON file to write")
+    p.add_argument("--out", type=output_file, required=True, help="JSON file to write")
     p.set_defaults(func=cmd_measure_close)
 
     rig = sub.add_parser("rig", help="rig calibration").add_subparsers(dest="rig_command", required=True)
@@ -341,8 +363,8 @@ def add_parsers(sub, bench) -> None:
     p.add_argument("--config", type=Path, required=True, help="the rig's TOML file (its [gripper] link is used)")
     p.add_argument("--counts", default="0,50,100,150,200,230", help="positions to measure, comma-separated counts")
     p.add_argument("--widths-mm", help="the measured openings in the same order, instead of asking")
-    p.add_argument("--out", type=Path, required=True, help="JSON file to write")
-    p.add_argument("--json", type=Path, help="write the rows as results JSON ('-' for stdout)")
+    p.add_argument("--out", type=output_file, required=True, help="JSON file to write")
+    p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
     p.set_defaults(func=cmd_rig_calibrate_width)
 
     p = bench.add_parser("control", help="closed-loop TE and FR of every estimator × policy pair on unseen objects",
@@ -350,8 +372,9 @@ def add_parsers(sub, bench) -> None:
                                      "objects the model never saw, every pair on the same trials, with the paper's "
                                      "figures beside.")
     p.add_argument("--quick", action="store_true", help="approach 0° only (a third of the trials)")
-    p.add_argument("--repeats", type=int, default=1, help="trials per grid cell (default 1)")
-    p.add_argument("--objects", help="comma-separated objects (default: those the model was trained without)")
-    p.add_argument("--json", type=Path, help="write the rows as results JSON ('-' for stdout)")
+    p.add_argument("--repeats", type=positive, default=1, help="trials per grid cell (default 1)")
+    p.add_argument("--objects", type=object_names,
+                   help="comma-separated objects (default: those the model was trained without)")
+    p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
     _add_models(p)
     p.set_defaults(func=cmd_bench_control)

@@ -6,7 +6,17 @@ import argparse
 import time
 from pathlib import Path
 
-from fusion.cli._args import add_json, add_objects, add_run, add_sim_settings, column, objects, positive
+from fusion.cli._args import (
+    add_json,
+    add_objects,
+    add_run,
+    add_sim_settings,
+    column,
+    objects,
+    output_file,
+    positive,
+    seed,
+)
 from fusion.data.trial import Protocol
 from fusion.studies.results import format_table, write_results
 
@@ -152,11 +162,11 @@ def add_parsers(sub) -> None:
     p.add_argument("--random-objects", type=positive, metavar="N",
                    help="add N procedurally randomised objects (fusion/sim/random_objects.py) to those chosen by "
                         "--objects/--object-file; with --objects all and no file, the random objects alone")
-    p.add_argument("--object-seed", type=int, default=0, help="seed of the random objects (default: 0)")
+    p.add_argument("--object-seed", type=seed, default=0, help="seed of the random objects (default: 0)")
     p.add_argument("--random-exclude",
                    help="keep random objects away from these objects (no near-copies; 'none' for no exclusion; "
                         "default: the paper's held-out objects, which the bundled models never saw)")
-    p.add_argument("--save-objects", type=Path, metavar="FILE",
+    p.add_argument("--save-objects", type=output_file, metavar="FILE",
                    help="write the random objects as an object file (readable by --object-file)")
     p.add_argument("--overwrite", action="store_true", help="replace a data set already in --out")
     add_sim_settings(p)
@@ -210,5 +220,5 @@ def add_parsers(sub) -> None:
 
     p = sub.add_parser("plot", help="plot one trial file (α, ω, gripper, tactile; sections shaded)")
     p.add_argument("trial", type=Path)
-    p.add_argument("--out", type=Path, help="PNG to write (default: beside the trial)")
+    p.add_argument("--out", type=output_file, help="PNG to write (default: beside the trial)")
     p.set_defaults(func=cmd_plot)

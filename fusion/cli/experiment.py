@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from fusion.cli._args import add_backend_args, backend, one_thread, positive
+from fusion.cli._args import add_backend_args, backend, one_thread, output_file, output_folder, positive
 from fusion.studies.results import format_table, write_results
 
 PAPER = "paper"  # every experiment of the paper's estimation tables
@@ -100,12 +100,14 @@ def add_parsers(sub) -> None:
                                    "OUT/paper.md and OUT/paper.json with every table.")
     p.add_argument("name", choices=[e.value for e in Experiment] + [PAPER])
     p.add_argument("--data", type=Path, required=True)
-    p.add_argument("--out", type=Path, required=True, help="results folder (one JSON per job, the tables as .md/.json)")
+    p.add_argument("--out", type=output_folder, required=True,
+                   help="results folder (one JSON per job, the tables as .md/.json)")
     p.add_argument("--preset", choices=["small", "paper"], default="small")
     p.add_argument("--repeats", type=positive, default=1, help="seeds per job (the paper used 5 on the random split)")
     p.add_argument("--epochs", type=positive, help="default: 100 for the paper preset, 60 for small")
     add_backend_args(p, "the jobs")
-    p.add_argument("--json", type=Path, help="also write the rows of every table run as one results JSON ('-' for "
+    p.add_argument("--json", type=output_file,
+                   help="also write the rows of every table run as one results JSON ('-' for "
                    "stdout; default for 'paper': OUT/paper.json)")
     p.add_argument("--finished-only", action="store_true", help="train nothing; tabulate the jobs already done")
     p.add_argument("--no-progress", action="store_true")
@@ -118,9 +120,9 @@ def add_parsers(sub) -> None:
                                    "OUT/NAME and reruns only unfinished trials. Needs pip install 'pivot-fusion[ray]'.")
     p.add_argument("--config", type=Path, required=True, help="sweep TOML file")
     p.add_argument("--data", type=Path, help="data set folder (default: the file's [sweep] data)")
-    p.add_argument("--out", type=Path, required=True, help="results folder: Tune's OUT/NAME and OUT/NAME.json")
+    p.add_argument("--out", type=output_folder, required=True, help="results folder: Tune's OUT/NAME and OUT/NAME.json")
     p.add_argument("--workers", type=positive, default=1, help="trials at a time on a Ray started here (default: 1)")
     p.add_argument("--ray", metavar="ADDRESS", help="run on this Ray cluster instead ('auto', HOST:PORT, "
                                                    "ray://HOST:10001)")
-    p.add_argument("--json", type=Path, help="results JSON (default: OUT/NAME.json; '-' for stdout)")
+    p.add_argument("--json", type=output_file, help="results JSON (default: OUT/NAME.json; '-' for stdout)")
     p.set_defaults(func=cmd_sweep)

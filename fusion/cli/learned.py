@@ -14,6 +14,7 @@ from fusion.cli._args import (
     positive,
     progress,
     recalibration,
+    seed,
 )
 from fusion.studies.results import format_table, write_results
 
@@ -181,7 +182,7 @@ def add_parsers(sub) -> None:
                    f"ignored; default {FINE_TUNE_EPOCHS} epochs)")
     p.add_argument("--out", type=Path, required=True, help="checkpoint to write (.safetensors)")
     add_json(p, "held-out evaluation")
-    p.add_argument("--seed", type=int, default=0, help="weights, batches and the random split (default: 0)")
+    p.add_argument("--seed", type=seed, default=0, help="weights, batches and the random split (default: 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 

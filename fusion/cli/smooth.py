@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from fusion.cli._args import add_backend_args, add_json, backend, fusion_params, one_thread
+from fusion.cli._args import add_backend_args, add_json, backend, fusion_params, one_thread, output_folder
 from fusion.studies.results import format_table, write_results
 
 
@@ -71,7 +71,7 @@ def add_parsers(sub) -> None:
                                    "labels.")
     p.add_argument("trials", type=Path, nargs="+")
     p.add_argument("--model", type=Path, help="checkpoint with fusion parameters (default: the bundled model)")
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--out", type=output_folder, required=True)
     p.add_argument("--lag", type=float, help="fixed lag in seconds (default: the whole trial, a batch solve)")
     p.add_argument("--no-robust", action="store_true", help="no outlier gate (the EKF's NIS gate, a truncated quadratic in the smoother)")
     add_backend_args(p, "the trials")

@@ -126,7 +126,13 @@ def read_info(path: Path) -> CheckpointInfo:
     if header.get("format") != FORMAT or header.get("version") != VERSION:
         raise CheckpointError(f"{path}: format {header.get('format')!r} version {header.get('version')!r} is not "
                               f"{FORMAT!r} version {VERSION}")
-    return CheckpointInfo(config=ModelConfig.from_json_dict(header["model"]), channels=tuple(header["channels"]),
+    try:
+        config = ModelConfig.from_json_dict(header["model"])
+    except (KeyError, TypeError, ValueError) as err:
+        why = f"no {err.args[0]!r}" if isinstance(err, KeyError) else str(err)
+        raise CheckpointError(f"{path}: the header's model description cannot rebuild the network ({why}); "
+                              "write the checkpoint with `pivot train` or `pivot model import-paper`") from None
+    return CheckpointInfo(config=config, channels=tuple(header["channels"]),
                           training=header.get("training", {}), fusion=header.get("fusion"),
                           recalibration=header.get("recalibration"))
 
@@ -166,14 +172,20 @@ def import_paper(state_dict_path: Path, out: Path) -> Path:
         raise CheckpointError(f"{state_dict_path}: not a plain state_dict ({err})") from None
     if isinstance(sd, dict) and "state_dict" in sd:
         sd = sd["state_dict"]
-    needed = ["lstm.weight_ih_l0", "output_linear.weight", "output_linear_final.weight"]
+    if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
+        raise CheckpointError(f"{state_dict_path}: a {type(sd).__name__}, not a state_dict (names → tensors)")
+    needed = ["lstm.weight_ih_l0", "lstm.weight_hh_l0", "output_linear.weight", "output_linear.bias",
+              "output_linear_final.weight", "output_linear_final.bias"]
     missing = [k for k in needed if k not in sd]
     if missing:
         raise CheckpointError(f"{state_dict_path}: not the paper's RegressionLSTM layout (missing {missing})")
-    hidden = sd["lstm.weight_hh_l0"].shape[1]
+    shapes = {k: tuple(sd[k].shape) for k in needed}
+    if any(len(shape) != (2 if "weight" in k else 1) for k, shape in shapes.items()):
+        raise CheckpointError(f"{state_dict_path}: weights must be matrices and biases vectors, got {shapes}")
+    hidden = shapes["lstm.weight_hh_l0"][1]
     layers = len([k for k in sd if k.startswith("lstm.weight_ih_l")])
-    head = sd["output_linear.weight"].shape[0]
-    if sd["lstm.weight_ih_l0"].shape[1] != len(CHANNELS) or sd["output_linear_final.weight"].shape[0] != 2:
+    head = shapes["output_linear.weight"][0]
+    if shapes["lstm.weight_ih_l0"][1] != len(CHANNELS) or shapes["output_linear_final.weight"][0] != 2:
         raise CheckpointError(f"{state_dict_path}: expected 142 inputs and 2 outputs")
     config = ModelConfig(kind=ModelKind.RSE_LSTM, hidden=hidden, layers=layers, dropout=0.0, head=(head,),
                          head_activation="identity", variance_head=False)
@@ -183,6 +195,9 @@ def import_paper(state_dict_path: Path, out: Path) -> Path:
     swap = torch.tensor([1, 0])  # the paper orders outputs [velocity, angle]; ours are [angle, velocity]
     ours["out.weight"], ours["out.bias"] = sd["output_linear_final.weight"][swap], sd["output_linear_final.bias"][swap]
     ours["input_mean"], ours["input_std"] = model.input_mean, model.input_std  # the paper fed raw frames
-    model.load_state_dict(ours)
+    try:
+        model.load_state_dict(ours)
+    except RuntimeError as err:  # the tensors' sizes disagree with one another
+        raise CheckpointError(f"{state_dict_path}: the tensors do not fit one RegressionLSTM ({err})") from None
     return save(model, out, training={"source": f"imported from {Path(state_dict_path).name}",
                                       "note": "no variance head: σ is one label-scale unit (90°, 400 °/s)"})

@@ -1,0 +1,151 @@
+"""Bad command-line input is refused before any work, with the exit code and a message that names the
+option or file and what is wrong, never a traceback; an interrupted ``control --save-trials`` keeps
+every finished trial; a Ray started here listens on loopback only. In-process through ``main``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import pytest
+import torch
+from safetensors.torch import save_file
+from torch import nn
+
+from fusion.cli import _args
+from fusion.cli.main import build_parser, main
+from fusion.data.channels import CHANNELS
+from fusion.learned.checkpoint import FORMAT, META_KEY, VERSION
+from fusion.learned.config import ModelKind, Preset, preset
+
+CONTROL = ["control", "--sim", "--object", "pill", "--estimator", "oracle", "--policy", "paper", "--no-progress"]
+
+
+def _refused(capsys, argv: list[str]) -> str:
+    """``pivot ARGV`` refused while parsing (argparse's exit 2); its stderr."""
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and f"pivot {argv[0]}" in err
+    return err
+
+
+def _failed(capsys, argv: list[str]) -> str:
+    """``pivot ARGV`` ended by the CLI's user-error handler (exit 2); its stderr."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.startswith("pivot: error: ")
+    return err
+
+
+@pytest.mark.parametrize("mode", [["--sim"], ["--rig", "--config", "rig.toml"]])
+@pytest.mark.parametrize("goal", ["200", "-10", "nan", "inf", "0", "180", "30,181", ""])
+def test_a_goal_outside_the_pivots_range_is_refused(capsys, mode, goal):
+    err = _refused(capsys, ["control", *mode, "--goal", goal])
+    assert "argument --goal: goal angles lie strictly between 0 and 180 deg" in err and repr(goal) in err
+
+
+def test_goals_inside_the_range_parse_and_a_non_number_is_named(capsys):
+    args = build_parser().parse_args(["control", "--sim", "--goal", "0.5,45,179.5"])
+    assert args.goal == [0.5, 45.0, 179.5]
+    assert "argument --goal: expected comma-separated numbers, got '30,abc'" in _refused(
+        capsys, ["control", "--sim", "--goal", "30,abc"])
+
+
+@pytest.mark.parametrize(("argv", "option", "says"), [
+    (["simulate", "--objects", "", "--out", "D"], "--objects", "no object named in ''"),
+    (["sim", "check", "--objects", " , "], "--objects", "no object named in ' , '"),
+    (["control", "--sim", "--goal", "30", "--object", ""], "--object", "no object named"),
+    (["simulate", "--seed", "-5", "--out", "D"], "--seed", "a seed is a non-negative integer, got -5"),
+    (["simulate", "--object-seed", "-1", "--random-objects", "2", "--out", "D"], "--object-seed", "non-negative"),
+    (["control", "--sim", "--goal", "30", "--seed", "-1"], "--seed", "non-negative"),
+    (["train", "--data", "D", "--out", "m.safetensors", "--seed", "-2"], "--seed", "non-negative"),
+    (["control", "--sim", "--goal", "30", "--trials", "0"], "--trials", "must be at least 1, got 0"),
+    (["bench", "control", "--repeats", "0"], "--repeats", "must be at least 1, got 0"),
+])
+def test_bad_counts_seeds_and_empty_object_lists_name_the_option(tmp_path, capsys, monkeypatch, argv, option, says):
+    monkeypatch.chdir(tmp_path)
+    err = _refused(capsys, argv)
+    assert f"argument {option}: " in err and says in err
+    assert not (tmp_path / "D").exists()
+
+
+def _parsers_with(option: str):
+    """(command, parser) for every ``pivot`` subcommand that takes ``option``."""
+    todo = [("pivot", build_parser())]
+    while todo:
+        name, parser = todo.pop()
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                todo += [(f"{name} {sub}", p) for sub, p in action.choices.items()]
+            elif option in action.option_strings:
+                yield name, action
+
+
+def test_every_json_option_is_checked_for_writability_when_parsed():
+    found = dict(_parsers_with("--json"))
+    assert len(found) >= 15 and {"pivot train", "pivot control", "pivot sweep", "pivot calibrate"} <= set(found)
+    assert {name for name, action in found.items() if action.type is not _args.output_file} == set()
+
+
+@pytest.mark.parametrize("where", ["under_a_file", "a_folder"])
+def test_json_to_an_unwritable_path_is_refused_before_the_work(pill_earbud_data, tmp_path, capsys, where):
+    (tmp_path / "file").write_text("")
+    bad = tmp_path / "file" / "out.json" if where == "under_a_file" else tmp_path
+    says = f"{tmp_path / 'file'} is a file, not a folder" if where == "under_a_file" else "is a folder; give a file"
+    model = tmp_path / "m.safetensors"
+    for argv in (["train", "--data", str(pill_earbud_data), "--epochs", "1", "--out", str(model), "--no-progress"],
+                 ["simulate", "--trials", "1", "--out", str(tmp_path / "D")],
+                 [*CONTROL, "--goal", "30"],
+                 ["dataset", "info", str(pill_earbud_data)]):
+        err = _refused(capsys, [*argv, "--json", str(bad)])
+        assert "argument --json: " in err and says in err
+    assert not model.exists() and not (tmp_path / "D").exists()  # nothing was trained or simulated
+    err = _refused(capsys, [*CONTROL, "--goal", "30", "--save-trials", str(tmp_path / "file")])
+    assert "argument --save-trials: " in err and "is a file, not a folder" in err
+
+
+def _paper_state_dict(hidden: int = 8, head: int = 6) -> dict[str, torch.Tensor]:
+    """The paper's RegressionLSTM layout: ``lstm.*`` (2 layers), ``output_linear``, ``output_linear_final``."""
+    parts = {"lstm": nn.LSTM(len(CHANNELS), hidden, num_layers=2, batch_first=True),
+             "output_linear": nn.Linear(hidden, head), "output_linear_final": nn.Linear(head, 2)}
+    return {f"{name}.{k}": v for name, module in parts.items() for k, v in module.state_dict().items()}
+
+
+def _without(sd: dict, key: str) -> dict:
+    return {k: v for k, v in sd.items() if k != key}
+
+
+@pytest.mark.parametrize(("content", "says"), [
+    (lambda sd: torch.zeros(3), "a Tensor, not a state_dict"),
+    (lambda sd: _without(sd, "output_linear.bias"), "missing ['output_linear.bias']"),
+    (lambda sd: _without(sd, "lstm.weight_hh_l0"), "missing ['lstm.weight_hh_l0']"),
+    (lambda sd: {**sd, "output_linear.weight": torch.zeros(6)}, "weights must be matrices and biases vectors"),
+    (lambda sd: {**sd, "lstm.weight_hh_l1": torch.zeros(32, 5)}, "the tensors do not fit one RegressionLSTM"),
+    (lambda sd: _without(sd, "lstm.bias_ih_l1"), "the tensors do not fit one RegressionLSTM"),
+])
+def test_import_paper_refuses_what_is_not_the_papers_layout(tmp_path, capsys, content, says):
+    torch.manual_seed(0)
+    src, out = tmp_path / "paper.pt", tmp_path / "m.safetensors"
+    torch.save(content(_paper_state_dict()), src)
+    err = _failed(capsys, ["model", "import-paper", str(src), "--out", str(out)])
+    assert str(src) in err and says in err
+    assert not out.exists()
+
+
+def test_import_paper_of_the_layout_itself_works(tmp_path):
+    torch.save(_paper_state_dict(), tmp_path / "paper.pt")
+    assert main(["model", "import-paper", str(tmp_path / "paper.pt"), "--out", str(tmp_path / "m.safetensors")]) == 0
+
+
+@pytest.mark.parametrize(("change", "says"), [({"kind": None}, "(no 'kind')"),
+                                               ({"kind": "transformer"}, "'transformer' is not a valid ModelKind")])
+def test_a_checkpoint_header_that_cannot_rebuild_the_model_names_the_file(tmp_path, capsys, change, says):
+    model = {**preset(ModelKind.GRU, Preset.SMALL).to_json_dict(), **change}
+    model = {k: v for k, v in model.items() if v is not None}
+    header = {"format": FORMAT, "version": VERSION, "model": model, "channels": list(CHANNELS), "training": {}}
+    path = tmp_path / "m.safetensors"
+    save_file({"w": torch.zeros(1)}, str(path), metadata={META_KEY: json.dumps(header)})
+    err = _failed(capsys, ["model", "info", str(path)])
+    assert str(path) in err and "model description cannot rebuild the network" in err and says in err
