@@ -21,6 +21,7 @@ $(STAMP): $(BIN)/python pyproject.toml
 # One closed-loop pivot to 45° on toothpaste (an object the bundled model never saw): the
 # risk-aware and the paper's controller, each with the fused and the raw-network estimate, same seed.
 demo: $(STAMP)
+	rm -rf $(DEMO)/trials  # --save-trials wants a folder without trials: the last demo's are replaced
 	$(BIN)/pivot control --sim --object toothpaste --goal 45 --estimator fused,lstm --policy risk-aware,paper \
 		--seed 0 --plot $(DEMO)/closed_loop.png --json $(DEMO)/control.json --save-trials $(DEMO)/trials
 

@@ -9,12 +9,15 @@ import json
 
 import pytest
 import torch
+from conftest import assert_trials_equal
 from safetensors.torch import save_file
 from torch import nn
 
 from fusion.cli import _args
 from fusion.cli.main import build_parser, main
 from fusion.data.channels import CHANNELS
+from fusion.data.dataset import read_manifest
+from fusion.data.trialfile import read_trial
 from fusion.learned.checkpoint import FORMAT, META_KEY, VERSION
 from fusion.learned.config import ModelKind, Preset, preset
 
@@ -149,3 +152,39 @@ def test_a_checkpoint_header_that_cannot_rebuild_the_model_names_the_file(tmp_pa
     save_file({"w": torch.zeros(1)}, str(path), metadata={META_KEY: json.dumps(header)})
     err = _failed(capsys, ["model", "info", str(path)])
     assert str(path) in err and "model description cannot rebuild the network" in err and says in err
+
+
+def test_interrupted_control_keeps_every_finished_trial(tmp_path, monkeypatch, capsys):
+    """Ctrl-C in the second trial: the first is on disk, readable, in the manifest; the exit code says so."""
+    import fusion.sim.closed_loop as closed_loop
+
+    real, finished = closed_loop.simulate_closed_loop, []
+
+    def first_then_interrupted(spec, make):
+        if finished:
+            raise KeyboardInterrupt
+        finished.append(real(spec, make))
+        return finished[-1]
+
+    monkeypatch.setattr(closed_loop, "simulate_closed_loop", first_then_interrupted)
+    out = tmp_path / "trials"
+    assert main([*CONTROL, "--goal", "30", "--trials", "3", "--save-trials", str(out)]) == 130
+    assert f"the 1 finished trial(s) are kept in {out}" in capsys.readouterr().err
+    assert [p.name for p in out.glob("*.parquet")] == ["oracle_paper_000.parquet"]
+    assert_trials_equal(read_trial(out / "oracle_paper_000.parquet"), finished[0].outcome.trial)
+    config, entries = read_manifest(out)
+    assert [e.file for e in entries] == ["oracle_paper_000.parquet"] and config["complete"] is False
+    assert entries[0].goal_deg == 30.0 and entries[0].object_name == "pill"
+
+
+def test_saved_trials_form_a_complete_data_set_and_are_never_overwritten(tmp_path, capsys):
+    out = tmp_path / "trials"
+    assert main([*CONTROL, "--goal", "30", "--trials", "2", "--save-trials", str(out)]) == 0
+    config, entries = read_manifest(out)
+    assert [e.file for e in entries] == ["oracle_paper_000.parquet", "oracle_paper_001.parquet"]
+    assert config["complete"] is True and config["goal_deg"] == [30.0] and config["trials"] == 2
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    capsys.readouterr()
+    err = _failed(capsys, [*CONTROL, "--goal", "45", "--save-trials", str(out)])
+    assert f"{out} already holds trials" in err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before

@@ -76,14 +76,55 @@ def _setup(args: argparse.Namespace):
     return ControlSetup(network=network, params=params, mlp=mlp, pipeline=pipeline, risk=risk), info, path
 
 
-def _run_pairs(setup, specs, pairs, *, progress: bool, runner=None):
+class _TrialSaver:
+    """``--save-trials``: each closed-loop trial written as it finishes (atomically, as every trial file
+    is) and the folder's manifest rewritten after it, so an interrupted run keeps every finished trial
+    as a data set (``complete: false`` in the manifest until the run ends)."""
+
+    def __init__(self, folder: Path, *, config: dict) -> None:
+        from fusion.data.dataset import MANIFEST_NAME
+
+        if (folder / MANIFEST_NAME).exists() or any(folder.glob("*.parquet")):
+            raise ValueError(f"{folder} already holds trials; choose another --save-trials folder (nothing was "
+                             "overwritten)")
+        self.folder, self.config, self.entries, self._done = folder, config, [], {}
+
+    def __call__(self, name: str, outcome) -> None:
+        from fusion.data.dataset import ManifestEntry
+        from fusion.data.trialfile import write_trial
+
+        i = self._done[name] = self._done.get(name, -1) + 1
+        file, trial = f"{name.replace('/', '_')}_{i:03d}.parquet", outcome.outcome.trial
+        write_trial(trial, self.folder / file)
+        self.entries.append(ManifestEntry.from_trial(trial, file))
+        self._write_manifest(complete=False)
+
+    def finish(self) -> None:
+        self._write_manifest(complete=True)
+
+    def _write_manifest(self, *, complete: bool) -> None:
+        from fusion.data.dataset import write_manifest
+
+        write_manifest(self.folder, self.entries, created_by="pivot control", config={**self.config,
+                                                                                      "complete": complete})
+
+
+def _run_pairs(setup, specs, pairs, *, progress: bool, runner=None, on_trial=None):
+    """Every pair on ``specs``; ``on_trial(pair name, outcome)`` is called as each trial finishes."""
     from fusion.sim.closed_loop import simulate_closed_loop
     from fusion.studies.control import run_pair, score
 
-    rows, firsts, outcomes = [], [], {}
+    rows, firsts, outcomes, one_trial = [], [], {}, runner or simulate_closed_loop
     for estimator, policy in pairs:
         name = f"{estimator.value}/{policy.value}"
-        runs = run_pair(setup, specs, estimator=estimator, policy=policy, runner=runner or simulate_closed_loop,
+
+        def run(spec, make, name=name):
+            outcome = one_trial(spec, make)
+            if on_trial is not None:
+                on_trial(name, outcome)
+            return outcome
+
+        runs = run_pair(setup, specs, estimator=estimator, policy=policy, runner=run,
                         progress=lambda s, n=name: bars(s, n, enabled=progress))
         outcomes[name] = runs
         rows += score(runs, estimator=estimator.value, policy=policy.value)
@@ -92,9 +133,10 @@ def _run_pairs(setup, specs, pairs, *, progress: bool, runner=None):
 
 
 def cmd_control(args: argparse.Namespace) -> int:
+    import sys
+
     from fusion.control.estimators import EstimatorKind
     from fusion.control.loop import PolicyKind
-    from fusion.data.trialfile import write_trial
     from fusion.sim.objects import load_objects, select_objects
     from fusion.studies.control import control_specs
     from fusion.studies.plotting import plot_closed_loop
@@ -119,7 +161,17 @@ def cmd_control(args: argparse.Namespace) -> int:
         runner = functools.partial(run_hil_trial, hil=HilConfig(transport=args.transport))
         print(f"hardware in the loop: the rig's loop and Robotiq driver over Modbus RTU ({args.transport}), "
               "simulated devices; each trial runs in real time")
-    rows, firsts, outcomes = _run_pairs(setup, specs, pairs, progress=not args.no_progress, runner=runner)
+    config = {"model": str(path), "mode": "hil" if args.hil else "sim", "goal_deg": args.goal,
+              "approach_deg": _floats(args.approach), "trials": args.trials, "seed": args.seed}
+    saver = _TrialSaver(args.save_trials, config=config) if args.save_trials else None
+    try:
+        rows, firsts, outcomes = _run_pairs(setup, specs, pairs, progress=not args.no_progress, runner=runner,
+                                            on_trial=saver)
+    except KeyboardInterrupt:
+        if saver is not None:
+            print(f"interrupted: the {len(saver.entries)} finished trial(s) are kept in {args.save_trials}",
+                  file=sys.stderr)
+        raise
     trial_rows = [{"pair": name, "object": o.outcome.trial.meta.object_name, "seed": o.outcome.trial.meta.seed,
                    "goal_deg": o.goal_deg, "rest_deg": o.rest_deg, "te_deg": o.te_deg, "failed": o.failed,
                    "creeps": o.creeps, "reason": o.reason or "-"}
@@ -128,18 +180,13 @@ def cmd_control(args: argparse.Namespace) -> int:
     print()
     print(format_table([r for r in rows if r["object"] == "all"],
                        SUMMARY_COLUMNS + (["tick_ms_p50", "tick_ms_p99", "missed_ticks"] if args.hil else [])))
-    if args.save_trials:
-        args.save_trials.mkdir(parents=True, exist_ok=True)
-        for name, runs in outcomes.items():
-            for i, o in enumerate(runs):
-                write_trial(o.outcome.trial, args.save_trials / f"{name.replace('/', '_')}_{i:03d}.parquet")
+    if saver is not None:
+        saver.finish()
         print(f"closed-loop trials written to {args.save_trials}")
     if args.plot:
         print(f"plot written to {plot_closed_loop(firsts, args.plot)}")
     if args.json:
-        write_results(args.json, "control", {"model": str(path), "mode": "hil" if args.hil else "sim",
-                                             "goal_deg": args.goal, "approach_deg": _floats(args.approach),
-                                             "trials": args.trials, "seed": args.seed}, rows)
+        write_results(args.json, "control", config, rows)
     return 0
 
 
