@@ -5,7 +5,12 @@ every finished trial; a Ray started here listens on loopback only. In-process th
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -13,6 +18,7 @@ from conftest import assert_trials_equal
 from safetensors.torch import save_file
 from torch import nn
 
+import fusion
 from fusion.cli import _args
 from fusion.cli.main import build_parser, main
 from fusion.data.channels import CHANNELS
@@ -20,6 +26,7 @@ from fusion.data.dataset import read_manifest
 from fusion.data.trialfile import read_trial
 from fusion.learned.checkpoint import FORMAT, META_KEY, VERSION
 from fusion.learned.config import ModelKind, Preset, preset
+from fusion.studies.parallel import Backend
 
 CONTROL = ["control", "--sim", "--object", "pill", "--estimator", "oracle", "--policy", "paper", "--no-progress"]
 
@@ -188,3 +195,39 @@ def test_saved_trials_form_a_complete_data_set_and_are_never_overwritten(tmp_pat
     err = _failed(capsys, [*CONTROL, "--goal", "45", "--save-trials", str(out)])
     assert f"{out} already holds trials" in err
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+def test_ray_bind_is_only_for_a_ray_started_here():
+    with pytest.raises(ValueError, match="--ray-bind 10.1.2.3: where a Ray started here listens"):
+        list(Backend(ray_address="auto", ray_bind="10.1.2.3").map_unordered(abs, [1], shared={}))
+
+
+LISTENING = """
+import json, os, psutil
+from fusion.studies.parallel import Backend
+
+def listening(_, *, driver):
+    found = set()
+    for p in psutil.Process(driver).children(recursive=True):
+        try:
+            found |= {c.laddr.ip for c in p.net_connections(kind="inet") if c.status == psutil.CONN_LISTEN}
+        except psutil.Error:
+            pass
+    return sorted(found)
+
+[(_, found)] = Backend(ray_address="local").map_unordered(listening, [0], shared={"driver": os.getpid()})
+print(json.dumps(found))
+"""
+
+
+@pytest.mark.slow
+def test_a_ray_started_here_listens_on_loopback_only():
+    """``--ray local``: every socket Ray's processes listen on is a loopback address (its own process,
+    so that how ray is imported is this test's alone)."""
+    pytest.importorskip("ray")
+    env = {**os.environ, "RAY_AUTH_MODE": "disabled", "PYTHONPATH": str(Path(fusion.__file__).parents[1])}
+    env.pop("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", None)
+    run = subprocess.run([sys.executable, "-c", LISTENING], env=env, capture_output=True, text=True, check=True)
+    found = [ipaddress.ip_address(a) for a in json.loads(run.stdout.strip().splitlines()[-1])]
+    assert found  # the GCS, the raylet and the worker listen
+    assert [str(a) for a in found if not (getattr(a, "ipv4_mapped", None) or a).is_loopback] == []

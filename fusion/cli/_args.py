@@ -150,6 +150,16 @@ def add_backend_args(p: argparse.ArgumentParser, what: str) -> None:
                    help=f"local processes to run {what} in, torch on one thread each (default: 1, this process)")
     p.add_argument("--ray", metavar="ADDRESS", help=f"run {what} as Ray tasks on this cluster ('auto', HOST:PORT, "
                    "ray://HOST:10001, or 'local' to start one here); needs pip install 'pivot-fusion[ray]'")
+    add_ray_bind(p, "--ray local")
+
+
+def add_ray_bind(p: argparse.ArgumentParser, started: str) -> None:
+    """``--ray-bind``: the address a Ray started here (``started`` says when) listens on."""
+    from fusion.studies.parallel import LOOPBACK
+
+    p.add_argument("--ray-bind", metavar="HOST", default=LOOPBACK,
+                   help=f"where the Ray started by {started} listens (default {LOOPBACK}: this machine only); this "
+                        "machine's network address lets other machines reach it, and run code on it")
 
 
 def backend(args: argparse.Namespace):
@@ -158,4 +168,4 @@ def backend(args: argparse.Namespace):
 
     if args.ray is not None and args.workers != 1:
         raise ValueError("give --workers or --ray, not both (Ray places one task per CPU of the cluster)")
-    return Backend(workers=args.workers, ray_address=args.ray)
+    return Backend(workers=args.workers, ray_address=args.ray, ray_bind=args.ray_bind)

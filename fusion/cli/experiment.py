@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from fusion.cli._args import add_backend_args, backend, one_thread, output_file, output_folder, positive
+from fusion.cli._args import add_backend_args, add_ray_bind, backend, one_thread, output_file, output_folder, positive
 from fusion.studies.results import format_table, write_results
 
 PAPER = "paper"  # every experiment of the paper's estimation tables
@@ -77,7 +77,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     config = SweepConfig.from_toml(args.config, data=args.data)
     seqs = load_sequences(config.data)
     try:
-        rows = sweep(config, seqs, args.out, workers=args.workers, ray_address=args.ray)
+        rows = sweep(config, seqs, args.out, workers=args.workers, ray_address=args.ray, ray_bind=args.ray_bind)
     except JobsFailed as err:
         raise ValueError(f"{err}; finished trials are kept in {args.out / config.name}: run the same command again "
                          "to rerun the others") from err
@@ -124,5 +124,6 @@ def add_parsers(sub) -> None:
     p.add_argument("--workers", type=positive, default=1, help="trials at a time on a Ray started here (default: 1)")
     p.add_argument("--ray", metavar="ADDRESS", help="run on this Ray cluster instead ('auto', HOST:PORT, "
                                                    "ray://HOST:10001)")
+    add_ray_bind(p, "a sweep without --ray")
     p.add_argument("--json", type=output_file, help="results JSON (default: OUT/NAME.json; '-' for stdout)")
     p.set_defaults(func=cmd_sweep)

@@ -5,14 +5,19 @@ the paper's experiment grid, offline smoothing and sweeps. The executor schedule
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import ipaddress
 import multiprocessing
+import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, TypeVar
 
 Item = TypeVar("Item")
+LOCAL_RAY = "local"  # ray.init's address for a Ray started in this process
+LOOPBACK = "127.0.0.1"
 
 
 class JobsFailed(RuntimeError):
@@ -28,11 +33,13 @@ class JobsFailed(RuntimeError):
 class Backend:
     """Where independent jobs run: in this process (``workers`` 1), in ``workers`` local processes,
     or as Ray tasks (one CPU each) on the cluster at ``ray_address`` ("auto", "HOST:PORT",
-    "ray://HOST:10001", or "local" to start one here). Local workers and Ray tasks run torch on
-    one thread: two processes with default threads on two cores run about 100× slower."""
+    "ray://HOST:10001", or "local" to start one here, listening on ``ray_bind``: see
+    :func:`ray_session`). Local workers and Ray tasks run torch on one thread: two processes with
+    default threads on two cores run about 100× slower."""
 
     workers: int = 1
     ray_address: str | None = None
+    ray_bind: str = LOOPBACK
 
     def __post_init__(self) -> None:
         if self.workers < 1:
@@ -47,7 +54,7 @@ class Backend:
         if not items:
             return
         if self.ray_address is not None:
-            yield from _map_ray(fn, items, shared=shared, address=self.ray_address)
+            yield from _map_ray(fn, items, shared=shared, address=self.ray_address, bind=self.ray_bind)
         elif self.workers == 1:
             failures = []
             for item in items:
@@ -111,15 +118,51 @@ def _ray_call(fn: Callable[..., Any], shared: dict[str, Any], item: Any) -> Any:
     return fn(item, **shared)
 
 
-def _map_ray(fn, items, *, shared, address):
+@contextlib.contextmanager
+def ray_session(address: str | None, *, num_cpus: int | None = None, bind: str = LOOPBACK) -> Iterator[Any]:
+    """The ``ray`` module, connected for the ``with`` block: to the cluster at ``address``, or to a Ray
+    started here (``address`` None or "local", ``num_cpus`` CPUs) whose servers listen on ``bind``
+    only: loopback unless widened (``--ray-bind``), since Ray runs whatever code reaches its ports.
+    A Ray this process already had initialised is used as it is and left running."""
+    local = address in (None, LOCAL_RAY)
+    if not local and not _is_loopback(bind):
+        raise ValueError(f"--ray-bind {bind}: where a Ray started here listens; the Ray at {address} is not")
+    if local and _is_loopback(bind):
+        # Ray's servers listen on the node's address (older Ray: on every interface unless that is
+        # 127.0.0.1). ray.init turns a loopback _node_ip_address into the machine's own address, except
+        # in Ray's single-machine mode, which this variable selects when ray is imported: then the
+        # node is 127.0.0.1.
+        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
     try:
         import ray
     except ImportError as err:
-        raise ValueError("--ray needs Ray: pip install 'pivot-fusion[ray]'") from err
+        raise ValueError("Ray is not installed: pip install 'pivot-fusion[ray]'") from err
     started = not ray.is_initialized()
     if started:
-        ray.init(address=address, include_dashboard=False)
+        kwargs = {"address": LOCAL_RAY, "num_cpus": num_cpus} if local else {"address": address}
+        if local and not _is_loopback(bind):
+            kwargs["_node_ip_address"] = bind
+        ray.init(include_dashboard=False, **kwargs)
     try:
+        if started and local and _is_loopback(bind) and not _is_loopback(ray.util.get_node_ip_address()):
+            raise ValueError(f"the Ray started here listens on {ray.util.get_node_ip_address()}, not on loopback "
+                             "(ray was imported before it could be asked for a single-machine Ray); set "
+                             "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0, or pass --ray-bind with that address")
+        yield ray
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
+def _map_ray(fn, items, *, shared, address, bind):
+    with ray_session(address, bind=bind) as ray:
         task = ray.remote(num_cpus=1)(_ray_call)  # Ray retries a task whose worker died, not one that raised
         shared_ref = ray.put(shared)  # one copy in the object store, not one per task
         refs = {task.remote(fn, shared_ref, item): item for item in items}
@@ -134,6 +177,3 @@ def _map_ray(fn, items, *, shared, address):
             yield refs[done[0]], result
         if failures:
             raise JobsFailed(failures)
-    finally:
-        if started:
-            ray.shutdown()

@@ -18,7 +18,7 @@ from fusion.learned.config import ModelConfig, ModelKind, Preset, preset
 from fusion.learned.evaluate import SECTION_COLUMNS, evaluate
 from fusion.learned.threads import one_thread
 from fusion.learned.train import TrainConfig, train
-from fusion.studies.parallel import JobsFailed
+from fusion.studies.parallel import LOOPBACK, JobsFailed, ray_session
 
 
 class Distribution(enum.Enum):
@@ -149,20 +149,17 @@ def sweep_trial(params: dict[str, Any], *, seqs: Sequence[TrialSequence], config
 
 
 def sweep(config: SweepConfig, seqs: Sequence[TrialSequence], out_dir: Path, *, workers: int = 1,
-          ray_address: str | None = None) -> list[dict[str, Any]]:
+          ray_address: str | None = None, ray_bind: str = LOOPBACK) -> list[dict[str, Any]]:
     """Run (or resume) a sweep with Ray Tune into ``out_dir/<name>`` (Tune's own experiment folder,
     restored when it exists: finished trials are kept, unfinished and errored ones rerun). On
-    ``ray_address``, or on a Ray started here with ``workers`` CPUs; one CPU per trial. Returns
-    one row per trial, best first: its parameters, then its validation figures."""
-    try:
-        import ray
-        from ray import tune
-    except ImportError as err:
-        raise ValueError("pivot sweep needs Ray Tune: pip install 'pivot-fusion[ray]'") from err
-    started = not ray.is_initialized()
-    if started:
-        ray.init(address=ray_address, num_cpus=None if ray_address else workers, include_dashboard=False)
-    try:
+    ``ray_address``, or on a Ray started here with ``workers`` CPUs, listening on ``ray_bind``
+    (:func:`~fusion.studies.parallel.ray_session`); one CPU per trial. Returns one row per trial,
+    best first: its parameters, then its validation figures."""
+    with ray_session(ray_address, num_cpus=workers, bind=ray_bind):  # first: it decides how ray is imported
+        try:
+            from ray import tune
+        except ImportError as err:
+            raise ValueError("pivot sweep needs Ray Tune: pip install 'pivot-fusion[ray]'") from err
         trainable = tune.with_resources(tune.with_parameters(sweep_trial, seqs=seqs, config=config), {"cpu": 1})
         path = (Path(out_dir) / config.name).resolve()
         if tune.Tuner.can_restore(str(path)):
@@ -175,9 +172,6 @@ def sweep(config: SweepConfig, seqs: Sequence[TrialSequence], out_dir: Path, *, 
         grid = tuner.fit()
         if grid.errors:
             raise JobsFailed([(r.path, r.error) for r in grid if r.error is not None])
-    finally:
-        if started:
-            ray.shutdown()
     rows = [{**{k: list(v) if isinstance(v, tuple) else v for k, v in r.config.items()},
              **{k: r.metrics[k] for k in (*SECTION_COLUMNS, "n_fit", "n_validation")}} for r in grid]
     return sorted(rows, key=lambda r: r[config.metric])
