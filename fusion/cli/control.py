@@ -9,10 +9,13 @@ import contextlib
 import time
 from pathlib import Path
 
-from fusion.cli._args import one_thread
+from fusion.cli._args import object_names, one_thread, output_file, output_folder, positive, seed
 from fusion.cli._args import progress as bars
 from fusion.studies.results import format_table, write_results
 
+# The pivot angle α lies in [0°, 180°] (DESIGN.md, Estimation: the object only falls, and the simulator
+# stops it at either end), so a goal must lie strictly inside: 0 is met before the loop starts, 180 never.
+GOAL_RANGE_DEG = (0.0, 180.0)
 SUMMARY_COLUMNS = ["estimator", "policy", "object", "n_trials", "te_deg_mean", "te_deg_std", "fr", "creeps_mean"]
 
 
@@ -39,6 +42,20 @@ def _floats(text: str) -> list[float]:
         raise ValueError(f"expected comma-separated numbers, got {text!r}") from None
 
 
+def _goals(text: str) -> list[float]:
+    """``--goal``: comma-separated angles, deg, each finite and strictly inside :data:`GOAL_RANGE_DEG`."""
+    low, high = GOAL_RANGE_DEG
+    try:
+        values = _floats(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    bad = [v for v in values if not low < v < high]  # NaN fails every comparison
+    if bad or not values:
+        raise argparse.ArgumentTypeError(f"goal angles lie strictly between {low:g} and {high:g} deg (the pivot's "
+                                         f"range), got {text!r}")
+    return values
+
+
 def _setup(args: argparse.Namespace):
     """The loops' ingredients: the network and its fusion parameters, the MLP, the close pipeline."""
 
@@ -59,14 +76,55 @@ def _setup(args: argparse.Namespace):
     return ControlSetup(network=network, params=params, mlp=mlp, pipeline=pipeline, risk=risk), info, path
 
 
-def _run_pairs(setup, specs, pairs, *, progress: bool, runner=None):
+class _TrialSaver:
+    """``--save-trials``: each closed-loop trial written as it finishes (atomically, as every trial file
+    is) and the folder's manifest rewritten after it, so an interrupted run keeps every finished trial
+    as a data set (``complete: false`` in the manifest until the run ends)."""
+
+    def __init__(self, folder: Path, *, config: dict) -> None:
+        from fusion.data.dataset import MANIFEST_NAME
+
+        if (folder / MANIFEST_NAME).exists() or any(folder.glob("*.parquet")):
+            raise ValueError(f"{folder} already holds trials; choose another --save-trials folder (nothing was "
+                             "overwritten)")
+        self.folder, self.config, self.entries, self._done = folder, config, [], {}
+
+    def __call__(self, name: str, outcome) -> None:
+        from fusion.data.dataset import ManifestEntry
+        from fusion.data.trialfile import write_trial
+
+        i = self._done[name] = self._done.get(name, -1) + 1
+        file, trial = f"{name.replace('/', '_')}_{i:03d}.parquet", outcome.outcome.trial
+        write_trial(trial, self.folder / file)
+        self.entries.append(ManifestEntry.from_trial(trial, file))
+        self._write_manifest(complete=False)
+
+    def finish(self) -> None:
+        self._write_manifest(complete=True)
+
+    def _write_manifest(self, *, complete: bool) -> None:
+        from fusion.data.dataset import write_manifest
+
+        write_manifest(self.folder, self.entries, created_by="pivot control", config={**self.config,
+                                                                                      "complete": complete})
+
+
+def _run_pairs(setup, specs, pairs, *, progress: bool, runner=None, on_trial=None):
+    """Every pair on ``specs``; ``on_trial(pair name, outcome)`` is called as each trial finishes."""
     from fusion.sim.closed_loop import simulate_closed_loop
     from fusion.studies.control import run_pair, score
 
-    rows, firsts, outcomes = [], [], {}
+    rows, firsts, outcomes, one_trial = [], [], {}, runner or simulate_closed_loop
     for estimator, policy in pairs:
         name = f"{estimator.value}/{policy.value}"
-        runs = run_pair(setup, specs, estimator=estimator, policy=policy, runner=runner or simulate_closed_loop,
+
+        def run(spec, make, name=name):
+            outcome = one_trial(spec, make)
+            if on_trial is not None:
+                on_trial(name, outcome)
+            return outcome
+
+        runs = run_pair(setup, specs, estimator=estimator, policy=policy, runner=run,
                         progress=lambda s, n=name: bars(s, n, enabled=progress))
         outcomes[name] = runs
         rows += score(runs, estimator=estimator.value, policy=policy.value)
@@ -75,9 +133,10 @@ def _run_pairs(setup, specs, pairs, *, progress: bool, runner=None):
 
 
 def cmd_control(args: argparse.Namespace) -> int:
+    import sys
+
     from fusion.control.estimators import EstimatorKind
     from fusion.control.loop import PolicyKind
-    from fusion.data.trialfile import write_trial
     from fusion.sim.objects import load_objects, select_objects
     from fusion.studies.control import control_specs
     from fusion.studies.plotting import plot_closed_loop
@@ -91,7 +150,7 @@ def cmd_control(args: argparse.Namespace) -> int:
     objects = load_objects(args.object_file) if args.object_file else select_objects(args.object)
     pairs = [(e, p) for e in estimators for p in policies]
     setup, _, path = _setup(args)
-    specs = control_specs(objects, goals=_floats(args.goal), approaches=_floats(args.approach), repeats=args.trials,
+    specs = control_specs(objects, goals=args.goal, approaches=_floats(args.approach), repeats=args.trials,
                           seed=args.seed)
     runner = None
     if args.hil:
@@ -102,7 +161,17 @@ def cmd_control(args: argparse.Namespace) -> int:
         runner = functools.partial(run_hil_trial, hil=HilConfig(transport=args.transport))
         print(f"hardware in the loop: the rig's loop and Robotiq driver over Modbus RTU ({args.transport}), "
               "simulated devices; each trial runs in real time")
-    rows, firsts, outcomes = _run_pairs(setup, specs, pairs, progress=not args.no_progress, runner=runner)
+    config = {"model": str(path), "mode": "hil" if args.hil else "sim", "goal_deg": args.goal,
+              "approach_deg": _floats(args.approach), "trials": args.trials, "seed": args.seed}
+    saver = _TrialSaver(args.save_trials, config=config) if args.save_trials else None
+    try:
+        rows, firsts, outcomes = _run_pairs(setup, specs, pairs, progress=not args.no_progress, runner=runner,
+                                            on_trial=saver)
+    except KeyboardInterrupt:
+        if saver is not None:
+            print(f"interrupted: the {len(saver.entries)} finished trial(s) are kept in {args.save_trials}",
+                  file=sys.stderr)
+        raise
     trial_rows = [{"pair": name, "object": o.outcome.trial.meta.object_name, "seed": o.outcome.trial.meta.seed,
                    "goal_deg": o.goal_deg, "rest_deg": o.rest_deg, "te_deg": o.te_deg, "failed": o.failed,
                    "creeps": o.creeps, "reason": o.reason or "-"}
@@ -111,18 +180,13 @@ def cmd_control(args: argparse.Namespace) -> int:
     print()
     print(format_table([r for r in rows if r["object"] == "all"],
                        SUMMARY_COLUMNS + (["tick_ms_p50", "tick_ms_p99", "missed_ticks"] if args.hil else [])))
-    if args.save_trials:
-        args.save_trials.mkdir(parents=True, exist_ok=True)
-        for name, runs in outcomes.items():
-            for i, o in enumerate(runs):
-                write_trial(o.outcome.trial, args.save_trials / f"{name.replace('/', '_')}_{i:03d}.parquet")
+    if saver is not None:
+        saver.finish()
         print(f"closed-loop trials written to {args.save_trials}")
     if args.plot:
         print(f"plot written to {plot_closed_loop(firsts, args.plot)}")
     if args.json:
-        write_results(args.json, "control", {"model": str(path), "mode": "hil" if args.hil else "sim",
-                                             "goal_deg": _floats(args.goal), "approach_deg": _floats(args.approach),
-                                             "trials": args.trials, "seed": args.seed}, rows)
+        write_results(args.json, "control", config, rows)
     return 0
 
 
@@ -148,7 +212,7 @@ def _control_rig(args: argparse.Namespace, estimators, policies) -> int:
     from fusion.hw.recorder import TrialRecorder
     from fusion.hw.rig import RigConfig, open_rig, run_pivot
 
-    if len(estimators) != 1 or len(policies) != 1 or len(_floats(args.goal)) != 1:
+    if len(estimators) != 1 or len(policies) != 1 or len(args.goal) != 1:
         raise ValueError("on the rig, give one --estimator, one --policy and one --goal per trial")
     if estimators[0] is EstimatorKind.ORACLE:
         raise ValueError("the rig has no ground truth for the oracle estimator; choose lstm, mlp or fused")
@@ -158,7 +222,7 @@ def _control_rig(args: argparse.Namespace, estimators, policies) -> int:
     args.close_pipeline = args.close_pipeline or config.close_pipeline
     setup, _, path = _setup(args)
     make = setup.factory(estimators[0], policies[0])
-    goal, plan = _floats(args.goal)[0], config.trial
+    goal, plan = args.goal[0], config.trial
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     recording = config.record_dir / f"{stamp}_{plan.object_name}_goal{goal:g}.arrows"
     meta = TrialMeta(object_name=plan.object_name, protocol=Protocol.ANGLE_GOAL, source="rig", goal_deg=goal,
@@ -290,7 +354,7 @@ def _add_models(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overshoot-risk", type=_probability,
                    help="risk-aware: the chance of stopping beyond goal + ε it accepts (default: stop on the "
                         "predicted median; the prediction's spread is wider than its errors, see README)")
-    p.add_argument("--seed", type=int, default=0, help="same seed, same trials (default: 0)")
+    p.add_argument("--seed", type=seed, default=0, help="same seed, same trials (default: 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -310,17 +374,22 @@ def add_parsers(sub, bench) -> None:
                    help="--hil: Modbus RTU over loopback TCP or over a pseudo-terminal serial pair (default tcp)")
     p.add_argument("--config", type=Path, help="--rig: the rig's TOML file (see examples/rig.toml)")
     p.add_argument("--yes", action="store_true", help="--rig: do not wait for Enter before gripping the object")
-    p.add_argument("--object", default="toothpaste", help="object name(s), comma-separated (default: toothpaste)")
+    p.add_argument("--object", type=object_names, default="toothpaste",
+                   help="object name(s), comma-separated (default: toothpaste)")
     p.add_argument("--object-file", type=Path, help="TOML file of [[object]] tables instead of --object")
-    p.add_argument("--goal", required=True, help="goal angle(s), deg, comma-separated")
+    p.add_argument("--goal", type=_goals, required=True,
+                   help=f"goal angle(s), deg, comma-separated, strictly between {GOAL_RANGE_DEG[0]:g} and "
+                        f"{GOAL_RANGE_DEG[1]:g}")
     p.add_argument("--approach", default="0",
                    help="approach angle(s), deg, comma-separated (default 0; a negative first one as --approach=-30,0)")
     p.add_argument("--estimator", default="fused", help="oracle, lstm, mlp, fused (comma-separated; default fused)")
     p.add_argument("--policy", default="risk-aware", help="paper, risk-aware (comma-separated; default risk-aware)")
-    p.add_argument("--trials", type=int, default=1, help="trials per object × approach × goal and pair (default 1)")
-    p.add_argument("--plot", type=Path, help="PNG: α truth / estimate ± 2σ / raw network, gripper, close commands")
-    p.add_argument("--save-trials", type=Path, help="folder to write the closed-loop trial files to")
-    p.add_argument("--json", type=Path, help="write the rows as results JSON ('-' for stdout)")
+    p.add_argument("--trials", type=positive, default=1,
+                   help="trials per object × approach × goal and pair (default 1)")
+    p.add_argument("--plot", type=output_file,
+                   help="PNG: α truth / estimate ± 2σ / raw network, gripper, close commands")
+    p.add_argument("--save-trials", type=output_folder, help="folder to write the closed-loop trial files to")
+    p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
     _add_models(p)
     p.set_defaults(func=cmd_control)
 
@@ -328,7 +397,7 @@ def add_parsers(sub, bench) -> None:
                        description="From Angle-Goal trials (simulated or logged on the rig): the numbers the "
                                    "risk-aware controller predicts the stop with.")
     p.add_argument("--data", type=Path, required=True, help="data set folder with Angle-Goal trials")
-    p.add_argument("--out", type=Path, required=True, help="JSON file to write")
+    p.add_argument("--out", type=output_file, required=True, help="JSON file to write")
     p.set_defaults(func=cmd_measure_close)
 
     rig = sub.add_parser("rig", help="rig calibration").add_subparsers(dest="rig_command", required=True)
@@ -341,8 +410,8 @@ def add_parsers(sub, bench) -> None:
     p.add_argument("--config", type=Path, required=True, help="the rig's TOML file (its [gripper] link is used)")
     p.add_argument("--counts", default="0,50,100,150,200,230", help="positions to measure, comma-separated counts")
     p.add_argument("--widths-mm", help="the measured openings in the same order, instead of asking")
-    p.add_argument("--out", type=Path, required=True, help="JSON file to write")
-    p.add_argument("--json", type=Path, help="write the rows as results JSON ('-' for stdout)")
+    p.add_argument("--out", type=output_file, required=True, help="JSON file to write")
+    p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
     p.set_defaults(func=cmd_rig_calibrate_width)
 
     p = bench.add_parser("control", help="closed-loop TE and FR of every estimator × policy pair on unseen objects",
@@ -350,8 +419,9 @@ def add_parsers(sub, bench) -> None:
                                      "objects the model never saw, every pair on the same trials, with the paper's "
                                      "figures beside.")
     p.add_argument("--quick", action="store_true", help="approach 0° only (a third of the trials)")
-    p.add_argument("--repeats", type=int, default=1, help="trials per grid cell (default 1)")
-    p.add_argument("--objects", help="comma-separated objects (default: those the model was trained without)")
-    p.add_argument("--json", type=Path, help="write the rows as results JSON ('-' for stdout)")
+    p.add_argument("--repeats", type=positive, default=1, help="trials per grid cell (default 1)")
+    p.add_argument("--objects", type=object_names,
+                   help="comma-separated objects (default: those the model was trained without)")
+    p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
     _add_models(p)
     p.set_defaults(func=cmd_bench_control)

@@ -16,6 +16,7 @@ from fusion.cli._args import (
     positive,
     progress,
     recalibration,
+    seed,
 )
 from fusion.studies.results import format_table, write_results
 
@@ -184,7 +185,7 @@ def add_parsers(sub) -> None:
     p.add_argument("--out", type=Path, required=True, help="checkpoint to write (.safetensors)")
     add_overwrite(p, "the checkpoint")
     add_json(p, "held-out evaluation")
-    p.add_argument("--seed", type=int, default=0, help="weights, batches and the random split (default: 0)")
+    p.add_argument("--seed", type=seed, default=0, help="weights, batches and the random split (default: 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_train)
 
