@@ -124,10 +124,10 @@ def cmd_model_fit_fusion(args: argparse.Namespace) -> int:
     one_thread()
     model, info = load(args.model)
     seqs = load_sequences(args.data)
-    own = info.own_parts(args.data, seqs)
+    own = info.own_parts(args.data, seqs, args.split)
     if own is not None:
         seqs = own[0]
-        print(f"fitting on the model's own training part ({len(seqs)} trials)")
+        print(f"fitting on the training part of split {own[2]} ({len(seqs)} trials)")
     else:
         print(f"fitting on all {len(seqs)} trials of {args.data} (not the model's training data)")
     params = fit(model, seqs, correlation=Correlation(args.correlation), torque=args.torque)
@@ -204,10 +204,12 @@ def add_parsers(sub) -> None:
     p.add_argument("model", type=Path)
     p.set_defaults(func=cmd_model_info)
     p = model.add_parser("fit-fusion", help="identify the dynamics prior and the EKF's R inflation for a model",
-                         description="Fit the fusion constants on the model's training part (when given its "
-                                     "training data) and store them in the checkpoint's header.")
+                         description="Fit the fusion constants on the model's training part (--split's, or the "
+                                     "model's own on its training data) and store them in the checkpoint's header.")
     p.add_argument("model", type=Path)
     p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--split", help="fit on this split's training part, e.g. object:toothpaste,shampoo,spray1 (default: "
+                                   "the model's own split on its training data, else every trial)")
     p.add_argument("--out", type=Path, help="write a new checkpoint instead of updating MODEL")
     p.add_argument("--correlation", choices=["inflation", "bias"], default="inflation",
                    help="how the EKF treats the network's time-correlated errors (default: inflation)")
