@@ -8,6 +8,7 @@ manual's worked examples (frames on the wire, decoded status registers).
 from __future__ import annotations
 
 import contextlib
+import time
 
 import pytest
 
@@ -33,6 +34,8 @@ from fusion.hw.robotiq import (  # noqa: E402
 )
 from fusion.hw.robotiq_sim import (  # noqa: E402
     CURRENT_COUNTS_PER_N,
+    LinkFault,
+    LinkFaults,
     RobotiqSimServer,
     SimRobotiq,
     SimRobotiqConfig,
@@ -55,11 +58,12 @@ class Link:
 
     def __init__(self, kind: str, device: SimRobotiq, stack: contextlib.ExitStack) -> None:
         self.kind, self.device, self._stack = kind, device, stack
+        self.faults = LinkFaults()
         if kind == "serial":
             self.cable = stack.enter_context(VirtualSerialCable())
-            self.server = stack.enter_context(RobotiqSimServer.serial(device, self.cable.ends[1]))
+            self.server = stack.enter_context(RobotiqSimServer.serial(device, self.cable.ends[1], faults=self.faults))
         else:
-            self.server = stack.enter_context(RobotiqSimServer.tcp(device))
+            self.server = stack.enter_context(RobotiqSimServer.tcp(device, faults=self.faults))
 
     def gripper(self, config: RobotiqConfig = CONFIG) -> RobotiqGripper:
         if self.kind == "serial":
@@ -176,6 +180,76 @@ def test_an_injected_fault_raises_with_its_meaning_until_reactivation(make_link,
         gripper.wait_until_stopped()
     assert gripper.activate().fault_code == 0  # the reset's rising edge on rACT clears a major fault
     gripper.status()
+
+
+def _device_status(device: SimRobotiq) -> GripperStatus:
+    """The simulated gripper's own registers, not what a driver last read."""
+    return GripperStatus.from_registers(device.input_registers())
+
+
+@pytest.mark.parametrize("kind", TRANSPORTS)
+def test_an_acknowledged_close_after_a_late_answer_is_on_the_gripper(make_link, kind):
+    """A status read answered after the driver gave up (the half-duplex line deaf meanwhile): the
+    late answer is not taken for the next request's, so a close the driver acknowledges is one the
+    gripper has; otherwise the driver says the answer was another request's."""
+    link = make_link(kind)
+    gripper = link.gripper()
+    gripper.activate()
+    gripper.move(200)
+    link.faults.arm(LinkFault.LATE, late_s=3 * CONFIG.request_timeout_s)
+    with pytest.raises(RobotiqTimeout):
+        gripper.status()
+    try:
+        gripper.close()
+    except RobotiqCommError as err:
+        assert "the answer to another request" in str(err)
+    else:
+        assert _device_status(link.device).position_request == 255
+    assert link.faults.seen[LinkFault.LATE] == 1
+
+
+@pytest.mark.parametrize("kind", TRANSPORTS)
+def test_secure_close_is_read_back_from_the_gripper_after_a_late_answer(make_link, kind):
+    link = make_link(kind)
+    gripper = link.gripper()
+    gripper.activate()
+    gripper.move(200)
+    link.faults.arm(LinkFault.LATE, late_s=3 * CONFIG.request_timeout_s)
+    with pytest.raises(RobotiqTimeout):
+        gripper.status()
+    assert gripper.secure_close().position_request == 255
+    device = _device_status(link.device)
+    assert (device.position_request, device.go_to, device.fault_code) == (255, True, 0)
+
+
+@pytest.mark.parametrize("kind", TRANSPORTS)
+def test_secure_close_reactivates_a_faulted_gripper(make_link, kind):
+    """A major fault makes the 2F-85 ignore motion until a reset (rACT 0 → 1): the close resets,
+    re-activates and closes, and the jaws do close on the object."""
+    link = make_link(kind)
+    gripper = link.gripper()
+    gripper.activate()
+    gripper.move(100)
+    gripper.wait_until_stopped()
+    link.device.inject_fault(FaultCode.OVERCURRENT)
+    gripper.move(255)  # acknowledged, but a faulted gripper ignores it
+    assert _device_status(link.device).position == 100
+    taken = gripper.secure_close()  # during the re-activation the close waits (priority fault 0x05: action delayed)
+    assert taken.fault_code in (FaultCode.NONE, FaultCode.ACTION_DELAYED) and taken.position_request == 255
+    time.sleep(2 * link.device.config.activation_s)  # the device's clock is the real one
+    device = _device_status(link.device)
+    assert (device.position_request, device.go_to, device.fault_code, device.activated) == (255, True, 0, True)
+    assert gripper.wait_until_stopped().object is ObjectState.CONTACT_CLOSING
+
+
+def test_a_close_that_cannot_be_confirmed_raises_with_every_try(make_link):
+    link = make_link("tcp")
+    gripper = link.gripper()
+    gripper.activate()
+    link.server.stop()
+    with pytest.raises(RobotiqError, match="not confirmed by the gripper after 2 tries") as info:
+        gripper.secure_close(attempts=2)
+    assert "try 1: RobotiqCommError" in str(info.value) and "try 2:" in str(info.value)
 
 
 def test_the_simulated_gripper_delays_a_command_sent_during_activation():

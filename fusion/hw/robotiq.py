@@ -21,6 +21,13 @@ operations the loop needs, with the status decoded into a frozen dataclass and e
 raised with the manual's meaning. One :meth:`RobotiqGripper.move` is one Modbus write
 (≈ 2–3 ms at 115200 baud), one :meth:`RobotiqGripper.status` one read.
 
+RTU frames carry no transaction id, so an answer that comes after the driver gave up on it would be
+taken for the answer to the next request (and on a half-duplex bus that request may never have
+been heard). After any transaction that did not complete, the driver resynchronises the link
+before the next one (a new TCP connection; an emptied serial input buffer), and it refuses an
+answer whose function or registers are not its request's. :meth:`RobotiqGripper.secure_close`
+reads back what the gripper took, because an acknowledgement alone cannot prove it.
+
 pymodbus client calls take ``device_id=`` (not ``slave=``); the 2F-85's factory device id is 9.
 """
 
@@ -35,6 +42,8 @@ from typing import Any
 from pymodbus import FramerType, ModbusException
 from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusIOException
+from pymodbus.pdu import ModbusPDU
+from pymodbus.pdu.register_message import ReadInputRegistersResponse, WriteMultipleRegistersResponse
 
 from fusion.data.gripper_counts import MAX_COUNT, width_of
 
@@ -211,6 +220,7 @@ class RobotiqGripper:
         self._client = client
         self._clock = clock
         self._requested: int | None = None
+        self._in_sync = True  # False after a transaction that did not complete: its answer may still come
         if not client.connect():
             raise RobotiqCommError(f"cannot open the Modbus link {client}; check the port or address and that nothing else holds it")
 
@@ -253,9 +263,7 @@ class RobotiqGripper:
         """
         timeout_s = self.config.activation_timeout_s if timeout_s is None else timeout_s
         deadline = self._clock() + timeout_s
-        self._write(action=0, position=0, speed=0, force=0)
-        self._wait(lambda s: not s.activated and s.activation is ActivationState.RESET, deadline=deadline,
-                   what="the reset to be acknowledged", timeout_s=timeout_s, faults_allowed=True)
+        self._reset(deadline=deadline, timeout_s=timeout_s)
         self._write(action=R_ACT, position=0, speed=0, force=0)
         status = self._wait(lambda s: s.ready, deadline=deadline, what="activation to complete", timeout_s=timeout_s)
         self._requested = status.position_request
@@ -293,6 +301,31 @@ class RobotiqGripper:
         """Request the fully closed position; the jaws stop on the object at the force limit."""
         self.move(MAX_COUNT, speed=speed, force=force)
 
+    def secure_close(self, *, attempts: int = 3) -> GripperStatus:
+        """Close, and read back that the gripper took it (echo 255, rGTO, no fault but an action
+        delayed by its activation); returns that status. A gripper that reports a fault or is not
+        activated is reset and activated first: the manual's rising edge on rACT, without which a
+        faulted 2F-85 obeys no motion. Tries ``attempts`` times; raises :class:`RobotiqError`
+        with what each try met when none was confirmed."""
+        failures = []
+        for attempt in range(1, attempts + 1):
+            try:
+                status = self.read_status()
+                if (status.fault_code not in (FaultCode.NONE, FaultCode.ACTION_DELAYED)) or not status.activated:
+                    self._reset()
+                    self._write(action=R_ACT | R_GTO, position=MAX_COUNT, speed=self.config.speed, force=self.config.force)
+                else:
+                    self.close()
+                self._requested = MAX_COUNT
+                status = self.read_status()
+                if _takes_close(status):
+                    return status
+                failures.append(f"try {attempt}: the gripper reports {status}")
+            except RobotiqError as err:
+                failures.append(f"try {attempt}: {type(err).__name__}: {err}")
+        raise RobotiqError(f"the close was not confirmed by the gripper after {attempts} tries ({'; '.join(failures)}); "
+                           "close it by hand (or power it off) before touching the object")
+
     # -- status -----------------------------------------------------------------------------
 
     def status(self) -> GripperStatus:
@@ -305,7 +338,7 @@ class RobotiqGripper:
     def read_status(self) -> GripperStatus:
         """Read and decode the input registers without judging them (faults included)."""
         response = self._call(self._client.read_input_registers, INPUT_REGISTER, count=N_REGISTERS,
-                              what="read the status registers")
+                              what="read the status registers", answer=ReadInputRegistersResponse)
         return GripperStatus.from_registers(list(response.registers))
 
     def wait_until_stopped(self, *, timeout_s: float | None = None) -> GripperStatus:
@@ -322,15 +355,37 @@ class RobotiqGripper:
                           deadline=self._clock() + timeout_s, what=f"the jaws to stop at request {requested}",
                           timeout_s=timeout_s)
 
+    def _reset(self, *, deadline: float | None = None, timeout_s: float | None = None) -> None:
+        """Clear rACT and wait until the gripper reports the reset (which clears any fault)."""
+        timeout_s = self.config.activation_timeout_s if timeout_s is None else timeout_s
+        deadline = self._clock() + timeout_s if deadline is None else deadline
+        self._write(action=0, position=0, speed=0, force=0)
+        self._wait(lambda s: not s.activated and s.activation is ActivationState.RESET, deadline=deadline,
+                   what="the reset to be acknowledged", timeout_s=timeout_s, faults_allowed=True)
+
     # -- Modbus -----------------------------------------------------------------------------
 
     def _write(self, *, action: int, position: int, speed: int, force: int) -> None:
         registers = [action << 8, position, (speed << 8) | force]
-        self._call(self._client.write_registers, OUTPUT_REGISTER, registers, what="write the command registers")
+        self._call(self._client.write_registers, OUTPUT_REGISTER, registers, what="write the command registers",
+                   answer=WriteMultipleRegistersResponse)
 
-    def _call(self, method: Callable[..., Any], *args: Any, what: str, **kwargs: Any) -> Any:
-        """One Modbus transaction; every failure becomes a RobotiqError that says what was tried."""
+    def _resync(self) -> None:
+        """Drop what a late answer may have left on the link: TCP reconnects (the old connection and
+        anything still coming on it are gone); a serial port empties its input buffer."""
+        if isinstance(self._client, ModbusTcpClient):
+            self._client.close()
+        else:
+            self._client.socket.reset_input_buffer()
+        self._client.connect()  # a failure shows in the next transaction's error
+
+    def _call(self, method: Callable[..., Any], *args: Any, what: str, answer: type[ModbusPDU], **kwargs: Any) -> Any:
+        """One Modbus transaction; every failure becomes a RobotiqError that says what was tried.
+        ``answer``: the response type this request's answer has (or its exception response)."""
         where = f"device {self.config.device_id} on {self._client}"
+        if not self._in_sync and self._client.connected:
+            self._resync()
+        self._in_sync = False  # until the answer is in (an interruption leaves it False too)
         try:
             response = method(*args, device_id=self.config.device_id, **kwargs)
         except ModbusIOException as err:  # no (complete) answer within timeout × (1 + retries)
@@ -342,8 +397,14 @@ class RobotiqGripper:
             raise RobotiqCommError(f"the link to {where} failed while trying to {what} ({err})") from None
         except ModbusException as err:
             raise RobotiqCommError(f"Modbus error from {where} while trying to {what} ({err})") from None
-        if response.isError():
+        if response.isError() and response.function_code & 0x7F == answer.function_code:
+            self._in_sync = True
             raise RobotiqCommError(f"{where} refused to {what}: Modbus exception response {response}")
+        if not isinstance(response, answer):
+            raise RobotiqCommError(f"{where} answered the request to {what} with {response}, the answer to another "
+                                   "request (a late answer to an earlier one?); the link is resynchronised before "
+                                   "the next request")
+        self._in_sync = True
         return response
 
     def _wait(self, done: Callable[[GripperStatus], bool], *, deadline: float, what: str, timeout_s: float,
@@ -358,6 +419,12 @@ class RobotiqGripper:
             if self._clock() >= deadline:
                 raise RobotiqTimeout(f"timed out after {timeout_s} s waiting for {what}; last status {status}")
             time.sleep(self.config.poll_s)
+
+
+def _takes_close(status: GripperStatus) -> bool:
+    """The gripper has the close request and will act on it (now, or once its activation completes)."""
+    return (status.position_request == MAX_COUNT and status.activated and status.go_to
+            and status.fault_code in (FaultCode.NONE, FaultCode.ACTION_DELAYED))
 
 
 def _byte(name: str, value: int) -> int:

@@ -8,7 +8,8 @@ behind it, the jaws hold the world's object, every step moves the object too, an
 command and close paths come with them: hardware-in-the-loop without hardware). It runs
 the activation sequence, reports object detection and can be made to report a fault.
 :class:`RobotiqSimServer` serves it with pymodbus' server, RTU framing, over a serial port or TCP,
-from a background thread. :class:`VirtualSerialCable` is a null-modem cable made of two
+from a background thread; :class:`LinkFaults` makes its answers late, lost or garbled, or the
+device silent (unplugged), on request. :class:`VirtualSerialCable` is a null-modem cable made of two
 pseudo-terminals and a relay thread, so that the driver can talk to the simulated gripper through
 real serial ports (socat does the same job but is not on every machine).
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import enum
 import os
 import select
 import threading
@@ -29,7 +31,7 @@ from collections.abc import Callable
 import numpy as np
 from pymodbus import FramerType
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
-from pymodbus.simulator import DataType, SimData, SimDevice
+from pymodbus.simulator import DataType, SimAction, SimData, SimDevice
 
 from fusion.data.gripper_counts import MAX_COUNT
 from fusion.hw.robotiq import (
@@ -220,15 +222,16 @@ class SimRobotiq:
 
     # -- the Modbus face --------------------------------------------------------------------
 
-    def modbus_devices(self) -> list[SimDevice]:
-        """pymodbus devices: this gripper at its id, and a silent stand-in for every other id."""
+    def modbus_devices(self, action: SimAction | None = None) -> list[SimDevice]:
+        """pymodbus devices: this gripper at its id (``action``: its register hook, by default
+        :meth:`on_access`), and a silent stand-in for every other id."""
         blocks = [SimData(OUTPUT_REGISTER, count=_BLOCK_REGISTERS, datatype=DataType.REGISTERS),
                   SimData(INPUT_REGISTER, count=_BLOCK_REGISTERS, datatype=DataType.REGISTERS, readonly=True)]
         other = SimDevice(id=0, simdata=[SimData(OUTPUT_REGISTER, count=_BLOCK_REGISTERS, datatype=DataType.REGISTERS)])
-        return [SimDevice(id=self.config.device_id, simdata=blocks, action=self._on_access), other]
+        return [SimDevice(id=self.config.device_id, simdata=blocks, action=action or self.on_access), other]
 
-    async def _on_access(self, function_code: int, start_address: int, address: int, count: int,
-                         registers: list[int], values: list[int] | list[bool] | None) -> None:
+    async def on_access(self, function_code: int, start_address: int, address: int, count: int,
+                        registers: list[int], values: list[int] | list[bool] | None) -> None:
         """pymodbus' hook before each access: writes drive the gripper, reads get fresh inputs."""
         if values is not None and function_code in _WRITE_FUNCTIONS:
             if address < OUTPUT_REGISTER + _BLOCK_REGISTERS:
@@ -242,6 +245,83 @@ class SimRobotiq:
         if sending and packet and packet[0] != self.config.device_id:
             return b""
         return packet
+
+
+class LinkFault(enum.Enum):
+    """What goes wrong with one request on the simulated gripper's link. RS-485 is half duplex:
+    while the gripper is still sending an answer it hears nothing, so a late answer costs the
+    requests that arrive meanwhile as well."""
+
+    LATE = "late"  # acted on, answered ``late_s`` later; requests arriving meanwhile are lost unanswered
+    LOST = "lost"  # acted on, the answer never arrives
+    GARBLED = "garbled"  # acted on, the answer arrives with its last byte flipped (its CRC fails)
+    SILENT = "silent"  # unplugged: neither acted on nor answered
+
+
+class LinkFaults:
+    """Faults armed for the next requests the simulated gripper receives, in order; thread-safe.
+    :meth:`arm` from anywhere; :class:`RobotiqSimServer` applies them (its ``faults=``)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._armed: list[LinkFault] = []
+        self._late_s = 0.0
+        self._busy = 0  # late answers still being sent
+        self._drop = 0  # answers to swallow, in sending order
+        self._garble = 0
+        self.seen: dict[LinkFault, int] = dict.fromkeys(LinkFault, 0)  # requests each fault has hit
+
+    def arm(self, fault: LinkFault, *, requests: int = 1, late_s: float = 0.3) -> None:
+        """``fault`` for the next ``requests`` requests; a late answer comes ``late_s`` s (wall time) late."""
+        with self._lock:
+            self._armed += [fault] * requests
+            self._late_s = late_s
+
+    @property
+    def pending(self) -> int:
+        """Requests still to be hit by an armed fault."""
+        with self._lock:
+            return len(self._armed)
+
+    def devices(self, device: SimRobotiq) -> list[SimDevice]:
+        """The device's pymodbus devices with its register hook behind these faults."""
+        async def action(function_code: int, start_address: int, address: int, count: int,
+                         registers: list[int], values: list[int] | list[bool] | None) -> None:
+            with self._lock:
+                fault = self._armed.pop(0) if self._armed else None
+                deaf = self._busy > 0 or fault is LinkFault.SILENT
+                if fault is not None:
+                    self.seen[fault] += 1
+                if deaf or fault is LinkFault.LOST:
+                    self._drop += 1
+                self._garble += fault is LinkFault.GARBLED
+                self._busy += fault is LinkFault.LATE and not deaf
+            if deaf:
+                return
+            await device.on_access(function_code, start_address, address, count, registers, values)
+            if fault is LinkFault.LATE:
+                await asyncio.sleep(self._late_s)
+                with self._lock:
+                    self._busy -= 1
+
+        return device.modbus_devices(action)
+
+    def trace(self, inner: Callable[[bool, bytes], bytes]) -> Callable[[bool, bytes], bytes]:
+        """The server's packet trace: ``inner`` first, then answers swallowed or garbled as armed."""
+        def trace(sending: bool, packet: bytes) -> bytes:
+            packet = inner(sending, packet)
+            if not sending or not packet:
+                return packet
+            with self._lock:
+                if self._drop:
+                    self._drop -= 1
+                    return b""
+                if self._garble:
+                    self._garble -= 1
+                    return packet[:-1] + bytes([packet[-1] ^ 0xFF])
+            return packet
+
+        return trace
 
 
 def _is_major(code: FaultCode) -> bool:
@@ -281,16 +361,20 @@ class RobotiqSimServer:
             raise
 
     @classmethod
-    def serial(cls, device: SimRobotiq, port: str, *, baudrate: int = 115200) -> RobotiqSimServer:
+    def serial(cls, device: SimRobotiq, port: str, *, baudrate: int = 115200,
+               faults: LinkFaults | None = None) -> RobotiqSimServer:
+        link = faults or LinkFaults()
         return cls(device, lambda: ModbusSerialServer(
-            device.modbus_devices(), framer=FramerType.RTU, port=port, baudrate=baudrate,
-            trace_packet=device.drop_foreign_replies))
+            link.devices(device), framer=FramerType.RTU, port=port, baudrate=baudrate,
+            trace_packet=link.trace(device.drop_foreign_replies)))
 
     @classmethod
-    def tcp(cls, device: SimRobotiq, *, host: str = "127.0.0.1", port: int = 0) -> RobotiqSimServer:
+    def tcp(cls, device: SimRobotiq, *, host: str = "127.0.0.1", port: int = 0,
+            faults: LinkFaults | None = None) -> RobotiqSimServer:
+        link = faults or LinkFaults()
         return cls(device, lambda: ModbusTcpServer(
-            device.modbus_devices(), framer=FramerType.RTU, address=(host, port),
-            trace_packet=device.drop_foreign_replies))
+            link.devices(device), framer=FramerType.RTU, address=(host, port),
+            trace_packet=link.trace(device.drop_foreign_replies)))
 
     @staticmethod
     async def _start(make_server: Callable[[], ModbusSerialServer | ModbusTcpServer]) -> ModbusSerialServer | ModbusTcpServer:
