@@ -87,6 +87,10 @@ class Tick:
     action: GripAction
 
 
+class NonFiniteEstimate(ValueError):
+    """The estimator gave a non-finite α, ω or variance: no policy may decide on it."""
+
+
 class ControlLoop:
     """One trial. ``tick`` returns the new position command (counts), or None to keep the last."""
 
@@ -104,14 +108,16 @@ class ControlLoop:
     def tick(self, *, t_s: float, frame: np.ndarray, gripper_cmd: int, control: bool,
              oracle: tuple[float, float] | None = None) -> int | None:
         """One frame. The estimator sees every frame of the trial (the network's memory, the
-        filter's); the policy decides only once ``control`` is on (after the loosening)."""
+        filter's); the policy decides only once ``control`` is on (after the loosening). Raises
+        :class:`NonFiniteEstimate` (the tick recorded) rather than decide on a non-finite estimate."""
         start = time.perf_counter()
         force = float(grip_force(frame)) if np.isfinite(frame).all() else self._force
         if force is not None:
             self._force = force if self._force is None else self._force + FORCE_SMOOTHING * (force - self._force)
         estimate = self.estimator.step(frame, gripper_cmd=gripper_cmd, oracle=oracle)
+        finite = bool(np.isfinite(estimate.mean[:2]).all() and np.isfinite(np.diag(estimate.cov)[:2]).all())
         action = GripAction.HOLD
-        if control:
+        if control and finite:
             if self._open_counts is None:
                 self._open_counts = gripper_cmd
             action = self.policy.decide(t_s=t_s, estimate=estimate, normal_n=self._force or 0.0)
@@ -122,6 +128,10 @@ class ControlLoop:
                                predicted_rest_deg=self.policy.predicted_rest_deg if control else float("nan"),
                                network_alpha_deg=float("nan") if estimate.network is None else estimate.network.alpha_deg,
                                action=action))
+        if not finite:
+            tick = self.ticks[-1]
+            raise NonFiniteEstimate("non-finite estimate at t = {:.3f} s: α {} °, ω {} °/s, σ_α {} °, σ_ω {} °/s".format(
+                t_s, *(f"{v:.3g}" for v in (tick.alpha_deg, tick.omega_deg_s, tick.alpha_std_deg, tick.omega_std_deg_s))))
         if action is GripAction.OPEN_ONE:
             self._open_counts = max(gripper_cmd - 1, 0)
             return self._open_counts

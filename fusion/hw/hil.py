@@ -7,6 +7,8 @@ simulator behind the devices:
 a :class:`RealtimeWorld` (object, physics, tactile sensor) whose jaws are the simulated 2F-85's
 servo. The world runs on the clock in a thread of its own, as devices do; the loop only samples
 it. Ground truth reaches nothing but the score, so the oracle estimator cannot run here.
+A :class:`fusion.hw.faults.FaultInjector` strikes one fault into the trial where it would enter on
+the rig; a trial that SIGINT or SIGTERM ended raises :class:`TrialInterrupted` once it is closed.
 """
 
 from __future__ import annotations
@@ -23,11 +25,20 @@ from scipy.spatial.transform import Rotation
 
 from fusion.control.loop import LoopFactory
 from fusion.data.trial import Protocol
+from fusion.hw.faults import FaultInjector
 from fusion.hw.papillarray import SensorPairer, TactileFrame, sensor_states
+from fusion.hw.recorder import TrialRecorder
 from fusion.hw.rig import RigPorts, TrialPlan, run_pivot
-from fusion.hw.rig_loop import WatchdogConfig
+from fusion.hw.rig_loop import TrialInterrupted, WatchdogConfig
 from fusion.hw.robotiq import RobotiqConfig, RobotiqGripper
-from fusion.hw.robotiq_sim import RobotiqSimServer, SimRobotiq, SimRobotiqConfig, VirtualSerialCable, settings_for
+from fusion.hw.robotiq_sim import (
+    LinkFaults,
+    RobotiqSimServer,
+    SimRobotiq,
+    SimRobotiqConfig,
+    VirtualSerialCable,
+    settings_for,
+)
 from fusion.hw.ur5 import SimArm, TcpPose
 from fusion.sim.closed_loop import ClosedLoopOutcome, tick_series
 from fusion.sim.config import SimConfig
@@ -58,21 +69,27 @@ class HilConfig:
 
 class SimulatedSensors:
     """The two PapillArrays of a world as the driver delivers them: each frame becomes two
-    SensorState messages pushed into a :class:`SensorPairer`, stamped on the device clock."""
+    SensorState messages pushed into a :class:`SensorPairer`, stamped on the device clock.
+    ``tamper(world time s, frame)`` gives the frame as delivered (None: its messages are lost)."""
 
-    def __init__(self, device: SimRobotiq, world: RealtimeWorld, pairer: SensorPairer | None = None) -> None:
+    def __init__(self, device: SimRobotiq, world: RealtimeWorld, pairer: SensorPairer | None = None,
+                 tamper: Callable[[float, np.ndarray], np.ndarray | None] | None = None) -> None:
         self.device, self.world = device, world
         self.pairer = pairer or SensorPairer()
+        self.tamper = tamper
         self._sent = 0
 
     def latest(self, *, now_s: float) -> TactileFrame | None:
         self.device.advance_to_now()
         for t, frame in self.world.frames_since(self._sent):
+            self._sent += 1
+            frame = frame if self.tamper is None else self.tamper(t, frame)
+            if frame is None:
+                continue
             stamp = self.device.epoch_s + t
             msg0, msg1 = sensor_states(frame, t_us=round(stamp * 1e6))
             self.pairer.push(0, msg0, t_s=stamp)
             self.pairer.push(1, msg1, t_s=stamp)
-            self._sent += 1
         return self.pairer.latest(now_s=now_s)
 
 
@@ -83,32 +100,42 @@ def arm_at(phi0_rad: float) -> SimArm:
 
 def run_hil_trial(spec: TrialSpec, make_loop: LoopFactory, *, config: SimConfig = SimConfig(),
                   hil: HilConfig = HilConfig(), clock: Callable[[], float] = time.monotonic,
-                  sleep: Callable[[float], None] = time.sleep) -> ClosedLoopOutcome:
+                  sleep: Callable[[float], None] = time.sleep, faults: FaultInjector | None = None,
+                  recorder: TrialRecorder | None = None) -> ClosedLoopOutcome:
     """One Angle-Goal pivot of ``spec`` through the rig's loop and drivers; scored from the truth
     as :func:`fusion.sim.closed_loop.simulate_closed_loop` scores, with the loop's whole tick
-    (sensor read, estimate, decision, Modbus write and status read) as its tick time."""
+    (sensor read, estimate, decision, Modbus write and status read) as its tick time. ``faults``
+    strikes one fault; ``recorder`` records the loop as on the rig. Raises
+    :class:`TrialInterrupted` (with the outcome) when SIGINT or SIGTERM ended the trial."""
     if spec.protocol is not Protocol.ANGLE_GOAL or spec.goal_deg is None:
         raise ValueError("the HIL loop runs Angle-Goal trials with a goal")
     p = config.protocol
     world = RealtimeWorld(spec, config)
     # The gripper is activated before the object goes in: no activation stroke inside the trial.
     device = SimRobotiq(SimRobotiqConfig(activation_s=0.0), clock=clock, world=world)
+    if faults is not None:
+        faults.attach(device)
+        make_loop = faults.loop_factory(make_loop)
     speed, force = settings_for(config.gripper)  # the driver asks for the simulator's jaw speed and force
     plan = TrialPlan(object_name=spec.obj.name, hold_counts=world.gripper.command_counts,
                      loosen_counts=world.angle_goal_loosen_counts(), hold_s=p.hold_s,
                      control_timeout_s=p.control_timeout_s, settle_s=hil.settle_s)
-    with _gripper_link(device, hil.transport, RobotiqConfig(speed=speed, force=force)) as gripper:
+    link = faults.link if faults is not None else None
+    with _gripper_link(device, hil.transport, RobotiqConfig(speed=speed, force=force), link) as gripper:
         gripper.activate()
-        ports = RigPorts(gripper=gripper, arm=arm_at(world.arm_phi0), sensor=SimulatedSensors(device, world))
+        sensor = SimulatedSensors(device, world, tamper=faults.tactile if faults is not None else None)
+        ports = RigPorts(gripper=gripper, arm=arm_at(world.arm_phi0), sensor=sensor)
         with _world_thread(device, enabled=hil.realtime):
             loop, result = run_pivot(ports, make_loop, goal_deg=spec.goal_deg, plan=plan, watchdogs=hil.watchdogs,
-                                     clock=clock, sleep=sleep)
-        if result.stopped_by is not None:
+                                     recorder=recorder, clock=clock, sleep=sleep)
+        if result.failed:
             sleep(hil.settle_s)  # a watchdog closed the jaws: the world goes on until the object settles
         device.advance_to_now()
     reason = world.dropped
     if not reason and result.stopped_by is not None:
         reason = f"stopped by the {result.stopped_by.value} watchdog: {result.detail}"
+    if not reason and not result.closed:
+        reason = result.detail
     if not reason and not loop.finished:
         reason = f"timed out after {p.control_timeout_s:.0f} s without the controller finishing"
     if not reason and world.max_alpha_deg < MOVED_DEG:
@@ -119,21 +146,25 @@ def run_hil_trial(spec: TrialSpec, make_loop: LoopFactory, *, config: SimConfig 
     tick_times = result.started_s - device.epoch_s + np.array([k.t_s for k in loop.ticks])
     index = np.clip(np.searchsorted(tick_times, world.frame_times_s, side="right") - 1, 0, None)
     outcome = world.finish(reason, extra=tick_series(loop.ticks, index))
-    return ClosedLoopOutcome(outcome=outcome, rest_deg=float(outcome.trial.alpha_true_deg[-1]), goal_deg=spec.goal_deg,
-                             failed=bool(reason), reason=reason, creeps=loop.policy.creeps, tick_s=result.tick_s,
-                             missed_ticks=result.missed_ticks)
+    closed_loop = ClosedLoopOutcome(outcome=outcome, rest_deg=float(outcome.trial.alpha_true_deg[-1]),
+                                    goal_deg=spec.goal_deg, failed=bool(reason), reason=reason, creeps=loop.policy.creeps,
+                                    tick_s=result.tick_s, missed_ticks=result.missed_ticks)
+    if result.interrupted:
+        raise TrialInterrupted(result, outcome=closed_loop)
+    return closed_loop
 
 
 @contextlib.contextmanager
-def _gripper_link(device: SimRobotiq, transport: str, driver: RobotiqConfig) -> Iterator[RobotiqGripper]:
-    """The real driver connected to ``device`` served over Modbus RTU."""
+def _gripper_link(device: SimRobotiq, transport: str, driver: RobotiqConfig,
+                  faults: LinkFaults | None) -> Iterator[RobotiqGripper]:
+    """The real driver connected to ``device`` served over Modbus RTU (its answers behind ``faults``)."""
     with contextlib.ExitStack() as stack:
         if transport == "serial":
             cable = stack.enter_context(VirtualSerialCable())
-            stack.enter_context(RobotiqSimServer.serial(device, cable.ends[0]))
+            stack.enter_context(RobotiqSimServer.serial(device, cable.ends[0], faults=faults))
             gripper = RobotiqGripper.over_serial(cable.ends[1], config=driver)
         else:
-            server = stack.enter_context(RobotiqSimServer.tcp(device))
+            server = stack.enter_context(RobotiqSimServer.tcp(device, faults=faults))
             gripper = RobotiqGripper.over_tcp(*server.address, config=driver)
         with gripper:
             yield gripper

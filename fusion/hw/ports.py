@@ -13,11 +13,12 @@ from fusion.hw.robotiq import GripperStatus
 
 
 class GripperPort(Protocol):
-    """Position commands in counts (0 open … 255 closed) and the status registers."""
+    """Position commands in counts (0 open … 255 closed), a close read back from the gripper
+    (retried ``attempts`` times, raising when it cannot be confirmed) and the status registers."""
 
     def move(self, position_counts: int) -> None: ...
 
-    def close(self) -> None: ...
+    def secure_close(self, *, attempts: int) -> GripperStatus: ...
 
     def status(self) -> GripperStatus: ...
 

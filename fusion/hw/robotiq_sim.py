@@ -264,7 +264,7 @@ class LinkFaults:
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._armed: list[LinkFault] = []
+        self._armed: list[list] = []  # [fault, requests left], in order
         self._late_s = 0.0
         self._busy = 0  # late answers still being sent
         self._drop = 0  # answers to swallow, in sending order
@@ -274,21 +274,24 @@ class LinkFaults:
     def arm(self, fault: LinkFault, *, requests: int = 1, late_s: float = 0.3) -> None:
         """``fault`` for the next ``requests`` requests; a late answer comes ``late_s`` s (wall time) late."""
         with self._lock:
-            self._armed += [fault] * requests
+            self._armed.append([fault, requests])
             self._late_s = late_s
 
-    @property
-    def pending(self) -> int:
-        """Requests still to be hit by an armed fault."""
-        with self._lock:
-            return len(self._armed)
+    def _next(self) -> LinkFault | None:
+        if not self._armed:
+            return None
+        run = self._armed[0]
+        run[1] -= 1
+        if run[1] <= 0:
+            self._armed.pop(0)
+        return run[0]
 
     def devices(self, device: SimRobotiq) -> list[SimDevice]:
         """The device's pymodbus devices with its register hook behind these faults."""
         async def action(function_code: int, start_address: int, address: int, count: int,
                          registers: list[int], values: list[int] | list[bool] | None) -> None:
             with self._lock:
-                fault = self._armed.pop(0) if self._armed else None
+                fault = self._next()
                 deaf = self._busy > 0 or fault is LinkFault.SILENT
                 if fault is not None:
                     self.seen[fault] += 1
