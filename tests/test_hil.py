@@ -6,8 +6,11 @@ nothing here depends on the machine's speed; one trial runs in real time as a sm
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
+import os
+import signal
 
 import numpy as np
 import pytest
@@ -25,6 +28,7 @@ from fusion.fused import FusionParams  # noqa: E402
 from fusion.hw.hil import HilConfig, arm_at, run_hil_trial  # noqa: E402
 from fusion.hw.papillarray import TactileMessageError, frame_values, sensor_states  # noqa: E402
 from fusion.hw.rig import RigConfig, RigConfigError  # noqa: E402
+from fusion.hw.robotiq import GripperStatus  # noqa: E402
 from fusion.hw.robotiq_sim import RobotiqSimServer, SimRobotiq, SimRobotiqConfig  # noqa: E402
 from fusion.learned import default_model_path, load  # noqa: E402
 from fusion.sim.closed_loop import simulate_closed_loop  # noqa: E402
@@ -132,6 +136,33 @@ def test_hil_in_real_time(setup, specs) -> None:
     assert math.isfinite(out.rest_deg)
 
 
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_in_a_hil_trial_ends_the_run_closed_and_non_zero(monkeypatch, capsys, signum) -> None:
+    """Ctrl-C (or SIGTERM) mid-trial: that trial closes the gripper and the run does not go on to
+    the next one; the command exits non-zero. (The world settles for no time, to keep it short.)"""
+    from fusion.hw import hil
+
+    monkeypatch.setattr(hil, "HilConfig", functools.partial(HilConfig, settle_s=0.0))
+    sensors = []
+    latest = hil.SimulatedSensors.latest
+
+    def interrupted_on_the_tenth_tick(self, *, now_s):
+        if self not in sensors:
+            sensors.append(self)
+        self.ticks = getattr(self, "ticks", 0) + 1
+        if self is sensors[0] and self.ticks == 10:
+            os.kill(os.getpid(), signum)
+        return latest(self, now_s=now_s)
+
+    monkeypatch.setattr(hil.SimulatedSensors, "latest", interrupted_on_the_tenth_tick)
+    rc = main(["control", "--hil", "--goal", "45", "--trials", "2", "--estimator", "lstm", "--policy", "paper",
+               "--no-progress"])
+    assert rc == 130 and "interrupted" in capsys.readouterr().err
+    assert len(sensors) == 1  # the second trial never started
+    device = GripperStatus.from_registers(sensors[0].device.input_registers())
+    assert (device.position_request, device.go_to) == (MAX_COUNT, True)
+
+
 def test_arm_pose_reports_its_phi0() -> None:
     assert arm_at(0.3).phi0_rad() == pytest.approx(0.3, abs=1e-12)
 
@@ -167,6 +198,7 @@ def test_example_rig_toml_loads(tmp_path) -> None:
     (lambda d: d.replace('loosen_counts = 226', 'loosen_counts = 240'), "loosen_counts"),
     (lambda d: d.replace('# counts_scale = "rig_counts_scale.json"', 'counts_scale = "nope.json"'), "calibrate-width"),
     (lambda d: d + "\n[[", "not valid TOML"),
+    (lambda d: d.replace('close_attempts = 3', 'close_attempts = 0'), r"\[watchdogs\] watchdog bounds must be positive.*close_attempts = 0"),
 ])
 def test_bad_rig_toml_is_refused_with_what_to_fix(tmp_path, edit, message) -> None:
     path = tmp_path / "rig.toml"

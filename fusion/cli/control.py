@@ -147,6 +147,7 @@ def _control_rig(args: argparse.Namespace, estimators, policies) -> int:
     from fusion.data.trial import Protocol, TrialMeta
     from fusion.hw.recorder import TrialRecorder
     from fusion.hw.rig import RigConfig, open_rig, run_pivot
+    from fusion.hw.rig_loop import TrialInterrupted
 
     if len(estimators) != 1 or len(policies) != 1 or len(_floats(args.goal)) != 1:
         raise ValueError("on the rig, give one --estimator, one --policy and one --goal per trial")
@@ -184,7 +185,9 @@ def _control_rig(args: argparse.Namespace, estimators, policies) -> int:
     print(format_table([row]))
     if args.json:
         write_results(args.json, "control", {"model": str(path), "mode": "rig", "rig": str(args.config)}, [row])
-    return 0 if result.stopped_by is None else 1
+    if result.interrupted:
+        raise TrialInterrupted(result)  # the run ends, as on Ctrl-C anywhere else (exit 130)
+    return 1 if result.failed else 0
 
 
 def cmd_rig_calibrate_width(args: argparse.Namespace) -> int:

@@ -129,7 +129,8 @@ def run_pivot(ports: RigPorts, make_loop: LoopFactory, *, goal_deg: float, plan:
 def open_rig(config: RigConfig, *, ready: Callable[[], None] = lambda: None) -> Iterator[RigPorts]:
     """Connect and activate the gripper, connect the arm, subscribe to the sensors (ROS1); call
     ``ready`` (place the object), grip it at the plan's hold position, and yield the devices. On
-    leaving — normally or not — the gripper is commanded closed and every link released."""
+    leaving — normally or not — the gripper is closed (read back; a close it does not confirm
+    raises) and every link released."""
     try:
         import rospy  # noqa: PLC0415 - the live sensors need ROS1; everything else here does not
     except ImportError:
@@ -138,7 +139,7 @@ def open_rig(config: RigConfig, *, ready: Callable[[], None] = lambda: None) -> 
     with contextlib.ExitStack() as stack:
         gripper = stack.enter_context(config.gripper.connect())
         gripper.activate()
-        stack.callback(_close_quietly, gripper)
+        stack.callback(gripper.secure_close)  # raises, naming every try, if the gripper does not confirm it
         arm = stack.enter_context(UrRtdeArm(config.arm_host, config=config.arm))
         rospy.init_node("pivot_fusion", anonymous=True, disable_signals=True)
         pairer = SensorPairer(max_skew_s=config.max_skew_s)
@@ -148,11 +149,6 @@ def open_rig(config: RigConfig, *, ready: Callable[[], None] = lambda: None) -> 
         gripper.move(config.trial.hold_counts)
         gripper.wait_until_stopped()
         yield RigPorts(gripper=gripper, arm=arm, sensor=pairer)
-
-
-def _close_quietly(gripper: RobotiqGripper) -> None:
-    with contextlib.suppress(Exception):
-        gripper.close()
 
 
 _SECTIONS = {"gripper", "arm", "sensors", "trial", "calibration", "record", "watchdogs"}
@@ -197,6 +193,13 @@ def _parse(doc: dict[str, Any], path: Path) -> RigConfig:
         return RigConfig(gripper=GripperLink(scale=scale, **g), arm_host=str(a["host"]), arm=arm, trial=plan,
                          sensor_topics=topics, max_skew_s=float(s.get("max_skew_s", 0.005)),
                          close_pipeline=relative(c["close_pipeline"]) if "close_pipeline" in c else None,
-                         record_dir=relative(r.get("dir", "recordings")), watchdogs=WatchdogConfig(**w))
+                         record_dir=relative(r.get("dir", "recordings")), watchdogs=_watchdogs(w, path))
     except TypeError as err:
         raise RigConfigError(f"{path}: {err}") from None
+
+
+def _watchdogs(table: dict[str, Any], path: Path) -> WatchdogConfig:
+    try:
+        return WatchdogConfig(**table)
+    except ValueError as err:
+        raise RigConfigError(f"{path}: [watchdogs] {err}") from None

@@ -68,6 +68,12 @@ class WatchdogConfig:
     max_late_s: float = 0.1
     close_attempts: int = 3
 
+    def __post_init__(self) -> None:
+        bad = [f"{f.name} = {getattr(self, f.name)!r}" for f in dataclasses.fields(self)
+               if not getattr(self, f.name) > 0 or (f.type == "int" and not isinstance(getattr(self, f.name), int))]
+        if bad:
+            raise ValueError(f"watchdog bounds must be positive (counts whole numbers), got {', '.join(bad)}")
+
 
 class _Stop(Exception):
     def __init__(self, why: Watchdog, detail: str) -> None:
