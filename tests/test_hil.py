@@ -246,3 +246,23 @@ def test_calibrate_width_without_a_gripper_says_so(tmp_path, capsys) -> None:
     err = capsys.readouterr().err
     assert "RobotiqCommError" in err and "check the port" in err
     assert not (tmp_path / "scale.json").exists()
+
+
+def test_inject_fault_shows_the_watchdog_closing_the_gripper(monkeypatch, capsys) -> None:
+    """`control --hil --inject-fault`: the trial is stopped by the fault's watchdog, reported failed."""
+    from fusion.hw import hil
+
+    monkeypatch.setattr(hil, "HilConfig", functools.partial(HilConfig, settle_s=0.0))
+    assert main(["control", "--hil", "--goal", "45", "--estimator", "fused", "--policy", "paper", "--no-progress",
+                 "--inject-fault", "nan-channel", "--inject-at", "0.6"]) == 0
+    out = capsys.readouterr().out
+    assert "nan-channel injected at 0.6 s" in out and "stopped by the non-finite-tactile watchdog" in out
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--hil", "--inject-fault", "gremlins"], "choose one of late-reply, lost-reply"),
+    (["--sim", "--inject-fault", "nan-channel"], "--hil only"),
+])
+def test_inject_fault_refuses_what_it_cannot_do(capsys, argv, message) -> None:
+    assert main(["control", "--goal", "45", "--estimator", "lstm", *argv]) == 2
+    assert message in capsys.readouterr().err

@@ -83,6 +83,8 @@ def cmd_control(args: argparse.Namespace) -> int:
     from fusion.studies.plotting import plot_closed_loop
 
     estimators, policies = _choices(EstimatorKind, args.estimator), _choices(PolicyKind, args.policy)
+    if args.inject_fault and not args.hil:
+        raise ValueError("--inject-fault strikes faults into the simulated devices of --hil only")
     if args.rig:
         return _control_rig(args, estimators, policies)
     if args.hil and EstimatorKind.ORACLE in estimators:
@@ -95,13 +97,10 @@ def cmd_control(args: argparse.Namespace) -> int:
                           seed=args.seed)
     runner = None
     if args.hil:
-        import functools
-
-        from fusion.hw.hil import HilConfig, run_hil_trial
-
-        runner = functools.partial(run_hil_trial, hil=HilConfig(transport=args.transport))
+        runner = _hil_runner(args)
         print(f"hardware in the loop: the rig's loop and Robotiq driver over Modbus RTU ({args.transport}), "
-              "simulated devices; each trial runs in real time")
+              "simulated devices; each trial runs in real time"
+              + (f"; {args.inject_fault} injected at {args.inject_at:g} s" if args.inject_fault else ""))
     rows, firsts, outcomes = _run_pairs(setup, specs, pairs, progress=not args.no_progress, runner=runner)
     trial_rows = [{"pair": name, "object": o.outcome.trial.meta.object_name, "seed": o.outcome.trial.meta.seed,
                    "goal_deg": o.goal_deg, "rest_deg": o.rest_deg, "te_deg": o.te_deg, "failed": o.failed,
@@ -124,6 +123,25 @@ def cmd_control(args: argparse.Namespace) -> int:
                                              "goal_deg": _floats(args.goal), "approach_deg": _floats(args.approach),
                                              "trials": args.trials, "seed": args.seed}, rows)
     return 0
+
+
+def _hil_runner(args: argparse.Namespace):
+    """run_hil_trial on the chosen transport, each trial with a fresh injector of ``--inject-fault``."""
+    from fusion.hw.faults import Fault, FaultInjector, FaultPlan
+    from fusion.hw.hil import HilConfig, run_hil_trial
+
+    hil = HilConfig(transport=args.transport)
+    plan = None
+    if args.inject_fault:
+        known = [f.value for f in Fault]
+        if args.inject_fault not in known:
+            raise ValueError(f"--inject-fault: choose one of {', '.join(known)}, got {args.inject_fault!r}")
+        plan = FaultPlan(Fault(args.inject_fault), at_s=args.inject_at)
+
+    def run(spec, make_loop):
+        return run_hil_trial(spec, make_loop, hil=hil, faults=FaultInjector(plan) if plan else None)
+
+    return run
 
 
 @contextlib.contextmanager
@@ -311,6 +329,11 @@ def add_parsers(sub, bench) -> None:
     mode.add_argument("--rig", action="store_true", help="on the physical rig (needs --config, the rig extra and ROS1)")
     p.add_argument("--transport", choices=("tcp", "serial"), default="tcp",
                    help="--hil: Modbus RTU over loopback TCP or over a pseudo-terminal serial pair (default tcp)")
+    p.add_argument("--inject-fault", metavar="FAULT",
+                   help="--hil: strike this fault into every trial and watch the watchdogs close the gripper "
+                        "(late-reply, nan-channel, stalled-tick, sigterm, …; a wrong name lists them all)")
+    p.add_argument("--inject-at", type=float, default=1.0,
+                   help="--inject-fault: when it strikes, s from the trial's start (default 1.0: the jaws loosened)")
     p.add_argument("--config", type=Path, help="--rig: the rig's TOML file (see examples/rig.toml)")
     p.add_argument("--yes", action="store_true", help="--rig: do not wait for Enter before gripping the object")
     p.add_argument("--object", default="toothpaste", help="object name(s), comma-separated (default: toothpaste)")

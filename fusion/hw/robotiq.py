@@ -305,17 +305,16 @@ class RobotiqGripper:
         """Close, and read back that the gripper took it (echo 255, rGTO, no fault but an action
         delayed by its activation); returns that status. A gripper that reports a fault or is not
         activated is reset and activated first: the manual's rising edge on rACT, without which a
-        faulted 2F-85 obeys no motion. Tries ``attempts`` times; raises :class:`RobotiqError`
-        with what each try met when none was confirmed."""
+        faulted 2F-85 obeys no motion; the close goes with the activation request and runs once
+        the activation (on a real 2F-85, its calibration stroke) completes. Tries ``attempts``
+        times; raises :class:`RobotiqError` with what each try met when none was confirmed."""
         failures = []
         for attempt in range(1, attempts + 1):
             try:
                 status = self.read_status()
-                if (status.fault_code not in (FaultCode.NONE, FaultCode.ACTION_DELAYED)) or not status.activated:
-                    self._reset()
-                    self._write(action=R_ACT | R_GTO, position=MAX_COUNT, speed=self.config.speed, force=self.config.force)
-                else:
-                    self.close()
+                if status.fault_code not in (FaultCode.NONE, FaultCode.ACTION_DELAYED) or not status.activated:
+                    self._reset()  # the close below is then the rising edge on rACT
+                self._write(action=R_ACT | R_GTO, position=MAX_COUNT, speed=self.config.speed, force=self.config.force)
                 self._requested = MAX_COUNT
                 status = self.read_status()
                 if _takes_close(status):

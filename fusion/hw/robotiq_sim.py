@@ -264,7 +264,7 @@ class LinkFaults:
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._armed: list[list] = []  # [fault, requests left], in order
+        self._armed: list[list] = []  # [fault, how many more requests it hits], in order
         self._late_s = 0.0
         self._busy = 0  # late answers still being sent
         self._drop = 0  # answers to swallow, in sending order
@@ -292,13 +292,15 @@ class LinkFaults:
                          registers: list[int], values: list[int] | list[bool] | None) -> None:
             with self._lock:
                 fault = self._next()
-                deaf = self._busy > 0 or fault is LinkFault.SILENT
                 if fault is not None:
                     self.seen[fault] += 1
+                deaf = self._busy > 0 or fault is LinkFault.SILENT
                 if deaf or fault is LinkFault.LOST:
                     self._drop += 1
-                self._garble += fault is LinkFault.GARBLED
-                self._busy += fault is LinkFault.LATE and not deaf
+                elif fault is LinkFault.GARBLED:
+                    self._garble += 1
+                elif fault is LinkFault.LATE:
+                    self._busy += 1
             if deaf:
                 return
             await device.on_access(function_code, start_address, address, count, registers, values)
