@@ -115,7 +115,9 @@ def watchdog_events(recording) -> list[str]:
 def test_every_fault_closes_the_gripper(make_loop, spec, tmp_path, fault, transport):
     expected, detect_s = CASES[fault]
     plan = FaultPlan(fault, at_s=AT_S, stall_s=STALL_S)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     outcome, injector, recording, interrupted = run_faulty(make_loop, spec, plan, transport, tmp_path / "t.arrows")
+    assert {s: signal.getsignal(s) for s in handlers} == handlers  # the loop gave the previous handlers back
     assert injector.struck_s is not None
     device = device_registers(injector)
     assert (device.position_request, device.go_to, device.fault_code) == (MAX_COUNT, True, 0), device
@@ -128,7 +130,6 @@ def test_every_fault_closes_the_gripper(make_loop, spec, tmp_path, fault, transp
     assert (interrupted is not None) == (signum is not None)
     if interrupted is not None:
         assert interrupted.result.interrupted and interrupted.result.stopped_by is expected
-        assert signal.getsignal(signum) is not None  # the loop gave the previous handler back
 
 
 @pytest.mark.parametrize("transport", TRANSPORTS)
