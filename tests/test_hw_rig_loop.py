@@ -21,11 +21,12 @@ from fusion.control.loop import ControlLoop, PaperPolicy  # noqa: E402
 from fusion.data.channels import CHANNELS  # noqa: E402
 from fusion.data.trial import Protocol, TrialMeta  # noqa: E402
 from fusion.estimate import Estimate  # noqa: E402
+from fusion.hw.link_faults import LinkFault, LinkFaults  # noqa: E402
 from fusion.hw.papillarray import TactileFrame  # noqa: E402
 from fusion.hw.recorder import RecordKind, TrialRecorder, read_recording  # noqa: E402
 from fusion.hw.rig_loop import RigLoop, Watchdog, WatchdogConfig  # noqa: E402
 from fusion.hw.robotiq import FaultCode, GripperStatus, RobotiqConfig, RobotiqGripper  # noqa: E402
-from fusion.hw.robotiq_sim import LinkFault, LinkFaults, RobotiqSimServer, SimRobotiq, SimRobotiqConfig  # noqa: E402
+from fusion.hw.robotiq_sim import RobotiqSimServer, SimRobotiq, SimRobotiqConfig  # noqa: E402
 
 RATE = 60.0
 GOAL = 30.0

@@ -19,6 +19,7 @@ from pymodbus import FramerType  # noqa: E402
 from pymodbus.client import ModbusTcpClient  # noqa: E402
 
 from fusion.data.gripper_counts import counts_of  # noqa: E402
+from fusion.hw.link_faults import LinkFault, LinkFaults  # noqa: E402
 from fusion.hw.robotiq import (  # noqa: E402
     ActivationState,
     FaultCode,
@@ -34,8 +35,6 @@ from fusion.hw.robotiq import (  # noqa: E402
 )
 from fusion.hw.robotiq_sim import (  # noqa: E402
     CURRENT_COUNTS_PER_N,
-    LinkFault,
-    LinkFaults,
     RobotiqSimServer,
     SimRobotiq,
     SimRobotiqConfig,

@@ -3,8 +3,9 @@
 * :mod:`fusion.hw.ports`: the device roles (gripper, arm, tactile sensors) that the rig and its
   stand-ins both play.
 * :mod:`fusion.hw.robotiq`: our Robotiq 2F-85 driver over Modbus RTU (pymodbus);
-  :mod:`fusion.hw.robotiq_sim`: a simulated 2F-85 behind a real Modbus server (its answers late,
-  lost or garbled on request), and a virtual serial cable to reach it through serial ports.
+  :mod:`fusion.hw.robotiq_sim`: a simulated 2F-85 behind a real Modbus server, and a virtual
+  serial cable to reach it through serial ports; :mod:`fusion.hw.link_faults`: its answers late,
+  lost or garbled, or none at all, on request; :mod:`fusion.hw.robotiq_faults`: the manual's fault codes.
 * :mod:`fusion.hw.ur5`: the arm (:class:`Arm`, the arm role's common part), a simulated arm, and the
   UR5 through ur_rtde.
 * :mod:`fusion.hw.papillarray`: PapillArray driver messages → the 142-channel frame, pairing of the
@@ -18,6 +19,7 @@
 ROS and ur_rtde are optional and imported only where they are used.
 """
 
+from fusion.hw.link_faults import LinkFault, LinkFaults
 from fusion.hw.papillarray import (
     BagImportError,
     BagTopics,
@@ -44,8 +46,6 @@ from fusion.hw.robotiq import (
     RobotiqTimeout,
 )
 from fusion.hw.robotiq_sim import (
-    LinkFault,
-    LinkFaults,
     RobotiqSimServer,
     SimRobotiq,
     SimRobotiqConfig,

@@ -26,8 +26,9 @@ from fusion.control.estimators import StateEstimator
 from fusion.control.loop import ControlLoop, LoopFactory
 from fusion.data.channels import pillar_index
 from fusion.estimate import Estimate
+from fusion.hw.link_faults import LinkFault, LinkFaults
 from fusion.hw.robotiq import FaultCode
-from fusion.hw.robotiq_sim import LinkFault, LinkFaults, SimRobotiq
+from fusion.hw.robotiq_sim import SimRobotiq
 
 NAN_CHANNEL = pillar_index(0, 4, "fZ")  # the centre pillar's normal force on the first sensor
 FOR_GOOD = 10**9  # requests: the gripper never answers again

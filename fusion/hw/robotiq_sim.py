@@ -8,10 +8,10 @@ behind it, the jaws hold the world's object, every step moves the object too, an
 command and close paths come with them: hardware-in-the-loop without hardware). It runs
 the activation sequence, reports object detection and can be made to report a fault.
 :class:`RobotiqSimServer` serves it with pymodbus' server, RTU framing, over a serial port or TCP,
-from a background thread; :class:`LinkFaults` makes its answers late, lost or garbled, or the
-device silent (unplugged), on request. :class:`VirtualSerialCable` is a null-modem cable made of two
-pseudo-terminals and a relay thread, so that the driver can talk to the simulated gripper through
-real serial ports (socat does the same job but is not on every machine).
+from a background thread; behind :class:`fusion.hw.link_faults.LinkFaults` its answers come late,
+lost or garbled, or not at all (unplugged), on request. :class:`VirtualSerialCable` is a null-modem
+cable made of two pseudo-terminals and a relay thread, so that the driver can talk to the simulated
+gripper through real serial ports (socat does the same job but is not on every machine).
 
 Like a slave on an RS-485 bus, the server stays silent for frames addressed to another device id.
 """
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import enum
 import os
 import select
 import threading
@@ -34,6 +33,7 @@ from pymodbus.server import ModbusSerialServer, ModbusTcpServer
 from pymodbus.simulator import DataType, SimAction, SimData, SimDevice
 
 from fusion.data.gripper_counts import MAX_COUNT
+from fusion.hw.link_faults import LinkFaults
 from fusion.hw.robotiq import (
     DEFAULT_DEVICE_ID,
     INPUT_REGISTER,
@@ -247,88 +247,6 @@ class SimRobotiq:
         return packet
 
 
-class LinkFault(enum.Enum):
-    """What goes wrong with one request on the simulated gripper's link. RS-485 is half duplex:
-    while the gripper is still sending an answer it hears nothing, so a late answer costs the
-    requests that arrive meanwhile as well."""
-
-    LATE = "late"  # acted on, answered ``late_s`` later; requests arriving meanwhile are lost unanswered
-    LOST = "lost"  # acted on, the answer never arrives
-    GARBLED = "garbled"  # acted on, the answer arrives with its last byte flipped (its CRC fails)
-    SILENT = "silent"  # unplugged: neither acted on nor answered
-
-
-class LinkFaults:
-    """Faults armed for the next requests the simulated gripper receives, in order; thread-safe.
-    :meth:`arm` from anywhere; :class:`RobotiqSimServer` applies them (its ``faults=``)."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._armed: list[list] = []  # [fault, how many more requests it hits], in order
-        self._late_s = 0.0
-        self._busy = 0  # late answers still being sent
-        self._drop = 0  # answers to swallow, in sending order
-        self._garble = 0
-        self.seen: dict[LinkFault, int] = dict.fromkeys(LinkFault, 0)  # requests each fault has hit
-
-    def arm(self, fault: LinkFault, *, requests: int = 1, late_s: float = 0.3) -> None:
-        """``fault`` for the next ``requests`` requests; a late answer comes ``late_s`` s (wall time) late."""
-        with self._lock:
-            self._armed.append([fault, requests])
-            self._late_s = late_s
-
-    def _next(self) -> LinkFault | None:
-        if not self._armed:
-            return None
-        run = self._armed[0]
-        run[1] -= 1
-        if run[1] <= 0:
-            self._armed.pop(0)
-        return run[0]
-
-    def devices(self, device: SimRobotiq) -> list[SimDevice]:
-        """The device's pymodbus devices with its register hook behind these faults."""
-        async def action(function_code: int, start_address: int, address: int, count: int,
-                         registers: list[int], values: list[int] | list[bool] | None) -> None:
-            with self._lock:
-                fault = self._next()
-                if fault is not None:
-                    self.seen[fault] += 1
-                deaf = self._busy > 0 or fault is LinkFault.SILENT
-                if deaf or fault is LinkFault.LOST:
-                    self._drop += 1
-                elif fault is LinkFault.GARBLED:
-                    self._garble += 1
-                elif fault is LinkFault.LATE:
-                    self._busy += 1
-            if deaf:
-                return
-            await device.on_access(function_code, start_address, address, count, registers, values)
-            if fault is LinkFault.LATE:
-                await asyncio.sleep(self._late_s)
-                with self._lock:
-                    self._busy -= 1
-
-        return device.modbus_devices(action)
-
-    def trace(self, inner: Callable[[bool, bytes], bytes]) -> Callable[[bool, bytes], bytes]:
-        """The server's packet trace: ``inner`` first, then answers swallowed or garbled as armed."""
-        def trace(sending: bool, packet: bytes) -> bytes:
-            packet = inner(sending, packet)
-            if not sending or not packet:
-                return packet
-            with self._lock:
-                if self._drop:
-                    self._drop -= 1
-                    return b""
-                if self._garble:
-                    self._garble -= 1
-                    return packet[:-1] + bytes([packet[-1] ^ 0xFF])
-            return packet
-
-        return trace
-
-
 def _is_major(code: FaultCode) -> bool:
     return code is not FaultCode.NONE and describe_fault(code)[0] is FaultSeverity.MAJOR
 
@@ -370,7 +288,7 @@ class RobotiqSimServer:
                faults: LinkFaults | None = None) -> RobotiqSimServer:
         link = faults or LinkFaults()
         return cls(device, lambda: ModbusSerialServer(
-            link.devices(device), framer=FramerType.RTU, port=port, baudrate=baudrate,
+            device.modbus_devices(link.wrap(device.on_access)), framer=FramerType.RTU, port=port, baudrate=baudrate,
             trace_packet=link.trace(device.drop_foreign_replies)))
 
     @classmethod
@@ -378,7 +296,7 @@ class RobotiqSimServer:
             faults: LinkFaults | None = None) -> RobotiqSimServer:
         link = faults or LinkFaults()
         return cls(device, lambda: ModbusTcpServer(
-            link.devices(device), framer=FramerType.RTU, address=(host, port),
+            device.modbus_devices(link.wrap(device.on_access)), framer=FramerType.RTU, address=(host, port),
             trace_packet=link.trace(device.drop_foreign_replies)))
 
     @staticmethod
