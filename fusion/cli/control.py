@@ -142,6 +142,8 @@ def cmd_control(args: argparse.Namespace) -> int:
     from fusion.studies.plotting import plot_closed_loop
 
     estimators, policies = _choices(EstimatorKind, args.estimator), _choices(PolicyKind, args.policy)
+    if args.inject_fault and not args.hil:
+        raise ValueError("--inject-fault strikes faults into the simulated devices of --hil only")
     if args.rig:
         return _control_rig(args, estimators, policies)
     if args.hil and EstimatorKind.ORACLE in estimators:
@@ -154,13 +156,10 @@ def cmd_control(args: argparse.Namespace) -> int:
                           seed=args.seed)
     runner = None
     if args.hil:
-        import functools
-
-        from fusion.hw.hil import HilConfig, run_hil_trial
-
-        runner = functools.partial(run_hil_trial, hil=HilConfig(transport=args.transport))
+        runner = _hil_runner(args)
         print(f"hardware in the loop: the rig's loop and Robotiq driver over Modbus RTU ({args.transport}), "
-              "simulated devices; each trial runs in real time")
+              "simulated devices; each trial runs in real time"
+              + (f"; {args.inject_fault} injected at {args.inject_at:g} s" if args.inject_fault else ""))
     config = {"model": str(path), "mode": "hil" if args.hil else "sim", "goal_deg": args.goal,
               "approach_deg": _floats(args.approach), "trials": args.trials, "seed": args.seed}
     saver = _TrialSaver(args.save_trials, config=config) if args.save_trials else None
@@ -190,6 +189,25 @@ def cmd_control(args: argparse.Namespace) -> int:
     return 0
 
 
+def _hil_runner(args: argparse.Namespace):
+    """run_hil_trial on the chosen transport, each trial with a fresh injector of ``--inject-fault``."""
+    from fusion.hw.faults import Fault, FaultInjector, FaultPlan
+    from fusion.hw.hil import HilConfig, run_hil_trial
+
+    hil = HilConfig(transport=args.transport)
+    plan = None
+    if args.inject_fault:
+        known = [f.value for f in Fault]
+        if args.inject_fault not in known:
+            raise ValueError(f"--inject-fault: choose one of {', '.join(known)}, got {args.inject_fault!r}")
+        plan = FaultPlan(Fault(args.inject_fault), at_s=args.inject_at)
+
+    def run(spec, make_loop):
+        return run_hil_trial(spec, make_loop, hil=hil, faults=FaultInjector(plan) if plan else None)
+
+    return run
+
+
 @contextlib.contextmanager
 def _device_errors():
     """A device that cannot be reached or misbehaves ends the command with its message, not a traceback."""
@@ -211,6 +229,7 @@ def _control_rig(args: argparse.Namespace, estimators, policies) -> int:
     from fusion.data.trial import Protocol, TrialMeta
     from fusion.hw.recorder import TrialRecorder
     from fusion.hw.rig import RigConfig, open_rig, run_pivot
+    from fusion.hw.rig_loop import TrialInterrupted
 
     if len(estimators) != 1 or len(policies) != 1 or len(args.goal) != 1:
         raise ValueError("on the rig, give one --estimator, one --policy and one --goal per trial")
@@ -248,7 +267,9 @@ def _control_rig(args: argparse.Namespace, estimators, policies) -> int:
     print(format_table([row]))
     if args.json:
         write_results(args.json, "control", {"model": str(path), "mode": "rig", "rig": str(args.config)}, [row])
-    return 0 if result.stopped_by is None else 1
+    if result.interrupted:
+        raise TrialInterrupted(result)  # the run ends, as on Ctrl-C anywhere else (exit 130)
+    return 1 if result.failed else 0
 
 
 def cmd_rig_calibrate_width(args: argparse.Namespace) -> int:
@@ -372,6 +393,11 @@ def add_parsers(sub, bench) -> None:
     mode.add_argument("--rig", action="store_true", help="on the physical rig (needs --config, the rig extra and ROS1)")
     p.add_argument("--transport", choices=("tcp", "serial"), default="tcp",
                    help="--hil: Modbus RTU over loopback TCP or over a pseudo-terminal serial pair (default tcp)")
+    p.add_argument("--inject-fault", metavar="FAULT",
+                   help="--hil: strike this fault into every trial and watch the watchdogs close the gripper "
+                        "(late-reply, nan-channel, stalled-tick, sigterm, …; a wrong name lists them all)")
+    p.add_argument("--inject-at", type=float, default=1.0,
+                   help="--inject-fault: when it strikes, s from the trial's start (default 1.0: the jaws loosened)")
     p.add_argument("--config", type=Path, help="--rig: the rig's TOML file (see examples/rig.toml)")
     p.add_argument("--yes", action="store_true", help="--rig: do not wait for Enter before gripping the object")
     p.add_argument("--object", type=object_names, default="toothpaste",

@@ -8,9 +8,10 @@ behind it, the jaws hold the world's object, every step moves the object too, an
 command and close paths come with them: hardware-in-the-loop without hardware). It runs
 the activation sequence, reports object detection and can be made to report a fault.
 :class:`RobotiqSimServer` serves it with pymodbus' server, RTU framing, over a serial port or TCP,
-from a background thread. :class:`VirtualSerialCable` is a null-modem cable made of two
-pseudo-terminals and a relay thread, so that the driver can talk to the simulated gripper through
-real serial ports (socat does the same job but is not on every machine).
+from a background thread; behind :class:`fusion.hw.link_faults.LinkFaults` its answers come late,
+lost or garbled, or not at all (unplugged), on request. :class:`VirtualSerialCable` is a null-modem
+cable made of two pseudo-terminals and a relay thread, so that the driver can talk to the simulated
+gripper through real serial ports (socat does the same job but is not on every machine).
 
 Like a slave on an RS-485 bus, the server stays silent for frames addressed to another device id.
 """
@@ -29,9 +30,10 @@ from collections.abc import Callable
 import numpy as np
 from pymodbus import FramerType
 from pymodbus.server import ModbusSerialServer, ModbusTcpServer
-from pymodbus.simulator import DataType, SimData, SimDevice
+from pymodbus.simulator import DataType, SimAction, SimData, SimDevice
 
 from fusion.data.gripper_counts import MAX_COUNT
+from fusion.hw.link_faults import LinkFaults
 from fusion.hw.robotiq import (
     DEFAULT_DEVICE_ID,
     INPUT_REGISTER,
@@ -220,15 +222,16 @@ class SimRobotiq:
 
     # -- the Modbus face --------------------------------------------------------------------
 
-    def modbus_devices(self) -> list[SimDevice]:
-        """pymodbus devices: this gripper at its id, and a silent stand-in for every other id."""
+    def modbus_devices(self, action: SimAction | None = None) -> list[SimDevice]:
+        """pymodbus devices: this gripper at its id (``action``: its register hook, by default
+        :meth:`on_access`), and a silent stand-in for every other id."""
         blocks = [SimData(OUTPUT_REGISTER, count=_BLOCK_REGISTERS, datatype=DataType.REGISTERS),
                   SimData(INPUT_REGISTER, count=_BLOCK_REGISTERS, datatype=DataType.REGISTERS, readonly=True)]
         other = SimDevice(id=0, simdata=[SimData(OUTPUT_REGISTER, count=_BLOCK_REGISTERS, datatype=DataType.REGISTERS)])
-        return [SimDevice(id=self.config.device_id, simdata=blocks, action=self._on_access), other]
+        return [SimDevice(id=self.config.device_id, simdata=blocks, action=action or self.on_access), other]
 
-    async def _on_access(self, function_code: int, start_address: int, address: int, count: int,
-                         registers: list[int], values: list[int] | list[bool] | None) -> None:
+    async def on_access(self, function_code: int, start_address: int, address: int, count: int,
+                        registers: list[int], values: list[int] | list[bool] | None) -> None:
         """pymodbus' hook before each access: writes drive the gripper, reads get fresh inputs."""
         if values is not None and function_code in _WRITE_FUNCTIONS:
             if address < OUTPUT_REGISTER + _BLOCK_REGISTERS:
@@ -281,16 +284,20 @@ class RobotiqSimServer:
             raise
 
     @classmethod
-    def serial(cls, device: SimRobotiq, port: str, *, baudrate: int = 115200) -> RobotiqSimServer:
+    def serial(cls, device: SimRobotiq, port: str, *, baudrate: int = 115200,
+               faults: LinkFaults | None = None) -> RobotiqSimServer:
+        link = faults or LinkFaults()
         return cls(device, lambda: ModbusSerialServer(
-            device.modbus_devices(), framer=FramerType.RTU, port=port, baudrate=baudrate,
-            trace_packet=device.drop_foreign_replies))
+            device.modbus_devices(link.wrap(device.on_access)), framer=FramerType.RTU, port=port, baudrate=baudrate,
+            trace_packet=link.trace(device.drop_foreign_replies)))
 
     @classmethod
-    def tcp(cls, device: SimRobotiq, *, host: str = "127.0.0.1", port: int = 0) -> RobotiqSimServer:
+    def tcp(cls, device: SimRobotiq, *, host: str = "127.0.0.1", port: int = 0,
+            faults: LinkFaults | None = None) -> RobotiqSimServer:
+        link = faults or LinkFaults()
         return cls(device, lambda: ModbusTcpServer(
-            device.modbus_devices(), framer=FramerType.RTU, address=(host, port),
-            trace_packet=device.drop_foreign_replies))
+            device.modbus_devices(link.wrap(device.on_access)), framer=FramerType.RTU, address=(host, port),
+            trace_packet=link.trace(device.drop_foreign_replies)))
 
     @staticmethod
     async def _start(make_server: Callable[[], ModbusSerialServer | ModbusTcpServer]) -> ModbusSerialServer | ModbusTcpServer:
