@@ -14,13 +14,17 @@ from scipy.stats import norm
 from fusion.cli.main import main
 from fusion.control import GripAction, PaperController, PaperControllerParams
 from fusion.control.close_pipeline import ClosePipeline, measure
-from fusion.control.estimators import EstimatorKind
-from fusion.control.loop import PolicyKind
+from fusion.control.estimators import EstimatorKind, OracleEstimator
+from fusion.control.loop import ControlLoop, Policy, PolicyKind
 from fusion.control.risk_aware import RestPredictor, RiskAwareController, RiskAwareParams
+from fusion.data.gripper_counts import MAX_COUNT
+from fusion.data.timing import DT_S
 from fusion.data.trial import Protocol
 from fusion.dynamics import PivotModel, PriorParams
 from fusion.estimate import Estimate
 from fusion.sim import SimConfig, sampled_trials, select_objects, simulate_trial
+from fusion.sim.closed_loop import simulate_closed_loop
+from fusion.sim.objects import ObjectSpec, Shape
 from fusion.sim.tactile import TactileSensorModel
 from fusion.studies.control import ControlSetup, control_specs, run_pair, score
 
@@ -255,3 +259,46 @@ def test_falls_only_prior_never_lifts_the_object():
     model = PivotModel(dataclasses.replace(RAMP_ONLY, kappa=20.0))
     states = model.simulate(np.array([0.3, 0.0]), np.tile([10.0, 0.0], (60, 1)))
     np.testing.assert_allclose(states, np.tile([0.3, 0.0], (60, 1)))
+
+
+SOFT_THIN_BOX = ObjectSpec(name="softbox", shape=Shape.BOX, length_mm=150, width_mm=50, depth_mm=12, mass_g=70,
+                           grip_to_com_mm=45, mu_static=0.5, mu_kinetic=0.38, stiffness_n_per_mm=0.8, deformable=True)
+
+
+class _CloseAtOnce(Policy):
+    """Closes on its first decision, for good."""
+
+    def decide(self, *, t_s: float, estimate: Estimate, normal_n: float) -> GripAction:
+        if self.finished:
+            return GripAction.HOLD
+        self.finished = True
+        return GripAction.CLOSE
+
+
+class _FinishWithoutClosing(Policy):
+    def decide(self, *, t_s: float, estimate: Estimate, normal_n: float) -> GripAction:
+        self.finished = True
+        return GripAction.HOLD
+
+
+def _scripted_loop(policy: type[Policy]):
+    return lambda phi0, goal, start: ControlLoop(OracleEstimator(None), policy())
+
+
+def test_a_close_with_the_jaws_already_closed_is_the_close_command_and_the_slide_is_the_grasps():
+    """A 12 mm box at 0.8 N/mm: even fully closed (255 counts) the jaws squeeze it to less than the
+    hold force, it slides from the grasp on, and the loosening leaves the jaws at 255. A close
+    decided on the first control frame does not move them; it is the close command all the same
+    (the rig sends it), and the trial fails for what really happened: the grasp could not hold it."""
+    (spec,) = control_specs([SOFT_THIN_BOX], goals=[30.0], approaches=[0.0], seed=0)
+    out = simulate_closed_loop(spec, _scripted_loop(_CloseAtOnce))
+    events = out.outcome.trial.meta.events
+    assert out.outcome.trial.gripper_cmd.min() == MAX_COUNT  # the jaws never opened
+    assert events["close_cmd_s"] == pytest.approx(events["loosen_s"] + DT_S, abs=1e-6)  # the first control frame
+    assert out.failed and "slid" in out.reason and "during the hold with the jaws fully closed" in out.reason
+
+
+def test_a_policy_that_finishes_without_closing_is_refused():
+    (spec,) = control_specs(select_objects("toothpaste"), goals=[30.0], approaches=[0.0], seed=0)
+    with pytest.raises(ValueError, match="_FinishWithoutClosing finished at t=.* without ever closing"):
+        simulate_closed_loop(spec, _scripted_loop(_FinishWithoutClosing))

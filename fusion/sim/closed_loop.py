@@ -21,7 +21,7 @@ from fusion.control.paper_policy import GripAction
 from fusion.data.gripper_counts import MAX_COUNT
 from fusion.data.trial import Protocol
 from fusion.sim.config import SimConfig
-from fusion.sim.episode import SimOutcome, _Episode, _finish
+from fusion.sim.episode import MOVED_DEG, SimOutcome, _Episode, _finish
 from fusion.sim.protocols import TrialSpec
 
 
@@ -53,6 +53,8 @@ class _ClosedLoopEpisode(_Episode):
         self._stream = self.sensor.stream()
         self._frames: list[np.ndarray] = []
         self._command: int | None = None
+        self._closes = False  # this frame's tick decided to close
+        self.cannot_hold = ""  # why the grasp could not hold the object before control began, if it could not
 
     def _on_frame(self, t: float, phase: str) -> None:
         frame = self._stream.push(self.last_contact())[0]
@@ -60,26 +62,39 @@ class _ClosedLoopEpisode(_Episode):
         truth = (math.degrees(self.state.alpha), math.degrees(self.state.omega))
         self._command = self.loop.tick(t_s=t, frame=frame, gripper_cmd=self.gripper.command_counts,
                                        control=phase == "control", oracle=truth)
+        self._closes = self.loop.ticks[-1].action is GripAction.CLOSE
 
     def frames(self) -> np.ndarray:
         return np.array(self._frames)
 
     def _loosen(self, t: float) -> str:
         self.events["loosen_s"] = t
+        turned = math.degrees(self.state.alpha)
+        if self.gripper.command_counts >= MAX_COUNT and turned > MOVED_DEG:
+            self.cannot_hold = (f"{self.obj.name} slid {turned:.1f}° during the hold with the jaws fully closed "
+                                f"({MAX_COUNT} counts: {self.gripper.force_n:.2f} N per jaw, the hold is set for {self.f_hold:.2f} N): "
+                                "the gripper cannot hold it still, so no controller can stop it; "
+                                "try a thicker or stiffer object")
         self.gripper.command(self.angle_goal_loosen_counts(), now_s=t)
         return "control"
 
     def _control(self, t: float, alpha_deg: float, omega_deg_s: float) -> str:
         timed_out = t - self.events["loosen_s"] > self.config.protocol.control_timeout_s
         if self._command is not None:
-            if self._command > self.gripper.command_counts:
-                self.events["close_cmd_s"] = t
             self.gripper.command(self._command, now_s=t)
+        # The close command is the controller's close, whether or not the jaws were already fully closed.
+        if self._closes:
+            self.events["close_cmd_s"] = t
         if timed_out:
             self.gripper.command(MAX_COUNT, now_s=t)
             self.events["close_cmd_s"] = self.events["timeout_s"] = t
             return "closing"
-        return "closing" if self.loop.finished else "control"
+        if not self.loop.finished:
+            return "control"
+        if "close_cmd_s" not in self.events:
+            raise ValueError(f"the {type(self.loop.policy).__name__} finished at t={t:.3f} s without ever closing; "
+                             "a policy must return GripAction.CLOSE before it sets `finished`")
+        return "closing"
 
 
 def tick_series(ticks: Sequence[Tick], index: np.ndarray | None = None) -> dict[str, np.ndarray]:
@@ -108,6 +123,7 @@ def simulate_closed_loop(spec: TrialSpec, make_loop: LoopFactory, config: SimCon
         raise ValueError("the closed loop runs Angle-Goal trials with a goal")
     episode = _ClosedLoopEpisode(spec, config, make_loop)
     reason = episode.run()
+    reason = episode.cannot_hold or reason  # the grasp's failure is the cause, whatever followed it
     if not reason and "timeout_s" in episode.events:
         reason = f"timed out after {config.protocol.control_timeout_s:.0f} s without the controller finishing"
     extra = tick_series(episode.loop.ticks)

@@ -26,6 +26,7 @@ from fusion.sim.protocols import TrialSpec
 from fusion.sim.tactile import ContactRecord, TactileSensorModel
 
 TIME_JITTER_S = 0.0015
+MOVED_DEG = 0.5  # the object has moved once it has turned this far from the grasp
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,7 +155,7 @@ class _Episode:
                 return f"dropped at t={t:.2f} s: grip force {self.gripper.force_n:.2f} N cannot carry the weight"
             # The experimenter waits for rest: `still` counts frames slower than rest_omega, once the
             # object has moved (and, after a close command, once the jaws can have acted).
-            moved |= self.state.alpha > math.radians(0.5)
+            moved |= self.state.alpha > math.radians(MOVED_DEG)
             acting = phase != "closing" or t >= self.events["close_cmd_s"] + self.gripper.close_latency_s
             still = still + 1 if abs(self.state.omega) <= rest_omega and acting else 0
             if phase == "rotate" and not moved and t - self.events["loosen_s"] > p.start_timeout_s:
