@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import casadi as ca
 import numpy as np
 import pytest
 from scipy.stats import norm
@@ -14,7 +15,7 @@ from scipy.stats import norm
 from fusion.cli.main import main
 from fusion.control import GripAction, PaperController, PaperControllerParams
 from fusion.control.close_pipeline import ClosePipeline, measure
-from fusion.control.estimators import EstimatorKind, OracleEstimator
+from fusion.control.estimators import EstimatorKind, OracleEstimator, make_estimator
 from fusion.control.loop import ControlLoop, Policy, PolicyKind
 from fusion.control.risk_aware import RestPredictor, RiskAwareController, RiskAwareParams
 from fusion.data.gripper_counts import MAX_COUNT
@@ -302,3 +303,40 @@ def test_a_policy_that_finishes_without_closing_is_refused():
     (spec,) = control_specs(select_objects("toothpaste"), goals=[30.0], approaches=[0.0], seed=0)
     with pytest.raises(ValueError, match="_FinishWithoutClosing finished at t=.* without ever closing"):
         simulate_closed_loop(spec, _scripted_loop(_FinishWithoutClosing))
+
+
+def test_the_loop_is_built_before_its_first_tick(setup, monkeypatch):
+    """Every casadi Function the fused / risk-aware loop uses is built in the loop's setup, none in
+    its ticks (a fold or map built on a first call would land in the frame that first predicts)."""
+    builds = [0]
+    for name in ("fold", "map"):
+        original = getattr(ca.Function, name)
+        monkeypatch.setattr(ca.Function, name, lambda self, *a, _f=original: builds.__setitem__(0, builds[0] + 1)
+                            or _f(self, *a))
+    factory, at_setup = setup.factory(EstimatorKind.FUSED, PolicyKind.RISK_AWARE), []
+
+    def make(*args):
+        loop = factory(*args)
+        at_setup.append(builds[0])
+        return loop
+
+    (spec,) = control_specs(select_objects("toothpaste"), goals=[45.0], approaches=[0.0], seed=0)
+    out = simulate_closed_loop(spec, make)
+    extra = out.outcome.trial.extra
+    assert (extra["predicted_rest_deg"] != extra["est_alpha_deg"]).any()  # the ticks did predict through casadi
+    assert at_setup[0] > 0 and builds[0] == at_setup[0]
+
+
+def test_the_network_runs_once_in_setup_and_the_warm_up_leaves_the_estimator_untouched(setup, monkeypatch):
+    from fusion.fused import FusedEstimator
+
+    steps = []
+    original = setup.network.step
+    monkeypatch.setattr(setup.network, "step", lambda *a: steps.append(1) or original(*a))
+    est = make_estimator(EstimatorKind.FUSED, network=setup.network, params=setup.params, phi0_rad=0.3)
+    assert len(steps) == 1  # the twin's blank frame
+    monkeypatch.undo()
+    plain = FusedEstimator(setup.network, setup.params, phi0_rad=0.3)  # never warmed
+    for frame in np.random.default_rng(0).normal(1.0, 0.5, (20, 142)):
+        np.testing.assert_array_equal(est.step(frame, gripper_cmd=200.0, oracle=None).mean,
+                                      plain.step(frame, gripper_cmd=200.0).mean)

@@ -20,6 +20,7 @@ import math
 
 import numpy as np
 
+from fusion.data.channels import N_CHANNELS
 from fusion.dynamics import PriorParams
 from fusion.estimate import Estimate
 from fusion.fused import FusedEstimator, FusionParams
@@ -96,8 +97,21 @@ class FusedStateEstimator(StateEstimator):
 
 def make_estimator(kind: EstimatorKind, *, network: Estimator | None, params: FusionParams | None,
                    phi0_rad: float) -> StateEstimator:
-    """The estimator of ``kind`` for one trial. ``params`` (the network's fusion parameters) gives
-    the prior's gains to every kind, and is required by ``fused``."""
+    """The estimator of ``kind`` for one trial, warmed up. ``params`` (the network's fusion
+    parameters) gives the prior's gains to every kind, and is required by ``fused``.
+
+    Warm-up: one blank frame through a twin of the estimator, discarded. What is built or
+    allocated on a first call (torch's kernels, the filter's casadi and linear-algebra work
+    memory) is then built here, in the loop's setup, and not in the first tick of the first
+    trial; the twin leaves the returned estimator's state (the network's memory, the filter's)
+    untouched."""
+    _build(kind, network=network, params=params, phi0_rad=phi0_rad).step(
+        np.zeros(N_CHANNELS), gripper_cmd=0.0, oracle=(0.0, 0.0))
+    return _build(kind, network=network, params=params, phi0_rad=phi0_rad)
+
+
+def _build(kind: EstimatorKind, *, network: Estimator | None, params: FusionParams | None,
+           phi0_rad: float) -> StateEstimator:
     prior = params.prior if params is not None else None
     if kind is EstimatorKind.ORACLE:
         return OracleEstimator(prior)

@@ -73,6 +73,15 @@ class RestPredictor:
         self.pipeline = pipeline
         self.phi0 = phi0_rad
         self.points = MerweScaledSigmaPoints(self.model.n, alpha=0.5, beta=2.0, kappa=0.0)
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """One prediction from a sliding state, discarded: casadi builds the sigma points' path
+        through the close pipeline (a fold over the horizon, mapped over the points) on its first
+        call, which would otherwise land in the first frame that predicts, in every trial."""
+        x = self.model.initial_state()
+        x[1] = 2.0 * self.still_rad_s
+        self.predict(Estimate(mean=x, cov=self.model.initial_covariance()), normal_n=0.0, accel=0.0, accel_var=1.0)
 
     def predict(self, estimate: Estimate, *, normal_n: float, accel: float, accel_var: float) -> tuple[float, float]:
         """(mean, std) of the resting angle (deg) from ``estimate``, the measured grip force (N)
