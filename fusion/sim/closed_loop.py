@@ -29,7 +29,7 @@ from fusion.sim.protocols import TrialSpec
 class ClosedLoopOutcome:
     """One closed-loop pivot: the trial (with the controller's estimates as extra series), where
     the object came to rest (true α, deg) against the goal, and whether it failed (dropped,
-    timed out, or never settled: ``reason``)."""
+    timed out, never settled, or the grasp could not hold it still even fully closed: ``reason``)."""
 
     outcome: SimOutcome
     rest_deg: float
@@ -72,9 +72,9 @@ class _ClosedLoopEpisode(_Episode):
         turned = math.degrees(self.state.alpha)
         if self.gripper.command_counts >= MAX_COUNT and turned > MOVED_DEG:
             self.cannot_hold = (f"{self.obj.name} slid {turned:.1f}° during the hold with the jaws fully closed "
-                                f"({MAX_COUNT} counts: {self.gripper.force_n:.2f} N per jaw, the hold is set for {self.f_hold:.2f} N): "
-                                "the gripper cannot hold it still, so no controller can stop it; "
-                                "try a thicker or stiffer object")
+                                f"({MAX_COUNT} counts: {self.gripper.force_n:.2f} N per jaw, the hold is set for "
+                                f"{self.f_hold:.2f} N): the gripper cannot hold it still, so no controller can stop "
+                                "it; try a thicker or stiffer object")
         self.gripper.command(self.angle_goal_loosen_counts(), now_s=t)
         return "control"
 
