@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import os
 
 import numpy as np
 import pytest
@@ -19,6 +20,10 @@ import pytest
 from fusion.data.channels import N_CHANNELS
 from fusion.data.timing import DT_S
 from fusion.data.trial import Protocol, Trial, TrialMeta
+
+# Ray reads its token-auth mode once, when first imported, by whichever test that is: the local
+# test clusters run without tokens (else ray.init writes ~/.ray/auth_token and clients need it).
+os.environ.setdefault("RAY_AUTH_MODE", "disabled")
 
 _TRIAL_FIELDS = {f.name for f in dataclasses.fields(Trial)}
 _META_FIELDS = {f.name for f in dataclasses.fields(TrialMeta)}

@@ -5,6 +5,7 @@ every finished trial; a Ray started here listens on loopback only. In-process th
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import ipaddress
 import json
 import os
@@ -224,7 +225,8 @@ print(json.dumps(found))
 def test_a_ray_started_here_listens_on_loopback_only():
     """``--ray local``: every socket Ray's processes listen on is a loopback address (its own process,
     so that how ray is imported is this test's alone)."""
-    pytest.importorskip("ray")
+    if importlib.util.find_spec("ray") is None:  # not imported here: how ray is first imported is read once
+        pytest.skip("ray is not installed")
     env = {**os.environ, "RAY_AUTH_MODE": "disabled", "PYTHONPATH": str(Path(fusion.__file__).parents[1])}
     env.pop("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", None)
     run = subprocess.run([sys.executable, "-c", LISTENING], env=env, capture_output=True, text=True, check=True)

@@ -153,6 +153,14 @@ def new_output(path: Path, *, overwrite: bool, source: Path | None = None, what:
     return path
 
 
+def floats(text: str) -> list[float]:
+    """Comma-separated numbers (empty items skipped)."""
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"expected comma-separated numbers, got {text!r}") from None
+
+
 def one_thread() -> None:
     """This command's torch on one thread (:mod:`fusion.learned.threads` says why)."""
     from fusion.learned.threads import one_thread

@@ -1,16 +1,16 @@
-"""``pivot control`` (``--sim``, ``--hil``, ``--rig``), ``pivot measure-close``, ``pivot rig
-calibrate-width`` and ``pivot bench control``: the closed loop from the command line. Thin shells
-over :mod:`fusion.control` and :mod:`fusion.hw`; registered by :mod:`fusion.cli.main`."""
+"""``pivot control`` (``--sim``, ``--hil``, ``--rig``) and ``pivot bench control``: the closed loop
+from the command line. Thin shells over :mod:`fusion.control` and :mod:`fusion.hw`; registered by
+:mod:`fusion.cli.main` (the rig's calibrations are :mod:`fusion.cli.rig`'s)."""
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import time
 from pathlib import Path
 
-from fusion.cli._args import object_names, one_thread, output_file, output_folder, positive, seed
+from fusion.cli._args import floats, object_names, one_thread, output_file, output_folder, positive, seed
 from fusion.cli._args import progress as bars
+from fusion.cli.rig import device_errors
 from fusion.studies.results import format_table, write_results
 
 # The pivot angle α lies in [0°, 180°] (DESIGN.md, Estimation: the object only falls, and the simulator
@@ -35,18 +35,11 @@ def _probability(text: str) -> float:
     return value
 
 
-def _floats(text: str) -> list[float]:
-    try:
-        return [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise ValueError(f"expected comma-separated numbers, got {text!r}") from None
-
-
 def _goals(text: str) -> list[float]:
     """``--goal``: comma-separated angles, deg, each finite and strictly inside :data:`GOAL_RANGE_DEG`."""
     low, high = GOAL_RANGE_DEG
     try:
-        values = _floats(text)
+        values = floats(text)
     except ValueError as err:
         raise argparse.ArgumentTypeError(str(err)) from None
     bad = [v for v in values if not low < v < high]  # NaN fails every comparison
@@ -152,7 +145,7 @@ def cmd_control(args: argparse.Namespace) -> int:
     objects = load_objects(args.object_file) if args.object_file else select_objects(args.object)
     pairs = [(e, p) for e in estimators for p in policies]
     setup, _, path = _setup(args)
-    specs = control_specs(objects, goals=args.goal, approaches=_floats(args.approach), repeats=args.trials,
+    specs = control_specs(objects, goals=args.goal, approaches=floats(args.approach), repeats=args.trials,
                           seed=args.seed)
     runner = None
     if args.hil:
@@ -161,7 +154,7 @@ def cmd_control(args: argparse.Namespace) -> int:
               "simulated devices; each trial runs in real time"
               + (f"; {args.inject_fault} injected at {args.inject_at:g} s" if args.inject_fault else ""))
     config = {"model": str(path), "mode": "hil" if args.hil else "sim", "goal_deg": args.goal,
-              "approach_deg": _floats(args.approach), "trials": args.trials, "seed": args.seed}
+              "approach_deg": floats(args.approach), "trials": args.trials, "seed": args.seed}
     saver = _TrialSaver(args.save_trials, config=config) if args.save_trials else None
     try:
         rows, firsts, outcomes = _run_pairs(setup, specs, pairs, progress=not args.no_progress, runner=runner,
@@ -208,18 +201,6 @@ def _hil_runner(args: argparse.Namespace):
     return run
 
 
-@contextlib.contextmanager
-def _device_errors():
-    """A device that cannot be reached or misbehaves ends the command with its message, not a traceback."""
-    from fusion.hw.robotiq import RobotiqError
-    from fusion.hw.ur5 import ArmError
-
-    try:
-        yield
-    except (RobotiqError, ArmError) as err:
-        raise OSError(f"{type(err).__name__}: {err}") from err
-
-
 def _control_rig(args: argparse.Namespace, estimators, policies) -> int:
     """One pivot on the physical rig, recorded as it happens; the trial file is written at the end."""
     import datetime
@@ -253,7 +234,7 @@ def _control_rig(args: argparse.Namespace, estimators, policies) -> int:
             input(f"Place the {plan.object_name} between the jaws, then press Enter to grip it at "
                   f"{plan.hold_counts} counts (Ctrl-C aborts) ")
 
-    with _device_errors(), open_rig(config, ready=ready) as ports, TrialRecorder(recording, meta=meta) as recorder:
+    with device_errors(), open_rig(config, ready=ready) as ports, TrialRecorder(recording, meta=meta) as recorder:
         loop, result = run_pivot(ports, make, goal_deg=goal, plan=plan, watchdogs=config.watchdogs,
                                  recorder=recorder, scale=config.gripper.scale)
     trial_path = recorder.finish()
@@ -270,54 +251,6 @@ def _control_rig(args: argparse.Namespace, estimators, policies) -> int:
     if result.interrupted:
         raise TrialInterrupted(result)  # the run ends, as on Ctrl-C anywhere else (exit 130)
     return 1 if result.failed else 0
-
-
-def cmd_rig_calibrate_width(args: argparse.Namespace) -> int:
-    """Counts ↔ jaw opening on the rig: move to each position, measure the opening, fit the scale."""
-    from fusion.data.gripper_counts import CountsScale
-    from fusion.hw.rig import RigConfig
-
-    config = RigConfig.load(args.config)
-    counts = [int(v) for v in _floats(args.counts)]
-    given = _floats(args.widths_mm) if args.widths_mm else None
-    if given is not None and len(given) != len(counts):
-        raise ValueError(f"--widths-mm needs one opening per position: {len(counts)} positions, {len(given)} widths")
-    measured, widths = [], []
-    with _device_errors(), config.gripper.connect() as gripper:
-        gripper.activate()
-        try:
-            for i, c in enumerate(counts):
-                gripper.move(c)
-                status = gripper.wait_until_stopped()
-                measured.append(status.position)
-                widths.append(given[i] if given else float(input(
-                    f"jaws at {status.position} counts (asked {c}): measured opening in mm? ")))
-        finally:
-            gripper.close()
-    scale, rms = CountsScale.fit(measured, widths)
-    rows = [{"counts": c, "width_mm": w, "fit_mm": scale.width_of(c), "residual_mm": w - scale.width_of(c)}
-            for c, w in zip(measured, widths)]
-    print(format_table(rows))
-    print(f"open width {scale.open_width_mm:.2f} mm, {scale.mm_per_count:.4f} mm/count (data sheet 85 mm, 0.33), "
-          f"RMS residual {rms:.3f} mm")
-    print(f"counts scale written to {scale.save(args.out)}; point [calibration] counts_scale at it in rig.toml")
-    if args.json:
-        write_results(args.json, "rig_calibrate_width", {"rig": str(args.config), "rms_mm": rms,
-                                                          "open_width_mm": scale.open_width_mm,
-                                                          "mm_per_count": scale.mm_per_count}, rows)
-    return 0
-
-
-def cmd_measure_close(args: argparse.Namespace) -> int:
-    import json
-
-    from fusion.control.close_pipeline import measure
-    from fusion.data.dataset import iter_trials
-
-    pipeline = measure(iter_trials(args.data))
-    print(json.dumps(pipeline.to_json_dict(), indent=2))
-    print(f"close pipeline written to {pipeline.save(args.out)}")
-    return 0
 
 
 def _unseen_objects(info, path) -> list[str]:
@@ -380,7 +313,7 @@ def _add_models(p: argparse.ArgumentParser) -> None:
 
 
 def add_parsers(sub, bench) -> None:
-    """Register ``control`` and ``measure-close`` on the top-level parsers, ``control`` under ``bench``."""
+    """Register ``control`` on the top-level parsers, ``control`` under ``bench``."""
     p = sub.add_parser("control", help="run the grip controller in a closed loop",
                        description="Pivot to a goal angle with an estimator and a policy in the loop. The controller "
                                    "sees only tactile frames, its gripper command and φ0; the truth only scores. "
@@ -418,27 +351,6 @@ def add_parsers(sub, bench) -> None:
     p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
     _add_models(p)
     p.set_defaults(func=cmd_control)
-
-    p = sub.add_parser("measure-close", help="measure the close pipeline (dead time, force rise, close → rest)",
-                       description="From Angle-Goal trials (simulated or logged on the rig): the numbers the "
-                                   "risk-aware controller predicts the stop with.")
-    p.add_argument("--data", type=Path, required=True, help="data set folder with Angle-Goal trials")
-    p.add_argument("--out", type=output_file, required=True, help="JSON file to write")
-    p.set_defaults(func=cmd_measure_close)
-
-    rig = sub.add_parser("rig", help="rig calibration").add_subparsers(dest="rig_command", required=True)
-    p = rig.add_parser("calibrate-width", help="measure the gripper's counts ↔ jaw opening map",
-                       description="Moves the jaws (empty) to each position, asks for the opening measured with "
-                                   "calipers (or takes --widths-mm), fits opening = open_width − mm_per_count · "
-                                   "counts and writes it for rig.toml's [calibration] counts_scale. The close "
-                                   "delay is the other calibration: record Angle-Goal trials, then "
-                                   "`pivot measure-close --data DIR`.")
-    p.add_argument("--config", type=Path, required=True, help="the rig's TOML file (its [gripper] link is used)")
-    p.add_argument("--counts", default="0,50,100,150,200,230", help="positions to measure, comma-separated counts")
-    p.add_argument("--widths-mm", help="the measured openings in the same order, instead of asking")
-    p.add_argument("--out", type=output_file, required=True, help="JSON file to write")
-    p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
-    p.set_defaults(func=cmd_rig_calibrate_width)
 
     p = bench.add_parser("control", help="closed-loop TE and FR of every estimator × policy pair on unseen objects",
                          description="The paper's control experiment (approach −30/0/30°, goals 30/45/60°) on the "

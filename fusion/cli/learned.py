@@ -127,7 +127,8 @@ def cmd_model_fit_fusion(args: argparse.Namespace) -> int:
     own = info.own_parts(args.data, seqs, args.split)
     if own is not None:
         seqs = own[0]
-        print(f"fitting on the training part of split {own[2]} ({len(seqs)} trials)")
+        whose = "the model's own training part" if args.split is None else "the training part"
+        print(f"fitting on {whose} of split {own[2]} ({len(seqs)} trials)")
     else:
         print(f"fitting on all {len(seqs)} trials of {args.data} (not the model's training data)")
     params = fit(model, seqs, correlation=Correlation(args.correlation), torque=args.torque)

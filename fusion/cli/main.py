@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from fusion.cli import bench, calibrate, control, data, experiment, learned, smooth
+from fusion.cli import bench, calibrate, control, data, experiment, learned, rig, smooth
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -17,6 +17,7 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_parsers(sub)
     benches = bench.add_parsers(sub)
     control.add_parsers(sub, benches)
+    rig.add_parsers(sub)
     calibrate.add_parsers(sub)
     return parser
 
