@@ -58,35 +58,21 @@ class _PriorEkf(ExtendedKalmanFilter):
         self.x = x_next.reshape(-1, 1)
 
 
-HOLD_FORCE_TOLERANCE = 0.05  # how far (a share) the grip force may read below the first frame's and still hold:
-# the pads' force noise is about 0.5 % of it (1 % of trials dip 4.4 % below the first frame within the hold)
-
-
 class GripMonitor:
-    """Did the grip hold the object still over the step into this frame? It holds at a frame where
-    the command is at or above its starting position and the measured grip force no more than
-    ``HOLD_FORCE_TOLERANCE`` below the starting one (which held the object): from the first frame
-    in the hold a trial starts in (its angle is measured from there), else after ``hold_samples``
-    such frames in a row. Over a step it held where it held at both ends; ``starting`` says the
-    step was still in the trial's starting hold."""
+    """Is the grip holding the object still? The command is at or above its starting position and
+    the measured grip force at least the starting one (which held the object), for ``hold_samples``."""
 
     def __init__(self, hold_samples: int) -> None:
         self.hold_samples = hold_samples
         self._start: tuple[float, float] | None = None
         self._run = 0
-        self.starting = True
-        self._last = False  # it held at the frame before
 
     def update(self, *, gripper_cmd: float, normal_n: float) -> bool:
         if self._start is None:
             self._start = (gripper_cmd, normal_n)
         cmd0, n0 = self._start
-        holding = gripper_cmd >= cmd0 and normal_n >= (1.0 - HOLD_FORCE_TOLERANCE) * n0
-        self._run = self._run + 1 if holding else 0
-        self.starting = self.starting and holding
-        now = self.starting or self._run >= self.hold_samples
-        held, self._last = self._last and now, now
-        return held
+        self._run = self._run + 1 if gripper_cmd >= cmd0 and normal_n >= n0 else 0
+        return self._run >= self.hold_samples
 
 
 @dataclasses.dataclass(frozen=True)
@@ -164,18 +150,16 @@ class PivotEkf:
             sigma = np.sqrt(var)
             self._sigma = np.where(measured, sigma, np.nan if self._sigma is None else self._sigma)
         known = None if self._sigma is None else np.nan_to_num(self._sigma)
-        held = self._hold.update(gripper_cmd=gripper_cmd, normal_n=normal_n)  # over the step into this frame
         if self._first:
             self.kf.P = self.space.initial_covariance(known)
         else:
-            self.kf.Q = np.diag(self.space.process_variance(np.zeros(2) if known is None else known,
-                                                                  held and self._hold.starting))
+            self.kf.Q = np.diag(self.space.process_variance(np.zeros(2) if known is None else known))
             self.kf.predict()
         self._first = False
         rows = self.space.network(self._x(), z, var)
         falling_back = self._fit is not None and self._match_covariance(rows, var)
         nis, gated = self._update_gated(rows, self.space.network_gates)
-        if held:
+        if self._hold.update(gripper_cmd=gripper_cmd, normal_n=normal_n):
             self._update(self.space.zero_velocity(self._x(), np.array(True)))
         ratio = self._reference.ratio(torque_nmm)  # kept up to date while falling back, but not used then:
         if not falling_back:  # cos(φ0 + α) linearised at a state that far off can push α the wrong way

@@ -35,7 +35,6 @@ from fusion.torque import TorqueNoise
 GATE_PROBABILITY = 0.9999
 CONSTRAINT_SIGMA_RAD_S = math.radians(1.0)
 ALPHA_CONSTRAINT_SIGMA_RAD = 0.1 * CONSTRAINT_SIGMA_RAD_S
-HELD_SIGMA = np.array([1e-4, 1e-3])  # a held step's noise on α (rad), ω (rad/s): all but exact, and well conditioned
 MIN_VARIANCE = 1e-12  # a variance floor where the model says "exactly" (a zero share, a fixed gain)
 
 
@@ -116,17 +115,11 @@ class StateSpace:
             p[self.offset, self.offset] = self.config.torque.offset_variance
         return p
 
-    def process_variance(self, network_sigma: np.ndarray, starting_hold: np.ndarray | bool = False) -> np.ndarray:
-        """The diagonal of Q per sample (..., dim) given the network's last σ̂ (..., 2) and whether
-        the step is in the hold the trial starts in (...,; :class:`fusion.ekf.GripMonitor`): the
-        prior's noise (on α, ω only ``HELD_SIGMA``'s there: the held object does not move from
-        the angle everything is measured from), the error states' (1 − ρ²)·share·σ̂², the torque
-        offset's step. A later hold keeps the prior's noise: where the object came to rest is
-        uncertain, and the measurements that place it disagree in ways the model leaves out (the
-        pads' shear locked in by the slide), which a constant angle would have to average."""
+    def process_variance(self, network_sigma: np.ndarray) -> np.ndarray:
+        """The diagonal of Q per sample (..., dim) given the network's last σ̂ (..., 2): the prior's
+        noise, the error states' (1 − ρ²)·share·σ̂², the torque offset's step."""
         sigma = np.asarray(network_sigma, dtype=float)
-        q = np.broadcast_to(np.diag(self.model.process_noise()), (*sigma.shape[:-1], self.model.n)).copy()
-        q[..., :2] = np.where(np.asarray(starting_hold)[..., None], HELD_SIGMA**2, q[..., :2])
+        q = np.broadcast_to(np.diag(self.model.process_noise()), (*sigma.shape[:-1], self.model.n))
         parts = [q]
         if self.bias:
             rho, share = np.asarray(self.config.bias_rho), np.asarray(self.config.bias_share)
@@ -152,19 +145,16 @@ class StateSpace:
         n = self.model.n
         return np.r_[self.model.step(x[:n], u), self.rho * x[n:]]
 
-    def transition_each(self, x: np.ndarray, u: np.ndarray, stuck: np.ndarray | None = None,
-                        held: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def transition_each(self, x: np.ndarray, u: np.ndarray,
+                        stuck: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The falls-only step from each of T states (T, dim) with its input (T, 2), and its exact
         Jacobian on a branch of the clip: ``stuck`` (T, 2) says where the clip holds α (column 0:
-        α_{k+1} = α_k) and ω (column 1: ω_{k+1} = 0); None: where it does at x. ``held`` (T,): steps
-        where the grip holds the object, on the held branch whatever x or ``stuck`` says. Returns
-        (x_{k+1}, F, stuck). One casadi call (the unclipped step and its Jacobian); the branch in numpy."""
+        α_{k+1} = α_k) and ω (column 1: ω_{k+1} = 0); None: where it does at x. Returns (x_{k+1},
+        F, stuck). One casadi call (the unclipped step and its Jacobian); the branch in numpy."""
         n = self.model.n
         free, f_free = self.unclipped.step_jacobian_each(x[:, :n], u)
         if stuck is None:
             stuck = np.stack([free[:, 0] < x[:, 0], free[:, 1] < 0.0], axis=1) & self.model.params.falls_only
-        if held is not None:
-            stuck = stuck | np.asarray(held, dtype=bool)[:, None]
         x_next = np.concatenate([free, self.rho * x[:, n:]], axis=1)
         f = np.zeros((len(x), self.dim, self.dim))
         f[:, :n, :n] = f_free

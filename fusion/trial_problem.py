@@ -86,14 +86,11 @@ class TrialProblem:
         self.z = np.asarray(net.mean[:, :2], dtype=float)
         self.variance = np.asarray(net.cov.diagonal(axis1=1, axis2=2)[:, :2], dtype=float)
         hold = GripMonitor(params.ekf.hold_samples)
-        held = np.array([(hold.update(gripper_cmd=c, normal_n=n), hold.starting) for c, n in zip(seq.gripper_cmd, force)],
-                        dtype=bool).reshape(-1, 2)
-        self.holding, self.starting_hold = held[:, 0], held[:, 0] & held[:, 1]  # over the step into each state
+        self.holding = np.array([hold.update(gripper_cmd=c, normal_n=n) for c, n in zip(seq.gripper_cmd, force)])
         self.ratio = (measured_ratios(frames, seq.phi0_rad, params.ekf.hold_samples) if params.ekf.torque is not None
                       else np.full(self.steps, np.nan))
         sigma = _last_known(np.sqrt(np.where(np.isfinite(self.z), self.variance, np.nan)))
-        self.process_sigma = np.sqrt(np.maximum(self.space.process_variance(np.nan_to_num(sigma), self.starting_hold),
-                                                MIN_VARIANCE))
+        self.process_sigma = np.sqrt(np.maximum(self.space.process_variance(np.nan_to_num(sigma)), MIN_VARIANCE))
         p0 = self.space.initial_covariance(np.nan_to_num(sigma[0]) if np.isfinite(sigma[0]).any() else None)
         self.prior_sigma = np.sqrt(np.maximum(p0.diagonal(), MIN_VARIANCE))
 
@@ -138,8 +135,7 @@ class TrialProblem:
         if length > 1:
             q = self.process_sigma[start + 1:start + length]
             predicted, f, stuck[1:] = self.space.transition_each(x[:-1], self.inputs[start:start + length - 1],
-                                                                None if choices is None else choices.stuck[1:],
-                                                                held=self.starting_hold[start + 1:start + length])
+                                                                None if choices is None else choices.stuck[1:])
             a_prev[1:] = -f / q[:, :, None]
             a_cur[1:] = np.eye(dim) / q[:, :, None]
             b[1:] = -(x[1:] - predicted) / q

@@ -15,7 +15,7 @@ from scipy.stats import chi2
 from fusion.data.channels import N_CHANNELS
 from fusion.data.sequences import TrialSequence
 from fusion.dynamics import PivotModel, PriorParams
-from fusion.ekf import HOLD_FORCE_TOLERANCE, GripMonitor, PivotEkf, PriorFallback, PriorFitMonitor
+from fusion.ekf import GripMonitor, PivotEkf, PriorFallback, PriorFitMonitor
 from fusion.estimate import Estimate
 from fusion.fused import FusedEstimator, FusionParams, run_fused
 from fusion.learned import ModelConfig, ModelKind, build, predict
@@ -133,32 +133,11 @@ def test_zero_velocity_update_while_the_grip_holds():
     assert abs(a.omega_deg_s) < 1.0 < abs(b.omega_deg_s)
 
 
-def test_grip_monitor_holds_from_the_start_through_force_noise_and_a_new_grip_for_long_enough():
-    """Whether the grip held over the step into each frame: none into the first."""
+def test_grip_monitor_needs_the_starting_grip_for_long_enough():
     mon = GripMonitor(hold_samples=3)
-    # the trial starts held, from its first frame, through the pads' force noise below the first frame's
-    assert [mon.update(gripper_cmd=100, normal_n=n) for n in (5.0, 4.9, 5.1, 4.8)] == [False, True, True, True]
-    assert not mon.update(gripper_cmd=100, normal_n=5.0 * (1.0 - HOLD_FORCE_TOLERANCE) - 0.01)  # the force let go
-    assert [mon.update(gripper_cmd=100, normal_n=5.0) for _ in range(4)] == [False, False, False, True]
+    assert [mon.update(gripper_cmd=100, normal_n=5.0) for _ in range(4)] == [False, False, True, True]
     assert not mon.update(gripper_cmd=99, normal_n=5.0)  # opened
-    assert [mon.update(gripper_cmd=255, normal_n=n) for n in (4.0, 5.0, 6.0, 7.0, 7.0)] == [False] * 4 + [True]
-
-
-def test_a_held_object_does_not_move_whatever_the_network_says():
-    """While the grip holds, the step is all but exact (no process noise on α, ω beyond HELD_SIGMA):
-    against a network whose α drifts 2.9° over the hold, the estimate is the one angle that fits
-    the start's prior and every frame (weighted least squares of a constant, in closed form);
-    loosened, it follows the drift."""
-    model = PivotModel(LINEAR)
-    held, loose = (PivotEkf(model, NO_GATE, phi0_rad=0.0) for _ in range(2))
-    drift_deg, var_deg2 = 0.1 * np.arange(30), 1.0
-    for k, z in enumerate(drift_deg):
-        a = held.step(_net(z, 0.0, var_deg2, 4.0), normal_n=5, gripper_cmd=200)
-        b = loose.step(_net(z, 0.0, var_deg2, 4.0), normal_n=5, gripper_cmd=200 - k)
-    prior_var_deg2 = math.degrees(math.sqrt(model.initial_covariance()[0, 0])) ** 2
-    constant = drift_deg.sum() / var_deg2 / (1.0 / prior_var_deg2 + len(drift_deg) / var_deg2)
-    assert a.alpha_deg == pytest.approx(constant, abs=0.1)
-    assert b.alpha_deg > 2.0
+    assert [mon.update(gripper_cmd=255, normal_n=n) for n in (4.0, 5.0, 6.0, 7.0)] == [False, False, False, True]
 
 
 def test_measured_inflation_of_an_ar1_error():
