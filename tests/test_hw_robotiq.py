@@ -186,11 +186,8 @@ def _device_status(device: SimRobotiq) -> GripperStatus:
     return GripperStatus.from_registers(device.input_registers())
 
 
-@pytest.mark.parametrize("kind", TRANSPORTS)
-def test_an_acknowledged_close_after_a_late_answer_is_on_the_gripper(make_link, kind):
-    """A status read answered after the driver gave up (the half-duplex line deaf meanwhile): the
-    late answer is not taken for the next request's, so a close the driver acknowledges is one the
-    gripper has; otherwise the driver says the answer was another request's."""
+def _after_a_late_answer(make_link, kind):
+    """(link, gripper): jaws at 200 counts, and a status read whose answer came after the driver gave up."""
     link = make_link(kind)
     gripper = link.gripper()
     gripper.activate()
@@ -198,6 +195,15 @@ def test_an_acknowledged_close_after_a_late_answer_is_on_the_gripper(make_link, 
     link.faults.arm(LinkFault.LATE, late_s=3 * CONFIG.request_timeout_s)
     with pytest.raises(RobotiqTimeout):
         gripper.status()
+    return link, gripper
+
+
+@pytest.mark.parametrize("kind", TRANSPORTS)
+def test_an_acknowledged_close_after_a_late_answer_is_on_the_gripper(make_link, kind):
+    """A status read answered after the driver gave up (the half-duplex line deaf meanwhile): the
+    late answer is not taken for the next request's, so a close the driver acknowledges is one the
+    gripper has; otherwise the driver says the answer was another request's."""
+    link, gripper = _after_a_late_answer(make_link, kind)
     try:
         gripper.close()
     except RobotiqCommError as err:
@@ -209,13 +215,7 @@ def test_an_acknowledged_close_after_a_late_answer_is_on_the_gripper(make_link, 
 
 @pytest.mark.parametrize("kind", TRANSPORTS)
 def test_secure_close_is_read_back_from_the_gripper_after_a_late_answer(make_link, kind):
-    link = make_link(kind)
-    gripper = link.gripper()
-    gripper.activate()
-    gripper.move(200)
-    link.faults.arm(LinkFault.LATE, late_s=3 * CONFIG.request_timeout_s)
-    with pytest.raises(RobotiqTimeout):
-        gripper.status()
+    link, gripper = _after_a_late_answer(make_link, kind)
     assert gripper.secure_close().position_request == 255
     device = _device_status(link.device)
     assert (device.position_request, device.go_to, device.fault_code) == (255, True, 0)
