@@ -249,14 +249,17 @@ def test_calibrate_width_without_a_gripper_says_so(tmp_path, capsys) -> None:
 
 
 def test_inject_fault_shows_the_watchdog_closing_the_gripper(monkeypatch, capsys) -> None:
-    """`control --hil --inject-fault`: the trial is stopped by the fault's watchdog, reported failed."""
+    """`control --hil --inject-fault`: the trial is stopped by the fault's watchdog, reported failed,
+    and the run's exit code says a trial ended on a fault."""
     from fusion.hw import hil
 
     monkeypatch.setattr(hil, "HilConfig", functools.partial(HilConfig, settle_s=0.0))
     assert main(["control", "--hil", "--goal", "45", "--estimator", "fused", "--policy", "paper", "--no-progress",
-                 "--inject-fault", "nan-channel", "--inject-at", "0.6"]) == 0
-    out = capsys.readouterr().out
-    assert "nan-channel injected at 0.6 s" in out and "stopped by the non-finite-tactile watchdog" in out
+                 "--inject-fault", "nan-channel", "--inject-at", "0.6"]) == 1
+    captured = capsys.readouterr()
+    assert "nan-channel injected at 0.6 s" in captured.out
+    assert "stopped by the non-finite-tactile watchdog" in captured.out
+    assert "1 trial(s) ended by a watchdog (non-finite-tactile)" in captured.err
 
 
 @pytest.mark.parametrize(("argv", "message"), [

@@ -179,6 +179,11 @@ def cmd_control(args: argparse.Namespace) -> int:
         print(f"plot written to {plot_closed_loop(firsts, args.plot)}")
     if args.json:
         write_results(args.json, "control", config, rows)
+    faulted = [o for runs in outcomes.values() for o in runs if o.stopped_by is not None]
+    if faulted:  # a fault, unlike a missed goal, says the rig (or its stand-in) did not work: the exit code says so
+        print(f"{len(faulted)} trial(s) ended by a watchdog ({', '.join(sorted({o.stopped_by for o in faulted}))}); "
+              "the gripper was commanded closed", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -39,6 +39,7 @@ class ClosedLoopOutcome:
     creeps: int
     tick_s: tuple[float, ...] = ()  # the controller's time per frame (estimate + decision; on the HIL path the whole tick), s
     missed_ticks: int = 0  # ticks whose deadline passed (the HIL path's real-time loop)
+    stopped_by: str | None = None  # the watchdog that ended the trial (the HIL path's rig loop): a fault, not a miss
 
     @property
     def te_deg(self) -> float:
