@@ -162,6 +162,17 @@ def test_a_checkpoint_header_that_cannot_rebuild_the_model_names_the_file(tmp_pa
     assert str(path) in err and "model description cannot rebuild the network" in err and says in err
 
 
+@pytest.mark.parametrize("channels", [None, "dX", [1, 2]])
+def test_a_checkpoint_header_without_its_channel_names_names_the_file(tmp_path, capsys, channels):
+    header = {"format": FORMAT, "version": VERSION, "model": preset(ModelKind.GRU, Preset.SMALL).to_json_dict(),
+              "channels": channels, "training": {}}
+    header = {k: v for k, v in header.items() if v is not None}
+    path = tmp_path / "m.safetensors"
+    save_file({"w": torch.zeros(1)}, str(path), metadata={META_KEY: json.dumps(header)})
+    err = _failed(capsys, ["model", "info", str(path)])
+    assert str(path) in err and "names no input channels" in err
+
+
 def test_interrupted_control_keeps_every_finished_trial(tmp_path, monkeypatch, capsys):
     """Ctrl-C in the second trial: the first is on disk, readable, in the manifest; the exit code says so."""
     import fusion.sim.closed_loop as closed_loop

@@ -132,7 +132,11 @@ def read_info(path: Path) -> CheckpointInfo:
         why = f"no {err.args[0]!r}" if isinstance(err, KeyError) else str(err)
         raise CheckpointError(f"{path}: the header's model description cannot rebuild the network ({why}); "
                               "write the checkpoint with `pivot train` or `pivot model import-paper`") from None
-    return CheckpointInfo(config=config, channels=tuple(header["channels"]),
+    channels = header.get("channels")
+    if not isinstance(channels, list) or not all(isinstance(c, str) for c in channels):
+        raise CheckpointError(f"{path}: the header names no input channels (a list of channel names under "
+                              "'channels'); write the checkpoint with `pivot train` or `pivot model import-paper`")
+    return CheckpointInfo(config=config, channels=tuple(channels),
                           training=header.get("training", {}), fusion=header.get("fusion"),
                           recalibration=header.get("recalibration"))
 
