@@ -265,7 +265,7 @@ def write_smoothed(path: Path, trial: Trial, pred: Estimate, *, meta: dict,
     table = pa.table(columns).replace_schema_metadata(
         {b"pivot_fusion": json.dumps({"kind": "smoothed", **meta}).encode()})
     sink = pa.BufferOutputStream()
-    pq.write_table(table, sink)
+    pq.write_table(table, sink, write_page_checksum=True)  # a CRC per page, as trial files carry
     path = Path(path)
     atomic_write_bytes(path, sink.getvalue().to_pybytes())
     return path

@@ -77,6 +77,13 @@ def test_fit_fusion_then_evaluate_network_and_ekf_side_by_side(data, tmp_path, c
     assert smoothed.num_rows == pq.read_table(trial).num_rows
     assert {"alpha_deg", "omega_deg_s", "alpha_var_deg2", "omega_var_deg2_s2"} <= set(smoothed.column_names)
     assert np.all(smoothed.column("alpha_var_deg2").to_numpy() > 0)
+    path = tmp_path / "sm" / f"{trial.stem}.smoothed.parquet"  # a CRC per page, as trial files carry
+    chunk = pq.ParquetFile(path).metadata.row_group(0).column(smoothed.column_names.index("alpha_deg"))
+    data = bytearray(path.read_bytes())
+    data[chunk.data_page_offset + chunk.total_compressed_size - 8] ^= 0x01
+    path.write_bytes(bytes(data))
+    with pytest.raises(OSError, match="(?i)checksum"):
+        pq.ParquetFile(path, page_checksum_verification=True).read()
     assert json.loads((tmp_path / "s.json").read_text())["rows"][0]["trial"] == trial.name
     assert main(["smooth", str(tmp_path / "missing.parquet"), "--model", str(model), "--out", str(tmp_path)]) == 2
 
