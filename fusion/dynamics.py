@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+import tempfile
+from collections.abc import Callable, Sequence
 from functools import lru_cache
 from typing import Any
 
@@ -101,6 +102,26 @@ def _functions(augmented: bool, kappa: float, beta: float, damping: float, gamma
     return step, jac, accel_jac
 
 
+_COMPILED: dict[tuple, ca.Function] = {}  # this process's compiled functions, by what they were built from
+
+
+def _compiled(key: tuple, build: Callable[[], ca.Function]) -> ca.Function:
+    """``build()`` compiled to machine code by the system's C compiler, once per process and ``key``
+    (the controller's forecast runs every frame of every trial: compiled, its fold over the horizon
+    takes about half the time of casadi's virtual machine); without a working compiler, as built."""
+    if key not in _COMPILED:
+        function = build()
+        try:
+            with tempfile.TemporaryDirectory(prefix="pivot-casadi-") as folder:  # loaded before it is removed
+                args = function.mx_in()
+                _COMPILED[key] = ca.Function(f"{function.name()}_jit", args, function.call(args),
+                                             {"jit": True, "compiler": "shell", "jit_temp_suffix": True, "jit_cleanup": False,
+                                              "jit_options": {"flags": ["-O2"], "directory": folder, "cleanup": False}})
+        except RuntimeError:  # no C compiler (or it failed): casadi's virtual machine, the same numbers
+            _COMPILED[key] = function
+    return _COMPILED[key]
+
+
 class PivotModel:
     """The discrete prior for one set of constants. Build once; every call is one casadi evaluation."""
 
@@ -168,13 +189,16 @@ class PivotModel:
         return np.asarray(x_next).T, np.asarray(f).reshape(self.n, t, self.n).transpose(1, 0, 2)
 
     def simulate_final(self, x0s: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        """The state (m, n) after all of ``inputs`` (T, 2) from each of m starts (m, n), in one
-        casadi call (the controller's sigma points through the close pipeline)."""
+        """The state (m, n) after all of ``inputs`` from each of m starts (m, n), in one casadi call
+        (the controller's sigma points through the close pipeline). ``inputs``: (T, 2), the same
+        for every start, or (m, T, 2), one sequence per start."""
         x0s, inputs = np.asarray(x0s, dtype=float), np.asarray(inputs, dtype=float)
-        key = (len(inputs), len(x0s))
-        if key not in self._final:  # fold: only the last state; map: every start, the inputs broadcast
-            self._final[key] = self._step.fold(key[0]).map(key[1])
-        return np.asarray(self._final[key](x0s.T, inputs.T)).T
+        key = (inputs.shape[-2], len(x0s))
+        if key not in self._final:  # fold: only the last state; map: every start, the inputs broadcast or split
+            self._final[key] = _compiled((self.params, self.augmented, *key),
+                                         lambda: self._step.fold(key[0]).map(key[1]))
+        columns = inputs.T if inputs.ndim == 2 else inputs.transpose(2, 0, 1).reshape(2, -1)
+        return np.asarray(self._final[key](x0s.T, columns)).T
 
     def simulate(self, x0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """States (T, n) after each of T steps driven by ``inputs`` (T, 2), in one casadi call.

@@ -27,6 +27,7 @@ PRE_COMMAND_SAMPLES = 6  # the force level at the command: the median of this ma
 RISE_FIT_N = 1.5  # the rise rate is fitted over this much rise
 PLATEAU_AFTER_S = 0.5  # the force's plateau: its median this long after the rise began, to the trial's end
 REST_MARGIN_S = 0.5
+MAD_TO_STD = 1.4826  # a normal's std per median absolute deviation
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,19 +36,27 @@ class ClosePipeline:
     force); close_to_rest_s: close command → object at rest (the paper's d, for reference and for
     the paper's controller); force_limit_n: where the force stops rising (the gripper's force
     setting, N of measured force; files from before it was measured have none: no limit);
-    n_trials: how many were measured."""
+    n_trials: how many were measured. Each is the median over the trials; the dead time and the
+    rate also carry their spread from close to close (robust std: 1.4826 × MAD; files from before
+    it was measured have none: 0), which the rest forecast samples."""
 
     dead_time_s: float
     force_rate_n_s: float
     close_to_rest_s: float
     n_trials: int = 0
     force_limit_n: float = math.inf
+    dead_time_std_s: float = 0.0
+    force_rate_std_n_s: float = 0.0
 
-    def force_after_close(self, normal_now_n: float, n_steps: int) -> np.ndarray:
+    def force_after_close(self, normal_now_n: float, n_steps: int, *, dead_time_s: np.ndarray | float | None = None,
+                          force_rate_n_s: np.ndarray | float | None = None) -> np.ndarray:
         """Measured grip force (N) during each of the next ``n_steps`` samples (its mid-sample value)
-        if the close went out now: the prior's input, held through each sample."""
+        if the close went out now: the prior's input, held through each sample. (n_steps,) at the
+        median dead time and rate; (m, n_steps) for m given dead times (s) and rates (N/s)."""
+        dead = self.dead_time_s if dead_time_s is None else np.asarray(dead_time_s, dtype=float)[..., None]
+        rate = self.force_rate_n_s if force_rate_n_s is None else np.asarray(force_rate_n_s, dtype=float)[..., None]
         t = (np.arange(n_steps) + 0.5) * DT_S
-        rising = normal_now_n + np.clip(t - self.dead_time_s, 0.0, None) * self.force_rate_n_s
+        rising = normal_now_n + np.clip(t - dead, 0.0, None) * np.maximum(rate, 0.0)
         return np.minimum(rising, max(self.force_limit_n, normal_now_n))
 
     @property
@@ -114,11 +123,15 @@ def _one(trial: Trial) -> tuple[float, float, float, float] | None:
 
 
 def measure(trials: Iterable[Trial]) -> ClosePipeline:
-    """The median pipeline over the trials that have a close command and a rest time."""
-    rows = [r for r in (_one(t) for t in trials) if r is not None]
+    """The median pipeline, and the spread of its dead time and rate, over the trials that have a
+    close command and a rest time."""
+    rows = np.array([r for r in (_one(t) for t in trials) if r is not None])
     if len(rows) < 3:
         raise ValueError(f"measuring the close pipeline needs at least 3 Angle-Goal trials with a close command "
                          f"and a rest time (events close_cmd_s, rest_s), got {len(rows)}")
-    dead, rate, rest, limit = np.median(np.array(rows), axis=0)
+    median = np.median(rows, axis=0)
+    dead_std, rate_std = MAD_TO_STD * np.median(np.abs(rows[:, :2] - median[:2]), axis=0)
+    dead, rate, rest, limit = median
     return ClosePipeline(dead_time_s=float(dead), force_rate_n_s=float(rate), close_to_rest_s=float(rest),
-                         n_trials=len(rows), force_limit_n=float(limit))
+                         n_trials=len(rows), force_limit_n=float(limit), dead_time_std_s=float(dead_std),
+                         force_rate_std_n_s=float(rate_std))
