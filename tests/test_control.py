@@ -12,12 +12,14 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
+from calibration import IsotonicRecalibration
 from fusion.cli.main import main
 from fusion.control import GripAction, PaperController, PaperControllerParams
 from fusion.control.close_pipeline import ClosePipeline, measure
 from fusion.control.estimators import EstimatorKind, OracleEstimator, make_estimator
 from fusion.control.loop import ControlLoop, Policy, PolicyKind
-from fusion.control.risk_aware import RestPredictor, RiskAwareController, RiskAwareParams
+from fusion.control.rest_forecast import RestPredictor
+from fusion.control.risk_aware import RiskAwareController, RiskAwareParams
 from fusion.data.gripper_counts import MAX_COUNT
 from fusion.data.timing import DT_S
 from fusion.data.trial import Protocol
@@ -28,6 +30,7 @@ from fusion.sim.closed_loop import simulate_closed_loop
 from fusion.sim.objects import ObjectSpec, Shape
 from fusion.sim.tactile import TactileSensorModel
 from fusion.studies.control import ControlSetup, control_specs, run_pair, score
+from fusion.studies.parallel import Backend
 
 PIPELINE = ClosePipeline(dead_time_s=0.5, force_rate_n_s=4.0, close_to_rest_s=0.8)
 # Pure friction from the force ramp: ω̇ = −β·N(t), N = 0 until the dead time, then rising at r.
@@ -69,31 +72,40 @@ def _estimate(alpha_deg: float, omega_deg_s: float, *, sd_alpha_deg: float, sd_o
 def test_rest_prediction_against_the_closed_form():
     predictor = RestPredictor(RAMP_ONLY, PIPELINE, phi0_rad=0.0, still_deg_s=5.0)
     est = _estimate(10.0, 40.0, sd_alpha_deg=0.5, sd_omega_deg_s=2.0)
-    mean, std = predictor.predict(est, normal_n=0.0, accel=0.0, accel_var=1.0)
+    forecast = predictor.predict(est, normal_n=0.0, accel=0.0, accel_var=1.0)
+    mean, std = forecast.mean_deg, forecast.std_deg
     rest, slope = _ramp_rest(math.radians(10.0), math.radians(40.0))
     assert mean == pytest.approx(math.degrees(rest), abs=0.3)  # 60 Hz sampling of the ramp
     assert std == pytest.approx(math.hypot(0.5, slope * 2.0), rel=0.05)
     # held still: closing cannot move it, so it rests where it is
     still = _estimate(10.0, 0.0, sd_alpha_deg=0.5, sd_omega_deg_s=2.0)
-    assert predictor.predict(still, normal_n=0.0, accel=0.0, accel_var=1.0) == pytest.approx((10.0, 0.5))
+    held = predictor.predict(still, normal_n=0.0, accel=0.0, accel_var=1.0)
+    assert (held.mean_deg, held.std_deg) == pytest.approx((10.0, 0.5))
 
 
-def test_chance_constraint_stops_at_the_tick_the_closed_form_says():
-    """Constant ω: the rest prediction's upper quantile μ + z·σ crosses goal + ε at an α we can
-    compute, and the controller must close on the first tick past it."""
-    params = RiskAwareParams(overshoot_risk=0.05)
+@pytest.mark.parametrize("risk", [0.05, 0.3, 0.8])
+@pytest.mark.parametrize("widened", [1.0, 2.0])
+def test_chance_constraint_stops_at_the_tick_the_closed_form_says(risk, widened):
+    """Constant ω: the rest forecast's overshoot probability, half a frame ahead, reaches the risk
+    where μ + ω·Δt/2 + z·σ' = goal + ε, z = Φ⁻¹(1 − risk) — an α we can compute — and the
+    controller must close on the first tick past it. σ' = σ without a calibration map; with an
+    isotonic map fitted on errors twice the forecast's σ, σ' = 2σ."""
+    params = RiskAwareParams(overshoot_risk=risk)
     goal, omega, sd_a, sd_w = 50.0, 40.0, 0.5, 2.0
     rest, slope = _ramp_rest(0.0, math.radians(omega))
     travel = math.degrees(rest)
-    z = norm.ppf(1 - params.overshoot_risk)
-    alpha_stop = goal + params.epsilon_deg - travel - z * math.hypot(sd_a, slope * sd_w)
-    c = RiskAwareController(goal_deg=goal, start_s=0.0, params=params,
+    step = omega / 60.0
+    sigma = math.hypot(sd_a, slope * sd_w)
+    alpha_stop = goal + params.epsilon_deg - travel - step / 2 - norm.ppf(1 - risk) * widened * sigma
+    errors = widened * norm.ppf((np.arange(20000) + 0.5) / 20000)  # standardised errors of spread `widened`
+    calibration = None if widened == 1.0 else IsotonicRecalibration.fit(mean=np.zeros_like(errors),
+                                                                        std=np.ones_like(errors), truth=errors)
+    c = RiskAwareController(goal_deg=goal, start_s=0.0, params=params, calibration=calibration,
                             predictor=RestPredictor(RAMP_ONLY, PIPELINE, phi0_rad=0.0, still_deg_s=params.still_deg_s))
-    alphas = np.arange(0.0, goal, omega / 60.0)
+    alphas = np.arange(0.0, goal, step)
     actions = [c.decide(t_s=k / 60.0, estimate=_estimate(a, omega, sd_alpha_deg=sd_a, sd_omega_deg_s=sd_w), normal_n=0.0)
                for k, a in enumerate(alphas)]
     first = actions.index(GripAction.CLOSE)
-    step = omega / 60.0
     assert alphas[first] >= alpha_stop - 0.3 and alphas[first] - step < alpha_stop + 0.3
     assert all(a is GripAction.HOLD for a in actions[:first])  # fast: never opens
 
@@ -156,8 +168,8 @@ def test_creep_only_when_the_gap_is_worth_a_slide():
 
 def test_close_pipeline_measured_from_the_simulated_servo():
     """Measured from Angle-Goal trials: the dead time no shorter than the rig's close path and the
-    servo's reaction (the numbers the simulator was built with), the rise set by the jaw speed and
-    the press stiffness, the plateau the gripper's force setting."""
+    servo's reaction (the numbers the simulator was built with) and spread as its jitter, the rise
+    set by the jaw speed and the press stiffness, the plateau the gripper's force setting."""
     config = SimConfig()
     objects = select_objects("toothpaste,spray1,magnet")
     specs = sampled_trials(objects, [Protocol.ANGLE_GOAL], n_trials=12, seed=3)
@@ -172,6 +184,9 @@ def test_close_pipeline_measured_from_the_simulated_servo():
     # speed (150 mm/s after 37 ms): the fitted rate lies below the press stiffness times full speed.
     assert min(stiffness) * g.speed_mm_s / 4 < pipeline.force_rate_n_s < max(stiffness) * g.speed_mm_s
     assert pipeline.force_limit_n == pytest.approx(g.force_limit_n, rel=0.1)  # the measured gfZ: noise and tare
+    # the dead time's spread from close to close is the simulated path's jitter (12 closes: a loose bound)
+    assert 0.4 * jitter < pipeline.dead_time_std_s < 2.0 * jitter
+    assert 0.0 < pipeline.force_rate_std_n_s < pipeline.force_rate_n_s
     assert ClosePipeline.from_json_dict(pipeline.to_json_dict()) == pipeline
 
 
@@ -219,6 +234,15 @@ def test_closed_loop_smoke_on_one_object(setup, estimator, policy):
         assert out.te_deg < 10.0
     row = score([out], estimator=estimator.value, policy=policy.value)[0]
     assert row["n_trials"] == 1 and row["fr"] == 0.0 and row["te_deg_mean"] == pytest.approx(out.te_deg)
+    assert row["overshoot"] == float(out.rest_deg > out.goal_deg + RiskAwareParams().epsilon_deg)
+    if policy is PolicyKind.RISK_AWARE:  # the forecast at the close, scored against where it came to rest
+        close = np.flatnonzero(trial.extra["action_close"])[-1]
+        assert out.forecast.mean_deg == trial.extra["predicted_rest_deg"][close]
+        assert out.forecast.std_deg == trial.extra["predicted_rest_std_deg"][close] > 0
+        inside = abs(2 * out.forecast.pit(out.rest_deg) - 1) <= np.array([0.5, 0.8, 0.95])
+        assert row["n_forecasts"] == 1 and [row["cov50"], row["cov80"], row["cov95"]] == inside.tolist()
+    else:
+        assert out.forecast is None and "n_forecasts" not in row
 
 
 def test_closed_loop_is_deterministic_and_the_oracle_sees_truth_only_through_the_estimator(setup):
@@ -226,6 +250,34 @@ def test_closed_loop_is_deterministic_and_the_oracle_sees_truth_only_through_the
     a, b = (run_pair(setup, specs, estimator=EstimatorKind.ORACLE, policy=PolicyKind.PAPER)[0] for _ in range(2))
     np.testing.assert_array_equal(a.outcome.trial.tactile, b.outcome.trial.tactile)
     np.testing.assert_allclose(a.outcome.trial.extra["est_alpha_deg"], a.outcome.trial.alpha_true_deg, atol=1e-9)
+
+
+def test_each_loop_gets_the_forecast_map_of_its_estimator_and_risk(setup):
+    from fusion.control.rest_forecast import ForecastCalibration, RestForecast
+
+    def fitted(spread):
+        return [(RestForecast(0.0, 1.0), spread * z) for z in norm.ppf((np.arange(50) + 0.5) / 50)]
+
+    forecasts = ForecastCalibration.fit({"fused": {0.1: fitted(1.0), 0.5: fitted(2.0)}}, fitted_on={})
+    for risk in (0.1, 0.3, 0.5):
+        calibrated = dataclasses.replace(setup, forecasts=forecasts, risk=RiskAwareParams(overshoot_risk=risk))
+        loop = calibrated.factory(EstimatorKind.FUSED, PolicyKind.RISK_AWARE)(0.0, 45.0, 1.0)
+        assert loop.policy.controller.calibration == forecasts.for_estimator("fused", risk)
+        oracle = calibrated.factory(EstimatorKind.ORACLE, PolicyKind.RISK_AWARE)(0.0, 45.0, 1.0)
+        assert oracle.policy.controller.calibration is None  # not fitted for it: the Gaussian
+
+
+def test_trials_in_worker_processes_are_the_same_trials_in_the_same_order(setup):
+    specs = control_specs(select_objects("pill,magnet"), goals=[45.0], approaches=[0.0], seed=4)
+    serial = run_pair(setup, specs, estimator=EstimatorKind.ORACLE, policy=PolicyKind.RISK_AWARE)
+    seen = []
+    parallel = run_pair(setup, specs, estimator=EstimatorKind.ORACLE, policy=PolicyKind.RISK_AWARE,
+                        backend=Backend(workers=2), on_trial=seen.append)
+    assert [o.outcome.trial.meta.object_name for o in parallel] == ["pill", "magnet"]
+    for a, b in zip(serial, parallel):
+        np.testing.assert_array_equal(a.outcome.trial.tactile, b.outcome.trial.tactile)
+        assert (a.rest_deg, a.forecast.mean_deg) == (b.rest_deg, b.forecast.mean_deg)
+    assert sorted(o.rest_deg for o in seen) == sorted(o.rest_deg for o in parallel)
 
 
 def test_pivot_control_cli(tmp_path, capsys):
@@ -308,6 +360,9 @@ def test_a_policy_that_finishes_without_closing_is_refused():
 def test_the_loop_is_built_before_its_first_tick(setup, monkeypatch):
     """Every casadi Function the fused / risk-aware loop uses is built in the loop's setup, none in
     its ticks (a fold or map built on a first call would land in the frame that first predicts)."""
+    import fusion.dynamics
+
+    monkeypatch.setattr(fusion.dynamics, "_COMPILED", {})  # as in a fresh process: nothing compiled yet
     builds = [0]
     for name in ("fold", "map"):
         original = getattr(ca.Function, name)

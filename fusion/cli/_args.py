@@ -105,11 +105,14 @@ def objects(args: argparse.Namespace):
     return select_objects(args.objects, extra=extra)
 
 
-def progress(items, desc: str, *, enabled: bool = True, unit: str = "trial"):
-    """A progress bar over ``items`` (a list), gone when done; ``enabled=False`` (``--no-progress``): none."""
+def progress(items, desc: str, *, enabled: bool = True, unit: str = "trial", total: int | None = None):
+    """A progress bar over ``items``, gone when done; ``enabled=False`` (``--no-progress``): none.
+    Without ``total`` the items are listed first (to count them); with it, a generator is drawn
+    as it yields (work done as the bar moves)."""
     from tqdm import tqdm
 
-    return tqdm(list(items), desc=desc, unit=unit, leave=False, disable=not enabled)
+    return tqdm(list(items) if total is None else items, desc=desc, unit=unit, leave=False, disable=not enabled,
+                total=total)
 
 
 def held_out(args: argparse.Namespace, info, seqs):

@@ -1,4 +1,5 @@
-"""``pivot bench infer`` and ``pivot bench fuse``: the estimators' speed (``bench control`` is the control group's)."""
+"""``pivot bench infer``, ``fuse`` and ``out-of-range``: the estimators' speed and reach (``bench
+control`` and ``bench risk`` are :mod:`fusion.cli.control_bench`'s)."""
 
 from __future__ import annotations
 

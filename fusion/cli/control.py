@@ -1,14 +1,23 @@
-"""``pivot control`` (``--sim``, ``--hil``, ``--rig``) and ``pivot bench control``: the closed loop
-from the command line. Thin shells over :mod:`fusion.control` and :mod:`fusion.hw`; registered by
+"""``pivot control`` (``--sim``, ``--hil``, ``--rig``): the closed loop from the command line
+(``pivot bench control`` and the forecast's commands are :mod:`fusion.cli.control_bench`'s). Thin shells over :mod:`fusion.control` and :mod:`fusion.hw`; registered by
 :mod:`fusion.cli.main` (the rig's calibrations are :mod:`fusion.cli.rig`'s)."""
 
 from __future__ import annotations
 
 import argparse
-import time
 from pathlib import Path
 
-from fusion.cli._args import floats, object_names, one_thread, output_file, output_folder, positive, seed
+from fusion.cli._args import (
+    add_backend_args,
+    backend,
+    floats,
+    object_names,
+    one_thread,
+    output_file,
+    output_folder,
+    positive,
+    seed,
+)
 from fusion.cli._args import progress as bars
 from fusion.cli.rig import device_errors
 from fusion.studies.results import format_table, write_results
@@ -16,7 +25,9 @@ from fusion.studies.results import format_table, write_results
 # The pivot angle α lies in [0°, 180°] (DESIGN.md, Estimation: the object only falls, and the simulator
 # stops it at either end), so a goal must lie strictly inside: 0 is met before the loop starts, 180 never.
 GOAL_RANGE_DEG = (0.0, 180.0)
-SUMMARY_COLUMNS = ["estimator", "policy", "object", "n_trials", "te_deg_mean", "te_deg_std", "fr", "creeps_mean"]
+SUMMARY_COLUMNS = ["estimator", "policy", "object", "n_trials", "te_deg_mean", "te_deg_std", "fr", "overshoot",
+                   "creeps_mean"]
+FORECAST_COLUMNS = ["n_forecasts", "pit_area", "cov50", "cov80", "cov95"]
 
 
 def _choices(enum_cls, text: str) -> list:
@@ -50,9 +61,11 @@ def _goals(text: str) -> list[float]:
 
 
 def _setup(args: argparse.Namespace):
-    """The loops' ingredients: the network and its fusion parameters, the MLP, the close pipeline."""
+    """The loops' ingredients: the network and its fusion parameters, the MLP, the close pipeline,
+    the rest forecast's calibration."""
 
     from fusion.control.close_pipeline import ClosePipeline, default_pipeline_path
+    from fusion.control.rest_forecast import ForecastCalibration, default_forecast_calibration_path
     from fusion.control.risk_aware import RiskAwareParams
     from fusion.fused import FusionParams
     from fusion.learned import default_model_path, load
@@ -66,7 +79,10 @@ def _setup(args: argparse.Namespace):
     params = FusionParams.from_checkpoint(info) if info.fusion is not None else None
     pipeline = ClosePipeline.load(args.close_pipeline or default_pipeline_path())
     risk = RiskAwareParams() if args.overshoot_risk is None else RiskAwareParams(overshoot_risk=args.overshoot_risk)
-    return ControlSetup(network=network, params=params, mlp=mlp, pipeline=pipeline, risk=risk), info, path
+    forecasts = None if args.gaussian_forecast else ForecastCalibration.load(
+        args.forecast_calibration or default_forecast_calibration_path())
+    return ControlSetup(network=network, params=params, mlp=mlp, pipeline=pipeline, risk=risk,
+                        forecasts=forecasts), info, path
 
 
 class _TrialSaver:
@@ -102,23 +118,20 @@ class _TrialSaver:
                                                                                       "complete": complete})
 
 
-def _run_pairs(setup, specs, pairs, *, progress: bool, runner=None, on_trial=None):
-    """Every pair on ``specs``; ``on_trial(pair name, outcome)`` is called as each trial finishes."""
+def _run_pairs(setup, specs, pairs, *, progress: bool, runner=None, on_trial=None, jobs=None):
+    """Every pair on ``specs`` (in ``jobs``, a Backend, if given); ``on_trial(pair name, outcome)`` is
+    called as each trial finishes."""
     from fusion.sim.closed_loop import simulate_closed_loop
     from fusion.studies.control import run_pair, score
+    from fusion.studies.parallel import Backend
 
-    rows, firsts, outcomes, one_trial = [], [], {}, runner or simulate_closed_loop
+    rows, firsts, outcomes = [], [], {}
     for estimator, policy in pairs:
         name = f"{estimator.value}/{policy.value}"
-
-        def run(spec, make, name=name):
-            outcome = one_trial(spec, make)
-            if on_trial is not None:
-                on_trial(name, outcome)
-            return outcome
-
-        runs = run_pair(setup, specs, estimator=estimator, policy=policy, runner=run,
-                        progress=lambda s, n=name: bars(s, n, enabled=progress))
+        runs = run_pair(setup, specs, estimator=estimator, policy=policy, runner=runner or simulate_closed_loop,
+                        backend=jobs or Backend(),
+                        on_trial=None if on_trial is None else (lambda out, n=name: on_trial(n, out)),
+                        progress=lambda s, n=name: bars(s, n, enabled=progress, total=len(specs)))
         outcomes[name] = runs
         rows += score(runs, estimator=estimator.value, policy=policy.value)
         firsts.append((name, runs[0].outcome.trial, runs[0].goal_deg))
@@ -137,6 +150,9 @@ def cmd_control(args: argparse.Namespace) -> int:
     estimators, policies = _choices(EstimatorKind, args.estimator), _choices(PolicyKind, args.policy)
     if args.inject_fault and not args.hil:
         raise ValueError("--inject-fault strikes faults into the simulated devices of --hil only")
+    if not args.sim and (args.workers != 1 or args.ray is not None):
+        raise ValueError("--workers and --ray run simulated trials side by side (--sim); --hil and --rig run in real "
+                         "time, one trial at a time")
     if args.rig:
         return _control_rig(args, estimators, policies)
     if args.hil and EstimatorKind.ORACLE in estimators:
@@ -158,7 +174,7 @@ def cmd_control(args: argparse.Namespace) -> int:
     saver = _TrialSaver(args.save_trials, config=config) if args.save_trials else None
     try:
         rows, firsts, outcomes = _run_pairs(setup, specs, pairs, progress=not args.no_progress, runner=runner,
-                                            on_trial=saver)
+                                            on_trial=saver, jobs=backend(args))
     except KeyboardInterrupt:
         if saver is not None:
             print(f"interrupted: the {len(saver.entries)} finished trial(s) are kept in {args.save_trials}",
@@ -166,7 +182,9 @@ def cmd_control(args: argparse.Namespace) -> int:
         raise
     trial_rows = [{"pair": name, "object": o.outcome.trial.meta.object_name, "seed": o.outcome.trial.meta.seed,
                    "goal_deg": o.goal_deg, "rest_deg": o.rest_deg, "te_deg": o.te_deg, "failed": o.failed,
-                   "creeps": o.creeps, "reason": o.reason or "-"}
+                   "creeps": o.creeps, "reason": o.reason or "-",
+                   **({"forecast_deg": f"{o.forecast.mean_deg:.1f} ± {o.forecast.std_deg:.1f}",
+                       "pit": o.forecast.pit(o.rest_deg)} if o.forecast is not None else {})}
                   for name, runs in outcomes.items() for o in runs]
     print(format_table(trial_rows))
     print()
@@ -266,59 +284,25 @@ def _unseen_objects(info, path) -> list[str]:
     return list(names)
 
 
-def cmd_bench_control(args: argparse.Namespace) -> int:
-    from fusion.sim.objects import select_objects
-    from fusion.studies.control import (
-        APPROACHES_DEG,
-        DEFAULT_PAIRS,
-        GOALS_DEG,
-        PAPER_FINE_TUNED_LSTM,
-        control_specs,
-        with_paper,
-    )
-
-    setup, info, path = _setup(args)
-    names = args.objects.split(",") if args.objects else _unseen_objects(info, path)
-    approaches = (0.0,) if args.quick else APPROACHES_DEG
-    specs = control_specs(select_objects(",".join(names)), goals=GOALS_DEG, approaches=approaches,
-                          repeats=args.repeats, seed=args.seed)
-    print(f"{len(specs)} trials per pair on objects the model never saw ({', '.join(names)}), "
-          f"{len(DEFAULT_PAIRS)} pairs")
-    start = time.perf_counter()
-    rows, _, _ = _run_pairs(setup, specs, DEFAULT_PAIRS, progress=not args.no_progress)
-    overall = {(r["estimator"], r["policy"]): r for r in rows if r["object"] == "all"}
-    base_lstm, base_oracle = overall[("lstm", "paper")]["te_deg_mean"], overall[("oracle", "paper")]["te_deg_mean"]
-    for r in rows:
-        r["te_vs_lstm_paper"] = r["te_deg_mean"] / base_lstm if r["object"] == "all" else float("nan")
-        r["te_vs_oracle_paper"] = r["te_deg_mean"] / base_oracle if r["object"] == "all" else float("nan")
-    rows = with_paper(rows)
-    print(format_table([r for r in rows if r["object"] == "all"],
-                       SUMMARY_COLUMNS + ["te_vs_lstm_paper", "te_vs_oracle_paper", "paper_te_deg", "paper_fr",
-                                          "tick_ms_p50", "tick_ms_p99"]))
-    print(f"(the paper's fine-tuned LSTM: TE {PAPER_FINE_TUNED_LSTM[0]} ± {PAPER_FINE_TUNED_LSTM[1]}°)")
-    print()
-    print(format_table([r for r in rows if r["object"] != "all"], SUMMARY_COLUMNS))
-    print(f"{time.perf_counter() - start:.0f} s")
-    if args.json:
-        write_results(args.json, "bench_control", {"model": str(path), "objects": names, "quick": args.quick,
-                                                   "repeats": args.repeats, "seed": args.seed}, rows)
-    return 0
-
-
 def _add_models(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", type=Path, help="recurrent network with fusion parameters (default: the bundled model)")
     p.add_argument("--mlp-model", type=Path, help="window MLP for --estimator mlp (default: the bundled one)")
     p.add_argument("--close-pipeline", type=Path,
                    help="close pipeline JSON from `pivot measure-close` (default: the simulator's, bundled)")
     p.add_argument("--overshoot-risk", type=_probability,
-                   help="risk-aware: the chance of stopping beyond goal + ε it accepts (default: stop on the "
-                        "predicted median; the prediction's spread is wider than its errors, see README)")
+                   help="risk-aware: the chance of coming to rest beyond goal + ε it accepts (default 0.5: "
+                        "the TE / FR / overshoot trade-off in README, `pivot bench risk`)")
+    p.add_argument("--forecast-calibration", type=Path,
+                   help="rest-forecast calibration from `pivot calibrate-forecast` (default: the bundled one, "
+                        "fitted for the bundled models in the simulator)")
+    p.add_argument("--gaussian-forecast", action="store_true",
+                   help="risk-aware: stop on the uncalibrated Gaussian rest forecast instead")
     p.add_argument("--seed", type=seed, default=0, help="same seed, same trials (default: 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def add_parsers(sub, bench) -> None:
-    """Register ``control`` on the top-level parsers, ``control`` under ``bench``."""
+def add_parsers(sub) -> None:
+    """Register ``control`` on the top-level parsers."""
     p = sub.add_parser("control", help="run the grip controller in a closed loop",
                        description="Pivot to a goal angle with an estimator and a policy in the loop. The controller "
                                    "sees only tactile frames, its gripper command and φ0; the truth only scores. "
@@ -354,17 +338,6 @@ def add_parsers(sub, bench) -> None:
                    help="PNG: α truth / estimate ± 2σ / raw network, gripper, close commands")
     p.add_argument("--save-trials", type=output_folder, help="folder to write the closed-loop trial files to")
     p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
+    add_backend_args(p, "--sim trials")
     _add_models(p)
     p.set_defaults(func=cmd_control)
-
-    p = bench.add_parser("control", help="closed-loop TE and FR of every estimator × policy pair on unseen objects",
-                         description="The paper's control experiment (approach −30/0/30°, goals 30/45/60°) on the "
-                                     "objects the model never saw, every pair on the same trials, with the paper's "
-                                     "figures beside.")
-    p.add_argument("--quick", action="store_true", help="approach 0° only (a third of the trials)")
-    p.add_argument("--repeats", type=positive, default=1, help="trials per grid cell (default 1)")
-    p.add_argument("--objects", type=object_names,
-                   help="comma-separated objects (default: those the model was trained without)")
-    p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
-    _add_models(p)
-    p.set_defaults(func=cmd_bench_control)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from fusion.cli import bench, calibrate, control, data, experiment, learned, rig, smooth
+from fusion.cli import bench, calibrate, control, control_bench, data, experiment, learned, rig, smooth
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -16,9 +16,10 @@ def build_parser() -> argparse.ArgumentParser:
     smooth.add_parsers(sub)
     experiment.add_parsers(sub)
     benches = bench.add_parsers(sub)
-    control.add_parsers(sub, benches)
+    control.add_parsers(sub)
     rig.add_parsers(sub)
     calibrate.add_parsers(sub)
+    control_bench.add_parsers(sub, benches)
     return parser
 
 

@@ -15,10 +15,12 @@ from collections.abc import Callable
 
 import numpy as np
 
+from calibration import IsotonicRecalibration
 from fusion.control.close_pipeline import ClosePipeline
 from fusion.control.estimators import StateEstimator
 from fusion.control.paper_policy import GripAction, PaperController, PaperControllerParams
-from fusion.control.risk_aware import RestPredictor, RiskAwareController, RiskAwareParams
+from fusion.control.rest_forecast import RestForecast, RestPredictor
+from fusion.control.risk_aware import RiskAwareController, RiskAwareParams
 from fusion.data.gripper_counts import MAX_COUNT
 from fusion.dynamics import PriorParams, grip_force
 from fusion.estimate import Estimate
@@ -36,6 +38,7 @@ class Policy(abc.ABC):
 
     finished: bool = False
     predicted_rest_deg: float = float("nan")  # where it expects the object to stop, deg
+    forecast: RestForecast | None = None  # its predictive distribution of that, where it has one
     creeps: int = 0  # re-openings after a stop
 
     @abc.abstractmethod
@@ -61,15 +64,17 @@ class PaperPolicy(Policy):
 
 class RiskAwarePolicy(Policy):
     def __init__(self, *, goal_deg: float, start_s: float, prior: PriorParams, pipeline: ClosePipeline,
-                 phi0_rad: float, params: RiskAwareParams = RiskAwareParams()) -> None:
-        self.controller = RiskAwareController(goal_deg=goal_deg, start_s=start_s, params=params,
+                 phi0_rad: float, params: RiskAwareParams = RiskAwareParams(),
+                 calibration: IsotonicRecalibration | None = None) -> None:
+        self.controller = RiskAwareController(goal_deg=goal_deg, start_s=start_s, params=params, calibration=calibration,
                                               predictor=RestPredictor(prior, pipeline, phi0_rad=phi0_rad,
                                                                         still_deg_s=params.still_deg_s))
 
     def decide(self, *, t_s: float, estimate: Estimate, normal_n: float) -> GripAction:
         action = self.controller.decide(t_s=t_s, estimate=estimate, normal_n=normal_n)
         self.finished, self.creeps = self.controller.finished, self.controller.creeps
-        self.predicted_rest_deg = self.controller.last_prediction[0]
+        self.forecast = self.controller.last_forecast
+        self.predicted_rest_deg = float("nan") if self.forecast is None else self.forecast.mean_deg
         return action
 
 
@@ -83,6 +88,7 @@ class Tick:
     alpha_std_deg: float
     omega_std_deg_s: float
     predicted_rest_deg: float
+    predicted_rest_std_deg: float  # the forecast's σ (NaN where the policy has no forecast)
     network_alpha_deg: float
     action: GripAction
 
@@ -98,6 +104,7 @@ class ControlLoop:
         self.estimator, self.policy = estimator, policy
         self.ticks: list[Tick] = []
         self.tick_s: list[float] = []  # wall time of each tick's estimate + decision (the loop's budget)
+        self.close_forecast: RestForecast | None = None  # the policy's forecast at its last close
         self._open_counts: int | None = None
         self._force: float | None = None
 
@@ -123,9 +130,13 @@ class ControlLoop:
             action = self.policy.decide(t_s=t_s, estimate=estimate, normal_n=self._force or 0.0)
         self.tick_s.append(time.perf_counter() - start)
         sd = np.degrees(np.sqrt(np.diag(estimate.cov)[:2]))
+        forecast = self.policy.forecast if control else None
+        if action is GripAction.CLOSE:
+            self.close_forecast = forecast
         self.ticks.append(Tick(t_s=t_s, alpha_deg=estimate.alpha_deg, omega_deg_s=estimate.omega_deg_s,
                                alpha_std_deg=float(sd[0]), omega_std_deg_s=float(sd[1]),
                                predicted_rest_deg=self.policy.predicted_rest_deg if control else float("nan"),
+                               predicted_rest_std_deg=float("nan") if forecast is None else forecast.std_deg,
                                network_alpha_deg=float("nan") if estimate.network is None else estimate.network.alpha_deg,
                                action=action))
         if not finite:

@@ -149,7 +149,8 @@ def run_hil_trial(spec: TrialSpec, make_loop: LoopFactory, *, config: SimConfig 
     closed_loop = ClosedLoopOutcome(outcome=outcome, rest_deg=float(outcome.trial.alpha_true_deg[-1]),
                                     goal_deg=spec.goal_deg, failed=bool(reason), reason=reason, creeps=loop.policy.creeps,
                                     tick_s=result.tick_s, missed_ticks=result.missed_ticks,
-                                    stopped_by=None if result.stopped_by is None else result.stopped_by.value)
+                                    stopped_by=None if result.stopped_by is None else result.stopped_by.value,
+                                    forecast=loop.close_forecast)
     if result.interrupted:
         raise TrialInterrupted(result, outcome=closed_loop)
     return closed_loop

@@ -18,11 +18,15 @@ import numpy as np
 
 from fusion.control.loop import LoopFactory, Tick
 from fusion.control.paper_policy import GripAction
+from fusion.control.rest_forecast import RestForecast
+from fusion.control.risk_aware import RiskAwareParams
 from fusion.data.gripper_counts import MAX_COUNT
 from fusion.data.trial import Protocol
 from fusion.sim.config import SimConfig
 from fusion.sim.episode import MOVED_DEG, SimOutcome, _Episode, _finish
 from fusion.sim.protocols import TrialSpec
+
+OVERSHOOT_EPSILON_DEG = RiskAwareParams.epsilon_deg  # past goal + this is an overshoot: both controllers' ε
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,6 +44,12 @@ class ClosedLoopOutcome:
     tick_s: tuple[float, ...] = ()  # the controller's time per frame (estimate + decision; on the HIL path the whole tick), s
     missed_ticks: int = 0  # ticks whose deadline passed (the HIL path's real-time loop)
     stopped_by: str | None = None  # the watchdog that ended the trial (the HIL path's rig loop): a fault, not a miss
+    forecast: RestForecast | None = None  # the policy's rest forecast at its last close, where it has one
+
+    @property
+    def overshot(self) -> bool:
+        """Came to rest beyond goal + ε (the controllers' tolerance): the one miss no creep can undo."""
+        return self.rest_deg > self.goal_deg + OVERSHOOT_EPSILON_DEG
 
     @property
     def te_deg(self) -> float:
@@ -104,12 +114,16 @@ def tick_series(ticks: Sequence[Tick], index: np.ndarray | None = None) -> dict[
     ticks = list(ticks) if index is None else [ticks[i] for i in index]
     est_alpha = np.array([k.alpha_deg for k in ticks])
     predicted = np.array([k.predicted_rest_deg for k in ticks])
+    spread = np.array([k.predicted_rest_std_deg for k in ticks])
+    est_alpha_std = np.array([k.alpha_std_deg for k in ticks])
     extra = {
         "est_alpha_deg": est_alpha,
-        "est_alpha_std_deg": np.array([k.alpha_std_deg for k in ticks]),
+        "est_alpha_std_deg": est_alpha_std,
         "est_omega_deg_s": np.array([k.omega_deg_s for k in ticks]),
         # where the controller expected the object to stop (before it decides: where it is)
         "predicted_rest_deg": np.where(np.isfinite(predicted), predicted, est_alpha),
+        # and how sure (where the policy has no forecast: the estimate's own σ_α)
+        "predicted_rest_std_deg": np.where(np.isfinite(spread), spread, est_alpha_std),
         "action_close": np.array([k.action is GripAction.CLOSE for k in ticks], dtype=float),
     }
     network = np.array([k.network_alpha_deg for k in ticks])
@@ -131,4 +145,4 @@ def simulate_closed_loop(spec: TrialSpec, make_loop: LoopFactory, config: SimCon
     outcome = _finish(episode, reason, extra=extra)
     return ClosedLoopOutcome(outcome=outcome, rest_deg=float(outcome.trial.alpha_true_deg[-1]), goal_deg=spec.goal_deg,
                              failed=bool(reason), reason=reason, creeps=episode.loop.policy.creeps,
-                             tick_s=tuple(episode.loop.tick_s))
+                             tick_s=tuple(episode.loop.tick_s), forecast=episode.loop.close_forecast)

@@ -13,9 +13,11 @@ from typing import Any
 
 import numpy as np
 
+from calibration import miscalibration_area, pit_coverage
 from fusion.control.close_pipeline import ClosePipeline
 from fusion.control.estimators import EstimatorKind, make_estimator
 from fusion.control.loop import ControlLoop, LoopFactory, PaperPolicy, PolicyKind, RiskAwarePolicy
+from fusion.control.rest_forecast import ForecastCalibration, RestForecast
 from fusion.control.risk_aware import RiskAwareParams
 from fusion.data.trial import Protocol
 from fusion.fused import FusionParams
@@ -23,7 +25,9 @@ from fusion.learned.models import Estimator
 from fusion.sim.closed_loop import ClosedLoopOutcome, simulate_closed_loop
 from fusion.sim.objects import ObjectSpec
 from fusion.sim.protocols import TrialSpec
+from fusion.studies.parallel import Backend
 
+FORECAST_LEVELS = (0.5, 0.8, 0.95)  # central intervals whose coverage of the realised rest is scored
 APPROACHES_DEG = (-30.0, 0.0, 30.0)
 GOALS_DEG = (30.0, 45.0, 60.0)
 ALL = "all"
@@ -44,14 +48,15 @@ DEFAULT_PAIRS = ((EstimatorKind.ORACLE, PolicyKind.PAPER), (EstimatorKind.LSTM, 
 @dataclasses.dataclass(frozen=True)
 class ControlSetup:
     """What the loops are built from: the recurrent network (for ``lstm`` and ``fused``) with its
-    fusion parameters, the window MLP (for ``mlp``), and the close pipeline the risk-aware rule
-    predicts through."""
+    fusion parameters, the window MLP (for ``mlp``), the close pipeline the risk-aware rule
+    forecasts through, and that forecast's calibration (per estimator; none: Gaussian)."""
 
     network: Estimator | None
     params: FusionParams | None
     mlp: Estimator | None
     pipeline: ClosePipeline
     risk: RiskAwareParams = RiskAwareParams()
+    forecasts: ForecastCalibration | None = None
 
     def factory(self, estimator: EstimatorKind, policy: PolicyKind) -> LoopFactory:
         network = self.mlp if estimator is EstimatorKind.MLP else self.network
@@ -59,12 +64,16 @@ class ControlSetup:
             raise ValueError("the risk-aware policy predicts with the model's dynamics prior; the model has no fusion "
                              "parameters (run `pivot model fit-fusion`)")
 
+        calibration = (None if self.forecasts is None
+                       else self.forecasts.for_estimator(estimator.value, self.risk.overshoot_risk))
+
         def make(phi0_rad: float, goal_deg: float, start_s: float) -> ControlLoop:
             est = make_estimator(estimator, network=network, params=self.params, phi0_rad=phi0_rad)
             if policy is PolicyKind.PAPER:
                 return ControlLoop(est, PaperPolicy(goal_deg=goal_deg, start_s=start_s))
             return ControlLoop(est, RiskAwarePolicy(goal_deg=goal_deg, start_s=start_s, prior=self.params.prior,
-                                                    pipeline=self.pipeline, phi0_rad=phi0_rad, params=self.risk))
+                                                    pipeline=self.pipeline, phi0_rad=phi0_rad, params=self.risk,
+                                                    calibration=calibration))
 
         return make
 
@@ -82,28 +91,76 @@ def control_specs(objects: Sequence[ObjectSpec], *, goals: Sequence[float] = GOA
 Runner = Callable[[TrialSpec, LoopFactory], ClosedLoopOutcome]
 
 
-def run_pair(setup: ControlSetup, specs: Iterable[TrialSpec], *, estimator: EstimatorKind, policy: PolicyKind,
-             runner: Runner = simulate_closed_loop, progress: Callable[[Iterable], Iterable] = iter) -> list[ClosedLoopOutcome]:
-    make = setup.factory(estimator, policy)
-    return [runner(spec, make) for spec in progress(specs)]
+def _one_trial(spec: TrialSpec, *, setup: ControlSetup, estimator: EstimatorKind, policy: PolicyKind,
+               runner: Runner) -> ClosedLoopOutcome:
+    return runner(spec, setup.factory(estimator, policy))
+
+
+def run_pair(setup: ControlSetup, specs: Sequence[TrialSpec], *, estimator: EstimatorKind, policy: PolicyKind,
+             runner: Runner = simulate_closed_loop, progress: Callable[[Iterable], Iterable] = iter,
+             backend: Backend = Backend(),
+             on_trial: Callable[[ClosedLoopOutcome], None] | None = None) -> list[ClosedLoopOutcome]:
+    """Every spec's trial, in the specs' order; in ``backend``'s processes if it has several (the
+    simulator's closed loop only: the HIL runner is real time). ``on_trial`` sees each as it finishes."""
+    specs = list(specs)
+    done: dict[int, ClosedLoopOutcome] = {}
+    if backend.workers == 1 and backend.ray_address is None:
+        results = ((i, _one_trial(s, setup=setup, estimator=estimator, policy=policy, runner=runner))
+                   for i, s in enumerate(specs))
+    else:
+        jobs = backend.map_unordered(_indexed_trial, list(enumerate(specs)),
+                                     shared={"setup": setup, "estimator": estimator, "policy": policy, "runner": runner})
+        results = ((i, out) for (i, _), out in jobs)
+    for i, out in progress(results):
+        done[i] = out
+        if on_trial is not None:
+            on_trial(out)
+    return [done[i] for i in range(len(specs))]
+
+
+def _indexed_trial(item: tuple[int, TrialSpec], **shared: Any) -> ClosedLoopOutcome:
+    return _one_trial(item[1], **shared)
+
+
+def forecast_pairs(outcomes: Iterable[ClosedLoopOutcome]) -> list[tuple[RestForecast, float]]:
+    """(forecast at the last close, realised rest deg) of every trial that closed on a forecast and
+    did not fail (a dropped or timed-out trial's rest is not the close's doing)."""
+    return [(o.forecast, o.rest_deg) for o in outcomes if o.forecast is not None and not o.failed]
+
+
+def _forecast_scores(outcomes: Sequence[ClosedLoopOutcome]) -> dict[str, float]:
+    """The close-frame forecast scored against the realised rests: the PIT's distance from uniform
+    (miscalibration area), the central intervals' coverage, and how many forecasts."""
+    pits = np.array([f.pit(rest) for f, rest in forecast_pairs(outcomes)])
+    if not len(pits):
+        return {}
+    coverage = pit_coverage(pits, levels=FORECAST_LEVELS)
+    return {"n_forecasts": len(pits), "pit_area": float(miscalibration_area(pits)),
+            **{f"cov{round(100 * p)}": float(c) for p, c in zip(FORECAST_LEVELS, coverage)}}
 
 
 def score(outcomes: Sequence[ClosedLoopOutcome], *, estimator: str, policy: str) -> list[dict[str, Any]]:
-    """Rows {estimator, policy, object, goal_deg, n_trials, te_deg_mean, te_deg_std, fr}: all trials,
-    then per object (goal_deg ``all``). TE over the trials that did not fail, as the paper reports it.
-    The ``all`` row adds the controller's per-frame time (estimate + decision, p50/p99 ms)."""
+    """Rows {estimator, policy, object, goal_deg, n_trials, te_deg_mean, te_deg_std, fr, overshoot,
+    creeps_mean}: all trials, then per object (goal_deg ``all``). TE over the trials that did not
+    fail, as the paper reports it; ``overshoot``: the share of those that came to rest beyond
+    goal + ε. The ``all`` row adds the controller's per-frame time (estimate + decision, p50/p99 ms)
+    and, for a policy that forecasts the rest, that forecast scored at the close frame
+    (:func:`_forecast_scores`)."""
     groups: dict[str, list[ClosedLoopOutcome]] = {ALL: list(outcomes)}
     for o in outcomes:
         groups.setdefault(o.outcome.trial.meta.object_name, []).append(o)
     rows = []
     for name in [ALL, *sorted(k for k in groups if k != ALL)]:
         group = groups[name]
-        te = np.array([o.te_deg for o in group if not o.failed])
+        kept = [o for o in group if not o.failed]
+        te = np.array([o.te_deg for o in kept])
         rows.append({"estimator": estimator, "policy": policy, "object": name, "goal_deg": ALL, "n_trials": len(group),
                      "te_deg_mean": float(te.mean()) if len(te) else float("nan"),
                      "te_deg_std": float(te.std()) if len(te) else float("nan"),
                      "fr": float(np.mean([o.failed for o in group])),
+                     "overshoot": float(np.mean([o.overshot for o in kept])) if kept else float("nan"),
                      "creeps_mean": float(np.mean([o.creeps for o in group]))})
+    rows[0].update(_forecast_scores(outcomes))
     ticks_ms = 1000.0 * np.concatenate([o.tick_s for o in outcomes])
     if len(ticks_ms):
         rows[0].update(tick_ms_p50=float(np.percentile(ticks_ms, 50)), tick_ms_p99=float(np.percentile(ticks_ms, 99)),

@@ -108,3 +108,54 @@ def plot_closed_loop(panels: list[tuple[str, Trial, float]], out: Path) -> Path:
     fig.savefig(out, dpi=110)
     plt.close(fig)
     return out
+
+
+def plot_forecast_reliability(outcomes: dict[str, list], out: Path, *, n_bins: int = 10) -> Path:
+    """Per pair whose policy forecasts the rest (``outcomes``: pair name → closed-loop outcomes):
+    the PIT histogram of the close-frame forecast at the realised rest (flat at 1 = calibrated), and
+    the central intervals' coverage against their level (the diagonal = calibrated)."""
+    from calibration import pit_coverage
+    from fusion.studies.control import forecast_pairs
+
+    pits = {name: np.array([f.pit(rest) for f, rest in forecast_pairs(runs)]) for name, runs in outcomes.items()}
+    pits = {name: p for name, p in pits.items() if len(p)}
+    if not pits:
+        raise ValueError("no pair forecast the rest (only the risk-aware policy does): nothing to plot")
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), constrained_layout=True)
+    levels = np.linspace(0.0, 1.0, 21)
+    for name, p in pits.items():
+        density, edges = np.histogram(p, bins=n_bins, range=(0.0, 1.0), density=True)
+        axes[0].step(edges, np.r_[density, density[-1]], where="post", label=f"{name} ({len(p)})")
+        axes[1].plot(levels, pit_coverage(p, levels=levels), marker=".", label=name)
+    axes[0].axhline(1.0, color="k", ls="--", lw=1)
+    axes[0].set(xlabel="PIT of the realised rest", ylabel="density", title="rest forecast at the close frame")
+    axes[1].plot([0, 1], [0, 1], color="k", ls="--", lw=1)
+    axes[1].set(xlabel="central interval level", ylabel="share of rests inside", title="interval coverage")
+    for ax in axes:
+        ax.legend(fontsize=8)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return Path(out)
+
+
+def plot_risk_tradeoff(rows: list[dict], out: Path) -> Path:
+    """TE, failure rate and realised overshoot rate against the overshoot risk asked for, one row per
+    risk (``pivot bench risk``); the overshoot panel's diagonal is a risk that means what it says."""
+    risk = np.array([r["overshoot_risk"] for r in rows])
+    fig, (ax_te, ax_fr, ax_over) = plt.subplots(1, 3, figsize=(13, 4), constrained_layout=True)
+    ax_te.errorbar(risk, [r["te_deg_mean"] for r in rows], yerr=[r["te_deg_std"] for r in rows], marker="o",
+                   capsize=3)
+    ax_te.set(ylabel="TE (deg), mean ± std", title="target error")
+    ax_fr.plot(risk, [r["fr"] for r in rows], "o-")
+    ax_fr.set(ylabel="failure rate", title="failures", ylim=(-0.02, max(0.3, max(r["fr"] for r in rows) + 0.05)))
+    ax_over.plot(risk, [r["overshoot"] for r in rows], "o-", label="realised")
+    ax_over.plot([0, 1], [0, 1], color="0.5", ls="--", label="asked for")
+    ax_over.fill_between([0, 1], [-0.05, 0.95], [0.05, 1.05], color="0.85", label="±5 points")
+    ax_over.set(ylabel="share at rest past goal + ε", title="overshoot: realised against asked",
+                xlim=(0, risk.max() + 0.05), ylim=(0, risk.max() + 0.15))
+    ax_over.legend(fontsize=8)
+    for ax in (ax_te, ax_fr, ax_over):
+        ax.set_xlabel("overshoot risk asked for")
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return Path(out)

@@ -1,0 +1,201 @@
+"""The closed loop measured, from the command line: ``pivot bench control`` (every estimator ×
+policy pair on the objects the model never saw), ``pivot calibrate-forecast`` (the risk-aware
+controller's rest-forecast calibration, on closed-loop trials of other objects) and ``pivot bench
+risk`` (what each overshoot risk buys). Thin shells over :mod:`fusion.studies.control` and
+:mod:`fusion.studies.forecast_calibration`."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from fusion.cli._args import add_backend_args, backend, floats, object_names, output_file, positive
+from fusion.cli._args import progress as bars
+from fusion.studies.results import format_table, write_results
+
+
+def _training_objects(info, path) -> list[str]:
+    from fusion.sim.objects import select_objects
+
+    unseen = info.unseen_objects()
+    if unseen is None:
+        raise ValueError(f"{path} was not trained on a split by object: give the objects to calibrate on with "
+                         "--objects (never those the controller will be scored on)")
+    return [o.name for o in select_objects("all") if o.name not in unseen]
+
+
+def cmd_calibrate_forecast(args: argparse.Namespace) -> int:
+    from fusion.cli.control import _choices, _setup
+    from fusion.control.estimators import EstimatorKind
+    from fusion.sim.objects import select_objects
+    from fusion.studies.forecast_calibration import RISKS, calibrate_forecasts
+
+    risks = floats(args.risks) if args.risks else list(RISKS)
+    if not risks or not all(0 < r < 1 for r in risks):
+        raise ValueError(f"--risks: probabilities strictly between 0 and 1, got {args.risks!r}")
+    args.gaussian_forecast = True  # the first round forecasts uncalibrated, whatever is bundled
+    if args.random_objects and args.objects:
+        raise ValueError("give --objects or --random-objects, not both")
+    setup, info, path = _setup(args)
+    if args.random_objects:
+        from fusion.sim.random_objects import random_objects
+
+        objects = random_objects(n=args.random_objects, seed=args.object_seed)  # kept away from the held-out three
+    else:
+        objects = select_objects(args.objects or ",".join(_training_objects(info, path)))
+    start = time.perf_counter()
+    calibration, rows = calibrate_forecasts(
+        setup, objects, estimators=_choices(EstimatorKind, args.estimator), risks=risks,
+        repeats=args.repeats, rounds=args.rounds, seed=args.seed, backend=backend(args),
+        progress=lambda s, desc, n: bars(s, desc, enabled=not args.no_progress, total=n),
+        fitted_on={"model": path.name, "close_pipeline": str(args.close_pipeline or "bundled"),
+                   "command": "pivot " + " ".join(args.argv)})
+    print(format_table(rows, ["round", "estimator", "overshoot_risk", "n_trials", "te_deg_mean", "fr", "overshoot",
+                              "n_forecasts", "pit_area", "cov50", "cov80", "cov95"]))
+    print(f"{time.perf_counter() - start:.0f} s; rest-forecast calibration written to {calibration.save(args.out)}")
+    if args.json:
+        write_results(args.json, "calibrate_forecast", calibration.fitted_on, rows)
+    return 0
+
+
+def cmd_bench_control(args: argparse.Namespace) -> int:
+    from fusion.cli.control import FORECAST_COLUMNS, SUMMARY_COLUMNS, _run_pairs, _setup, _unseen_objects
+    from fusion.sim.objects import select_objects
+    from fusion.studies.control import (
+        APPROACHES_DEG,
+        DEFAULT_PAIRS,
+        GOALS_DEG,
+        PAPER_FINE_TUNED_LSTM,
+        control_specs,
+        with_paper,
+    )
+
+    setup, info, path = _setup(args)
+    names = args.objects.split(",") if args.objects else _unseen_objects(info, path)
+    approaches = (0.0,) if args.quick else APPROACHES_DEG
+    specs = control_specs(select_objects(",".join(names)), goals=GOALS_DEG, approaches=approaches,
+                          repeats=args.repeats, seed=args.seed)
+    calibrated = sorted(setup.forecasts.maps) if setup.forecasts is not None else []
+    print(f"{len(specs)} trials per pair on objects the model never saw ({', '.join(names)}), "
+          f"{len(DEFAULT_PAIRS)} pairs; risk-aware rest forecast calibrated for: {', '.join(calibrated) or 'none'} "
+          "(the others Gaussian)")
+    start = time.perf_counter()
+    rows, _, outcomes = _run_pairs(setup, specs, DEFAULT_PAIRS, progress=not args.no_progress, jobs=backend(args))
+    overall = {(r["estimator"], r["policy"]): r for r in rows if r["object"] == "all"}
+    base_lstm, base_oracle = overall[("lstm", "paper")]["te_deg_mean"], overall[("oracle", "paper")]["te_deg_mean"]
+    for r in rows:
+        r["te_vs_lstm_paper"] = r["te_deg_mean"] / base_lstm if r["object"] == "all" else float("nan")
+        r["te_vs_oracle_paper"] = r["te_deg_mean"] / base_oracle if r["object"] == "all" else float("nan")
+    rows = with_paper(rows)
+    print(format_table([r for r in rows if r["object"] == "all"],
+                       SUMMARY_COLUMNS + ["te_vs_lstm_paper", "te_vs_oracle_paper", "paper_te_deg", "paper_fr",
+                                          "tick_ms_p50", "tick_ms_p99"]))
+    forecasting = [r for r in rows if r["object"] == "all" and "n_forecasts" in r]
+    if forecasting:
+        print("the rest forecast at the close frame against the realised rest (PIT area 0 = calibrated; "
+              "cov50/80/95: the central intervals' coverage)")
+        print(format_table(forecasting, ["estimator", "policy", "overshoot", *FORECAST_COLUMNS]))
+    print(f"(the paper's fine-tuned LSTM: TE {PAPER_FINE_TUNED_LSTM[0]} ± {PAPER_FINE_TUNED_LSTM[1]}°)")
+    print()
+    print(format_table([r for r in rows if r["object"] != "all"], SUMMARY_COLUMNS))
+    print(f"{time.perf_counter() - start:.0f} s")
+    if args.json:
+        write_results(args.json, "bench_control", {"model": str(path), "objects": names, "quick": args.quick,
+                                                   "repeats": args.repeats, "seed": args.seed}, rows)
+    if args.plot:
+        from fusion.studies.plotting import plot_forecast_reliability
+
+        print(f"reliability plot written to {plot_forecast_reliability(outcomes, args.plot)}")
+    return 0
+
+
+def cmd_bench_risk(args: argparse.Namespace) -> int:
+    from fusion.cli.control import _setup, _unseen_objects
+    from fusion.sim.objects import select_objects
+    from fusion.studies.control import APPROACHES_DEG, GOALS_DEG, control_specs
+    from fusion.studies.forecast_calibration import RISKS, risk_sweep
+
+    risks = floats(args.risks) if args.risks else list(RISKS)
+    if not risks or not all(0 < r < 1 for r in risks):
+        raise ValueError(f"--risks: probabilities strictly between 0 and 1, got {args.risks!r}")
+    setup, info, path = _setup(args)
+    names = args.objects.split(",") if args.objects else _unseen_objects(info, path)
+    specs = control_specs(select_objects(",".join(names)), goals=GOALS_DEG, approaches=APPROACHES_DEG,
+                          repeats=args.repeats, seed=args.seed)
+    forecast = "Gaussian" if setup.forecasts is None or "fused" not in setup.forecasts.maps else "calibrated"
+    print(f"fused / risk-aware, {forecast} rest forecast, {len(specs)} trials per risk on objects the model never "
+          f"saw ({', '.join(names)})")
+    start = time.perf_counter()
+    rows = risk_sweep(setup, specs, risks=risks, backend=backend(args),
+                      progress=lambda s, desc, n: bars(s, desc, enabled=not args.no_progress, total=n))
+    for r in rows:
+        r["overshoot_minus_risk"] = r["overshoot"] - r["overshoot_risk"]
+    print(format_table(rows, ["overshoot_risk", "n_trials", "te_deg_mean", "te_deg_std", "fr", "overshoot",
+                              "overshoot_minus_risk", "creeps_mean", "n_forecasts", "pit_area", "cov80", "cov95"]))
+    print(f"{time.perf_counter() - start:.0f} s")
+    if args.json:
+        write_results(args.json, "bench_risk", {"model": str(path), "objects": names, "forecast": forecast,
+                                                "repeats": args.repeats, "seed": args.seed}, rows)
+    if args.plot:
+        from fusion.studies.plotting import plot_risk_tradeoff
+
+        print(f"plot written to {plot_risk_tradeoff(rows, args.plot)}")
+    return 0
+
+
+def add_parsers(sub, bench) -> None:
+    from fusion.cli.control import _add_models
+
+    p = sub.add_parser("calibrate-forecast", help="calibrate the risk-aware controller's rest forecast",
+                       description="Runs the risk-aware controller in the simulator's closed loop on the objects the "
+                                   "model was trained on (the control grid, at each --risks), and fits an isotonic map "
+                                   "of the rest forecast's PIT at the frame each close went out, per estimator. Each "
+                                   "round after the first runs with the previous round's map. `pivot control` and "
+                                   "`pivot bench control` take the file with --forecast-calibration.")
+    p.add_argument("--out", type=output_file, required=True, help="JSON file to write (replaced if it exists)")
+    p.add_argument("--estimator", default="oracle,lstm,fused", help="estimators to calibrate for (default: all three "
+                                                                    "the risk-aware policy runs with in the bench)")
+    p.add_argument("--objects", type=object_names,
+                   help="comma-separated objects (default: those the model was trained on)")
+    p.add_argument("--random-objects", type=positive, metavar="N",
+                   help="calibrate on N random objects (fusion/sim/random_objects.py: the training range, none "
+                        "near the paper's held-out objects) instead: objects the network never saw, as the ones "
+                        "the controller is scored on")
+    p.add_argument("--object-seed", type=int, default=0, help="--random-objects: the draw's seed (default 0)")
+    p.add_argument("--risks", help="overshoot risks to close at, comma-separated, one map each (default 0.05,0.1,0.2,0.3,0.5)")
+    p.add_argument("--repeats", type=positive, default=1, help="trials per grid cell and risk (default 1)")
+    p.add_argument("--rounds", type=positive, default=2, help="fit rounds (default 2; see --help's description)")
+    p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
+    add_backend_args(p, "the trials")
+    _add_models(p)
+    p.set_defaults(func=cmd_calibrate_forecast)
+
+    p = bench.add_parser("control", help="closed-loop TE and FR of every estimator × policy pair on unseen objects",
+                         description="The paper's control experiment (approach −30/0/30°, goals 30/45/60°) on the "
+                                     "objects the model never saw, every pair on the same trials, with the paper's "
+                                     "figures beside.")
+    p.add_argument("--quick", action="store_true", help="approach 0° only (a third of the trials)")
+    p.add_argument("--repeats", type=positive, default=1, help="trials per grid cell (default 1)")
+    p.add_argument("--objects", type=object_names,
+                   help="comma-separated objects (default: those the model was trained without)")
+    p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
+    p.add_argument("--plot", type=output_file,
+                   help="PNG: the rest forecast's reliability (PIT histogram, coverage against level) per "
+                        "risk-aware pair")
+    add_backend_args(p, "the trials")
+    _add_models(p)
+    p.set_defaults(func=cmd_bench_control)
+
+    p = bench.add_parser("risk", help="TE, FR and realised overshoot of the risk-aware controller at each risk",
+                         description="fused / risk-aware on the paper's control grid (approach −30/0/30°, goals "
+                                     "30/45/60°) on the objects the model never saw, at each overshoot risk on the "
+                                     "same trials: does the risk asked for mean the overshoot rate measured?")
+    p.add_argument("--risks", help="overshoot risks, comma-separated (default 0.05,0.1,0.2,0.3,0.5)")
+    p.add_argument("--repeats", type=positive, default=1, help="trials per grid cell and risk (default 1)")
+    p.add_argument("--objects", type=object_names,
+                   help="comma-separated objects (default: those the model was trained without)")
+    p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
+    p.add_argument("--plot", type=output_file, help="PNG: TE, FR and overshoot against the risk asked for")
+    add_backend_args(p, "the trials")
+    _add_models(p)
+    p.set_defaults(func=cmd_bench_risk)

@@ -1,0 +1,41 @@
+"""``pivot calibrate-forecast`` and ``pivot bench risk`` end to end on a few closed-loop trials:
+the file written, read back by the controller, and the rows each command promises."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from fusion.cli.main import main
+from fusion.control.rest_forecast import ForecastCalibration
+
+
+@pytest.mark.slow
+def test_calibrate_forecast_then_bench_risk_with_it(tmp_path, capsys):
+    out, rows = tmp_path / "forecast.json", tmp_path / "rows.json"
+    assert main(["calibrate-forecast", "--estimator", "oracle", "--objects", "pill,magnet", "--risks", "0.3",
+                 "--rounds", "1", "--out", str(out), "--json", str(rows), "--no-progress"]) == 0
+    calibration = ForecastCalibration.load(out)
+    assert set(calibration.maps) == {"oracle"} and set(calibration.maps["oracle"]) == {0.3}
+    assert calibration.fitted_on["objects"] == ["pill", "magnet"] and "calibrate-forecast" in calibration.fitted_on["command"]
+    (row,) = json.loads(rows.read_text())["rows"]
+    assert row["round"] == 1 and row["n_trials"] == 18 and row["n_forecasts"] >= 10
+    bench = tmp_path / "risk.json"
+    assert main(["bench", "risk", "--objects", "toothpaste", "--risks", "0.3,0.5", "--forecast-calibration", str(out),
+                 "--json", str(bench), "--plot", str(tmp_path / "risk.png"), "--no-progress"]) == 0
+    result = json.loads(bench.read_text())
+    assert result["config"]["forecast"] == "Gaussian"  # calibrated for the oracle only: fused forecasts Gaussian
+    assert [r["overshoot_risk"] for r in result["rows"]] == [0.3, 0.5]
+    assert all(0 <= r["overshoot"] <= 1 and r["n_trials"] == 9 for r in result["rows"])
+    assert (tmp_path / "risk.png").stat().st_size > 0
+
+
+def test_calibrate_forecast_refuses_what_it_cannot_do(tmp_path, capsys):
+    out = str(tmp_path / "f.json")
+    assert main(["calibrate-forecast", "--out", out, "--risks", "0.3,1.5"]) == 2
+    assert "strictly between 0 and 1" in capsys.readouterr().err
+    assert main(["calibrate-forecast", "--out", out, "--objects", "pill", "--random-objects", "3"]) == 2
+    assert "not both" in capsys.readouterr().err
+    assert main(["control", "--hil", "--goal", "30", "--workers", "2"]) == 2
+    assert "--workers and --ray run simulated trials" in capsys.readouterr().err
