@@ -115,7 +115,8 @@ def _compiled(key: tuple, build: Callable[[], ca.Function]) -> ca.Function:
             with tempfile.TemporaryDirectory(prefix="pivot-casadi-") as folder:  # loaded before it is removed
                 args = function.mx_in()
                 _COMPILED[key] = ca.Function(f"{function.name()}_jit", args, function.call(args),
-                                             {"jit": True, "compiler": "shell", "jit_temp_suffix": True, "jit_cleanup": False,
+                                             {"jit": True, "compiler": "shell", "jit_temp_suffix": True,
+                                              "jit_cleanup": False,
                                               "jit_options": {"flags": ["-O2"], "directory": folder, "cleanup": False}})
         except RuntimeError:  # no C compiler (or it failed): casadi's virtual machine, the same numbers
             _COMPILED[key] = function

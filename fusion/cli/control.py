@@ -284,11 +284,17 @@ def _unseen_objects(info, path) -> list[str]:
     return list(names)
 
 
-def _add_models(p: argparse.ArgumentParser) -> None:
+def _add_models(p: argparse.ArgumentParser, *, stop: bool = True) -> None:
+    """The loops' ingredients (``_setup``'s), and with ``stop`` how the risk-aware policy stops."""
     p.add_argument("--model", type=Path, help="recurrent network with fusion parameters (default: the bundled model)")
     p.add_argument("--mlp-model", type=Path, help="window MLP for --estimator mlp (default: the bundled one)")
     p.add_argument("--close-pipeline", type=Path,
                    help="close pipeline JSON from `pivot measure-close` (default: the simulator's, bundled)")
+    p.add_argument("--seed", type=seed, default=0, help="same seed, same trials (default: 0)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    if not stop:
+        p.set_defaults(overshoot_risk=None, forecast_calibration=None, gaussian_forecast=False)
+        return
     p.add_argument("--overshoot-risk", type=_probability,
                    help="risk-aware: the chance of coming to rest beyond goal + ε it accepts (default 0.5: "
                         "the TE / FR / overshoot trade-off in README, `pivot bench risk`)")
@@ -297,8 +303,6 @@ def _add_models(p: argparse.ArgumentParser) -> None:
                         "fitted for the bundled models in the simulator)")
     p.add_argument("--gaussian-forecast", action="store_true",
                    help="risk-aware: stop on the uncalibrated Gaussian rest forecast instead")
-    p.add_argument("--seed", type=seed, default=0, help="same seed, same trials (default: 0)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def add_parsers(sub) -> None:

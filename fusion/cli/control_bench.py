@@ -24,15 +24,23 @@ def _training_objects(info, path) -> list[str]:
     return [o.name for o in select_objects("all") if o.name not in unseen]
 
 
-def cmd_calibrate_forecast(args: argparse.Namespace) -> int:
-    from fusion.cli.control import _choices, _setup
-    from fusion.control.estimators import EstimatorKind
-    from fusion.sim.objects import select_objects
-    from fusion.studies.forecast_calibration import RISKS, calibrate_forecasts
+def _risks(args: argparse.Namespace) -> list[float]:
+    """``--risks``, each strictly inside (0, 1), or the calibrated ones."""
+    from fusion.studies.forecast_calibration import RISKS
 
     risks = floats(args.risks) if args.risks else list(RISKS)
     if not risks or not all(0 < r < 1 for r in risks):
         raise ValueError(f"--risks: probabilities strictly between 0 and 1, got {args.risks!r}")
+    return risks
+
+
+def cmd_calibrate_forecast(args: argparse.Namespace) -> int:
+    from fusion.cli.control import _choices, _setup
+    from fusion.control.estimators import EstimatorKind
+    from fusion.sim.objects import select_objects
+    from fusion.studies.forecast_calibration import calibrate_forecasts
+
+    risks = _risks(args)
     args.gaussian_forecast = True  # the first round forecasts uncalibrated, whatever is bundled
     if args.random_objects and args.objects:
         raise ValueError("give --objects or --random-objects, not both")
@@ -113,11 +121,9 @@ def cmd_bench_risk(args: argparse.Namespace) -> int:
     from fusion.cli.control import _setup, _unseen_objects
     from fusion.sim.objects import select_objects
     from fusion.studies.control import APPROACHES_DEG, GOALS_DEG, control_specs
-    from fusion.studies.forecast_calibration import RISKS, risk_sweep
+    from fusion.studies.forecast_calibration import risk_sweep
 
-    risks = floats(args.risks) if args.risks else list(RISKS)
-    if not risks or not all(0 < r < 1 for r in risks):
-        raise ValueError(f"--risks: probabilities strictly between 0 and 1, got {args.risks!r}")
+    risks = _risks(args)
     setup, info, path = _setup(args)
     names = args.objects.split(",") if args.objects else _unseen_objects(info, path)
     specs = control_specs(select_objects(",".join(names)), goals=GOALS_DEG, approaches=APPROACHES_DEG,
@@ -144,17 +150,19 @@ def cmd_bench_risk(args: argparse.Namespace) -> int:
 
 
 def add_parsers(sub, bench) -> None:
+    """Register ``calibrate-forecast`` on the top-level parsers, ``control`` and ``risk`` under ``bench``."""
     from fusion.cli.control import _add_models
 
     p = sub.add_parser("calibrate-forecast", help="calibrate the risk-aware controller's rest forecast",
-                       description="Runs the risk-aware controller in the simulator's closed loop on the objects the "
-                                   "model was trained on (the control grid, at each --risks), and fits an isotonic map "
-                                   "of the rest forecast's PIT at the frame each close went out, per estimator. Each "
-                                   "round after the first runs with the previous round's map. `pivot control` and "
-                                   "`pivot bench control` take the file with --forecast-calibration.")
+                       description="Runs the risk-aware controller in the simulator's closed loop on objects it will "
+                                   "not be scored on (the control grid, at each --risks), and fits an isotonic map of "
+                                   "the rest forecast's PIT at the frame each close went out, per estimator and risk. "
+                                   "Each round after the first runs with the previous round's maps and refits on every "
+                                   "round's closes. `pivot control`, `pivot bench control` and `pivot bench risk` "
+                                   "take the file with --forecast-calibration.")
     p.add_argument("--out", type=output_file, required=True, help="JSON file to write (replaced if it exists)")
-    p.add_argument("--estimator", default="oracle,lstm,fused", help="estimators to calibrate for (default: all three "
-                                                                    "the risk-aware policy runs with in the bench)")
+    p.add_argument("--estimator", default="fused",
+                   help="estimators to calibrate for, comma-separated (default fused, as the bundled calibration)")
     p.add_argument("--objects", type=object_names,
                    help="comma-separated objects (default: those the model was trained on)")
     p.add_argument("--random-objects", type=positive, metavar="N",
@@ -162,12 +170,13 @@ def add_parsers(sub, bench) -> None:
                         "near the paper's held-out objects) instead: objects the network never saw, as the ones "
                         "the controller is scored on")
     p.add_argument("--object-seed", type=int, default=0, help="--random-objects: the draw's seed (default 0)")
-    p.add_argument("--risks", help="overshoot risks to close at, comma-separated, one map each (default 0.05,0.1,0.2,0.3,0.5)")
+    p.add_argument("--risks",
+                   help="overshoot risks to close at, comma-separated, one map each (default 0.05,0.1,0.2,0.3,0.5)")
     p.add_argument("--repeats", type=positive, default=1, help="trials per grid cell and risk (default 1)")
     p.add_argument("--rounds", type=positive, default=2, help="fit rounds (default 2; see --help's description)")
     p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
     add_backend_args(p, "the trials")
-    _add_models(p)
+    _add_models(p, stop=False)  # every risk of --risks; the first round on the Gaussian forecast
     p.set_defaults(func=cmd_calibrate_forecast)
 
     p = bench.add_parser("control", help="closed-loop TE and FR of every estimator × policy pair on unseen objects",
@@ -175,15 +184,8 @@ def add_parsers(sub, bench) -> None:
                                      "objects the model never saw, every pair on the same trials, with the paper's "
                                      "figures beside.")
     p.add_argument("--quick", action="store_true", help="approach 0° only (a third of the trials)")
-    p.add_argument("--repeats", type=positive, default=1, help="trials per grid cell (default 1)")
-    p.add_argument("--objects", type=object_names,
-                   help="comma-separated objects (default: those the model was trained without)")
-    p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
-    p.add_argument("--plot", type=output_file,
-                   help="PNG: the rest forecast's reliability (PIT histogram, coverage against level) per "
-                        "risk-aware pair")
-    add_backend_args(p, "the trials")
-    _add_models(p)
+    _add_unseen_grid(p, plot="the rest forecast's reliability (PIT histogram, coverage against level) per risk-aware "
+                             "pair")
     p.set_defaults(func=cmd_bench_control)
 
     p = bench.add_parser("risk", help="TE, FR and realised overshoot of the risk-aware controller at each risk",
@@ -191,11 +193,18 @@ def add_parsers(sub, bench) -> None:
                                      "30/45/60°) on the objects the model never saw, at each overshoot risk on the "
                                      "same trials: does the risk asked for mean the overshoot rate measured?")
     p.add_argument("--risks", help="overshoot risks, comma-separated (default 0.05,0.1,0.2,0.3,0.5)")
-    p.add_argument("--repeats", type=positive, default=1, help="trials per grid cell and risk (default 1)")
+    _add_unseen_grid(p, plot="TE, FR and overshoot against the risk asked for")
+    p.set_defaults(func=cmd_bench_risk)
+
+
+def _add_unseen_grid(p: argparse.ArgumentParser, *, plot: str) -> None:
+    """The options of a benchmark on the control grid of the objects the model never saw."""
+    from fusion.cli.control import _add_models
+
+    p.add_argument("--repeats", type=positive, default=1, help="trials per grid cell (and risk; default 1)")
     p.add_argument("--objects", type=object_names,
                    help="comma-separated objects (default: those the model was trained without)")
     p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
-    p.add_argument("--plot", type=output_file, help="PNG: TE, FR and overshoot against the risk asked for")
+    p.add_argument("--plot", type=output_file, help=f"PNG: {plot}")
     add_backend_args(p, "the trials")
     _add_models(p)
-    p.set_defaults(func=cmd_bench_risk)

@@ -66,9 +66,9 @@ class RiskAwarePolicy(Policy):
     def __init__(self, *, goal_deg: float, start_s: float, prior: PriorParams, pipeline: ClosePipeline,
                  phi0_rad: float, params: RiskAwareParams = RiskAwareParams(),
                  calibration: IsotonicRecalibration | None = None) -> None:
+        predictor = RestPredictor(prior, pipeline, phi0_rad=phi0_rad, still_deg_s=params.still_deg_s)
         self.controller = RiskAwareController(goal_deg=goal_deg, start_s=start_s, params=params, calibration=calibration,
-                                              predictor=RestPredictor(prior, pipeline, phi0_rad=phi0_rad,
-                                                                        still_deg_s=params.still_deg_s))
+                                              predictor=predictor)
 
     def decide(self, *, t_s: float, estimate: Estimate, normal_n: float) -> GripAction:
         action = self.controller.decide(t_s=t_s, estimate=estimate, normal_n=normal_n)
