@@ -15,6 +15,7 @@ MAX_INFLATION_LAG = 120
 BIAS_FIT_LAG = 10
 MAX_BIAS_RHO = 0.999
 MAX_BIAS_SHARE = 0.95
+MAD_TO_STD = 1.4826  # a normal's std per median absolute deviation
 OUTLIER_MADS = 5.0  # torque residuals further out than this many (scaled) MADs are left out of the fit
 
 
@@ -69,7 +70,7 @@ def fit_ratio_noise(ratios: Sequence[np.ndarray], alphas_rad: Sequence[np.ndarra
     if len(pooled) < 10:
         raise ValueError("fitting the torque ratio's noise needs labelled frames after the reference hold; "
                          f"got {len(pooled)}")
-    mad = 1.4826 * float(np.median(np.abs(pooled - np.median(pooled))))
+    mad = MAD_TO_STD * float(np.median(np.abs(pooled - np.median(pooled))))
     inlier = [np.abs(r) <= OUTLIER_MADS * mad for r in res]
     r2 = np.concatenate([r[k] ** 2 for r, k in zip(res, inlier)])
     w2 = np.concatenate([o[k] ** 2 for o, k in zip(om, inlier)])

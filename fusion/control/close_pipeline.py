@@ -21,13 +21,13 @@ import numpy as np
 from fusion.data.timing import DT_S
 from fusion.data.trial import Trial
 from fusion.dynamics import grip_force
+from fusion.noise import MAD_TO_STD
 
 RISE_THRESHOLD_N = 0.3  # the force has risen once it is this far above its level at the command
 PRE_COMMAND_SAMPLES = 6  # the force level at the command: the median of this many samples before it
 RISE_FIT_N = 1.5  # the rise rate is fitted over this much rise
 PLATEAU_AFTER_S = 0.5  # the force's plateau: its median this long after the rise began, to the trial's end
 REST_MARGIN_S = 0.5
-MAD_TO_STD = 1.4826  # a normal's std per median absolute deviation
 
 
 @dataclasses.dataclass(frozen=True)

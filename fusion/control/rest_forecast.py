@@ -55,9 +55,9 @@ class RestForecast:
 
     def cdf(self, x_deg: float) -> float:
         """P(rest ≤ x_deg)."""
-        u = float(ndtr(self._z(x_deg)))
-        return u if self.calibration is None else float(np.interp(u, self.calibration.levels[0],
-                                                                   self.calibration.frequencies[0]))
+        if self.calibration is None:
+            return float(ndtr(self._z(x_deg)))
+        return float(self.calibration.cdf(mean=self.mean_deg, std=max(self.std_deg, MIN_STD_DEG), x=x_deg))
 
     def quantile(self, level: float) -> float:
         """The rest angle (deg) below which the object comes to rest with probability ``level`` in (0, 1)."""
