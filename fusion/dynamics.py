@@ -107,8 +107,10 @@ _COMPILED: dict[tuple, ca.Function] = {}  # this process's compiled functions, b
 
 def _compiled(key: tuple, build: Callable[[], ca.Function]) -> ca.Function:
     """``build()`` compiled to machine code by the system's C compiler, once per process and ``key``
-    (the controller's forecast runs every frame of every trial: compiled, its fold over the horizon
-    takes about half the time of casadi's virtual machine); without a working compiler, as built."""
+    (about 0.2 s), for the hot paths whose casadi work outweighs the call's own overhead (about 40 µs
+    from Python): the controller's forecast (its fold over the horizon, mapped over the sigma
+    points, takes about half the time of casadi's virtual machine) and the smoother's linearisation
+    (the step's Jacobian mapped over a window or a trial, a third); without a working compiler, as built."""
     if key not in _COMPILED:
         function = build()
         try:
@@ -186,7 +188,8 @@ class PivotModel:
         """(x_{k+1} (T, n), ∂x_{k+1}/∂x_k (T, n, n)) from each of many states (T, n) with its input
         (T, 2), in one casadi call."""
         t = len(states)
-        x_next, f = self._mapped(self._jac, t)(np.asarray(states, float).T, np.asarray(inputs, float).T)
+        jac = _compiled((self.params, self.augmented, "step_jacobian"), lambda: self._jac)  # the smoother's hot path
+        x_next, f = self._mapped(jac, t)(np.asarray(states, float).T, np.asarray(inputs, float).T)
         return np.asarray(x_next).T, np.asarray(f).reshape(self.n, t, self.n).transpose(1, 0, 2)
 
     def simulate_final(self, x0s: np.ndarray, inputs: np.ndarray) -> np.ndarray:

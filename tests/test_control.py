@@ -372,14 +372,15 @@ def test_the_loop_is_built_before_its_first_tick(setup, monkeypatch):
 
     def make(*args):
         loop = factory(*args)
-        at_setup.append(builds[0])
+        at_setup.append((builds[0], len(fusion.dynamics._COMPILED)))
         return loop
 
     (spec,) = control_specs(select_objects("toothpaste"), goals=[45.0], approaches=[0.0], seed=0)
     out = simulate_closed_loop(spec, make)
     extra = out.outcome.trial.extra
     assert (extra["predicted_rest_deg"] != extra["est_alpha_deg"]).any()  # the ticks did predict through casadi
-    assert at_setup[0] > 0 and builds[0] == at_setup[0]
+    assert at_setup[0][0] > 0 and builds[0] == at_setup[0][0]
+    assert at_setup[0][1] > 0 and len(fusion.dynamics._COMPILED) == at_setup[0][1]  # nor compiled in a tick
 
 
 def test_the_network_runs_once_in_setup_and_the_warm_up_leaves_the_estimator_untouched(setup, monkeypatch):

@@ -3,6 +3,7 @@ batch simulation against stepping, and identification recovering known constants
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -30,6 +31,21 @@ def test_jacobian_matches_central_differences(augmented):
         numeric = np.column_stack([(model.step(x + eps * e, u) - model.step(x - eps * e, u)) / (2 * eps)
                                    for e in np.eye(model.n)])
         np.testing.assert_allclose(f, numeric, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("falls_only", [False, True])
+def test_the_compiled_jacobian_over_many_states_is_the_one_step_jacobian(falls_only):
+    """The step's Jacobian mapped over a window (the smoother's linearisation, compiled to machine
+    code where a C compiler is found) against casadi's virtual machine, one state at a time."""
+    model = PivotModel(dataclasses.replace(PARAMS, falls_only=falls_only), augmented=True)
+    rng = np.random.default_rng(4)
+    xs = np.column_stack([rng.uniform(-0.2, 1.5, 20), rng.uniform(-1, 5, 20), rng.normal(60, 5, 20), rng.normal(4, 1, 20)])
+    us = np.column_stack([rng.uniform(0, 8, 20), rng.uniform(-0.6, 0.6, 20)])
+    x_next, f = model.step_jacobian_each(xs, us)
+    for x, u, x1, f1 in zip(xs, us, x_next, f):
+        one_x, one_f = model.step_jacobian(x, u)
+        np.testing.assert_allclose(x1, one_x, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(f1, one_f, rtol=1e-13, atol=1e-13)
 
 
 def test_one_step_matches_an_accurate_ode_solution():

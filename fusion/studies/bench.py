@@ -53,7 +53,9 @@ def bench_fuse(network: Estimator, params, seqs: list[TrialSequence], *, lag_s: 
     """Per-tick latency of network + EKF, and of each stage alone, over real trials; then the
     offline smoother: the batch solve's trials per second (the network's pass not counted), and
     the latency per step with ``lag_s`` of our fixed-lag smoother and of gtsam's iSAM2 one on the
-    same factors, with how far each lands from the batch solve — all in one run, on one thread."""
+    same factors, with how far each lands from the batch solve — all in one run, on one thread.
+    Each fixed-lag smoother first runs the first trial untimed, as an online one would warm up:
+    casadi builds its window's map once per window length."""
     from fusion.fused import FusedEstimator
     from fusion.learned.sensor import predict
     from fusion.smoother import FixedLagSmoother, solve_batch
@@ -93,6 +95,9 @@ def bench_fuse(network: Estimator, params, seqs: list[TrialSequence], *, lag_s: 
                      "n": len(seqs), "mean_steps": float(np.mean([p.steps for p in problems])),
                      "mean_iterations": float(np.mean(iterations)), "converged_share": float(np.mean(converged))})
         for stage, smoother in (("smoother_fixed_lag_step", FixedLagSmoother), ("isam2_fixed_lag_step", Isam2FixedLag)):
+            warm = smoother(problems[0], lag_s)  # untimed: what a first window of each length builds
+            for _ in range(problems[0].steps):
+                warm.step()
             step_s, gaps = [], []
             for problem, batch in zip(problems, batches):
                 lagged, states = smoother(problem, lag_s), []
