@@ -4,9 +4,11 @@ dynamics prior, in filterpy's ExtendedKalmanFilter, one step per 60 Hz frame.
 The model — state, transition, every measurement and its noise — is :mod:`fusion.state_space`'s,
 which the smoother solves too. Per step: predict with the prior, then update with the network,
 gated on the normalised innovation squared (NIS); a zero-velocity pseudo-measurement while the
-grip holds the object; the pads' torque ratio, gated on its own NIS; then the soft constraints
-(ω ≥ 0, α in [0, π]) where violated. The network's errors are strongly correlated in time; two
-treatments, both measured on training trials rather than guessed:
+grip holds the object; the pads' torque ratio, gated on its own NIS and linearised on the ratio's
+branch (:meth:`~fusion.state_space.StateSpace.torque_linearisation_angle`: past the fold of
+cos(φ0 + α) where only that side explains it); then the soft constraints (ω ≥ 0, α in [0, π])
+where violated, which move the mean and leave the covariance. The network's errors are strongly
+correlated in time; two treatments, both measured on training trials rather than guessed:
 
 * ``Correlation.INFLATION`` (default): R = diag(σ̂²) times the errors' integrated autocorrelation
   (:func:`fusion.noise.measure_inflation`): a frame carries less than a frame's worth of information.
@@ -22,7 +24,8 @@ friction holds it), and since R is inflated for the network's correlated errors,
 follow the wrong prior for seconds with a covariance that does not say so (or, with a tight R, gate
 the network out step after step). :class:`PriorFitMonitor` tests the prior's fit on the network's
 innovations over a short window and, where it fails, inflates the state's covariance to the
-disagreement, so the filter falls back toward the network, honestly uncertain (``PriorFallback``).
+disagreement, so the filter falls back toward the network, honestly uncertain (``PriorFallback``);
+a frame whose torque ratio fits the prior does not count against it (then the network is wrong).
 Everything in rad / rad/s: the network's estimate in, the fused :class:`~fusion.estimate.Estimate` out.
 """
 
@@ -30,6 +33,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import math
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -104,11 +108,19 @@ class PriorFitMonitor:
         self._above = 0  # frames in the window beyond the bound
         self.failing = False
 
-    def inflation(self, *, residual: np.ndarray, prior_cov: np.ndarray, frame_var: np.ndarray) -> np.ndarray:
+    def fits(self, nis: float, rows: int = 1) -> bool:
+        """Does a normalised innovation of ``rows`` components pass the test's bound?"""
+        return nis <= self._bounds[rows]
+
+    def inflation(self, *, residual: np.ndarray, prior_cov: np.ndarray, frame_var: np.ndarray,
+                  confirmed: bool = False) -> np.ndarray:
         """The variance to add to each measured component (m,) this frame (zero while the prior
-        fits), given its innovation (m,), H·P⁻·Hᵀ (m, m) and one frame's network variance (m,)."""
+        fits), given its innovation (m,), H·P⁻·Hᵀ (m, m) and one frame's network variance (m,).
+        ``confirmed``: an independent measurement (the torque ratio) fits the prior this frame, so a
+        network that disagrees is the one in error, and the frame does not count against the prior."""
         if not self.failing:
-            above = float(residual @ np.linalg.solve(prior_cov + np.diag(frame_var), residual)) > self._bounds[len(residual)]
+            above = not confirmed and not self.fits(float(residual @ np.linalg.solve(prior_cov + np.diag(frame_var),
+                                                                                       residual)), len(residual))
             self._above += above - (self._window[0] if len(self._window) == self._window.maxlen else 0)
             self._window.append(above)
             self.failing = self._above > self.half
@@ -157,13 +169,13 @@ class PivotEkf:
             self.kf.predict()
         self._first = False
         rows = self.space.network(self._x(), z, var)
-        falling_back = self._fit is not None and self._match_covariance(rows, var)
+        ratio = self._reference.ratio(torque_nmm)  # kept up to date while falling back, but not used then:
+        falling_back = self._fit is not None and self._match_covariance(rows, var, ratio)
         nis, gated = self._update_gated(rows, self.space.network_gates)
         if self._hold.update(gripper_cmd=gripper_cmd, normal_n=normal_n):
             self._update(self.space.zero_velocity(self._x(), np.array(True)))
-        ratio = self._reference.ratio(torque_nmm)  # kept up to date while falling back, but not used then:
         if not falling_back:  # cos(φ0 + α) linearised at a state that far off can push α the wrong way
-            self._update_gated(self.space.torque(self._x(), np.array(ratio)), self.space.torque_gates)
+            self._update_gated(self._torque(ratio), self.space.torque_gates)
         self._constrain()
         n = self.model.n
         return Estimate(mean=self.kf.x.ravel()[:n].copy(), cov=self.kf.P[:n, :n].copy(), nis=nis, gated=gated,
@@ -172,19 +184,37 @@ class PivotEkf:
     def _x(self) -> np.ndarray:
         return self.kf.x.ravel()
 
-    def _match_covariance(self, rows: Rows, var: np.ndarray) -> bool:
+    def _match_covariance(self, rows: Rows, var: np.ndarray, ratio: float) -> bool:
         """Raise P⁻ of α, ω while the prior fails its fit test (:class:`PriorFitMonitor`); whether
         it fails. One frame's network variance: σ̂² with INFLATION; with BIAS, R's white share (the
-        correlated share is the error states', already in H·P⁻·Hᵀ)."""
+        correlated share is the error states', already in H·P⁻·Hᵀ). A frame whose torque ratio
+        fits the prior does not count against it."""
         active = rows.active
         if not active.any():
             return self._fit.failing
         h = rows.h[active]
         frame_var = rows.variance[active] if self.space.bias else var[active]
-        extra = self._fit.inflation(residual=rows.residual[active], prior_cov=h @ self.kf.P @ h.T, frame_var=frame_var)
+        torque = self._torque(ratio)
+        confirmed = bool(torque.active.any()) and self._fit.fits(self._nis(torque))
+        extra = self._fit.inflation(residual=rows.residual[active], prior_cov=h @ self.kf.P @ h.T, frame_var=frame_var,
+                                    confirmed=confirmed)
         index = np.flatnonzero(active)  # α, ω are the state's first two entries, as the rows' first two
         self.kf.P[index, index] += extra
         return self._fit.failing
+
+    def _torque(self, ratio: float) -> Rows:
+        """The torque ratio's row at the current state, linearised on the ratio's branch."""
+        x = self._x()
+        if self.space.offset is None or not math.isfinite(ratio):
+            return self.space.torque(x, np.array(ratio))
+        at = self.space.torque_linearisation_angle(x[0], ratio - x[self.space.offset])
+        return self.space.torque(x, np.array(ratio), at_alpha=at)
+
+    def _nis(self, rows: Rows) -> float:
+        """The normalised innovation squared of ``rows``' active ones at the current P (some must be)."""
+        active = rows.active
+        h, y = rows.h[active], rows.residual[active]
+        return float(y @ np.linalg.solve(h @ self.kf.P @ h.T + np.diag(rows.variance[active]), y))
 
     def _update_gated(self, rows: Rows, gates: dict[int, float]) -> tuple[float, bool]:
         """Update with ``rows``' active ones unless their NIS exceeds the gate for that many rows;
@@ -192,12 +222,10 @@ class PivotEkf:
         active = rows.active
         if not active.any():
             return float("nan"), False
-        h, y, r = rows.h[active], rows.residual[active], np.diag(rows.variance[active])
-        s = h @ self.kf.P @ h.T + r
-        nis = float(y @ np.linalg.solve(s, y))
+        nis = self._nis(rows)
         gated = nis > gates[int(active.sum())]
         if not gated:
-            self._apply(h, y, r)
+            self._apply(rows.h[active], rows.residual[active], np.diag(rows.variance[active]))
         return nis, gated
 
     def _update(self, rows: Rows) -> None:
@@ -206,13 +234,18 @@ class PivotEkf:
             self._apply(rows.h[rows.active], rows.residual[rows.active], np.diag(rows.variance[rows.active]))
 
     def _constrain(self) -> None:
-        """The soft constraints, ω ≥ 0 first, each checked at the state the one before left."""
+        """The soft constraints, ω ≥ 0 first, each checked at the state the one before left. They
+        move the mean, not the covariance: a bound the prior or a measurement pushed the state past
+        says where the object cannot be, not how sure the filter is of where it is (a bound taken as
+        a measurement of σ 0.006° left the filter certain, and gating every measurement after)."""
         rows = self.space.constraints(self._x())
         for row in range(2):
             if row and rows.active[0]:  # the ω update moved α: check it again
                 rows = self.space.constraints(self._x())
             if rows.active[row]:
+                covariance = self.kf.P.copy()
                 self._apply(rows.h[row:row + 1], rows.residual[row:row + 1], np.diag(rows.variance[row:row + 1]))
+                self.kf.P = covariance
 
     def _apply(self, h: np.ndarray, residual: np.ndarray, r: np.ndarray) -> None:
         """filterpy's update with rows linearised at the current state: z − h(x) = ``residual``."""

@@ -188,9 +188,11 @@ class StateSpace:
         sigma = math.radians(self.config.zero_velocity_sigma_deg_s)
         return Rows(h, -x[..., 1:2], np.full(np.shape(holding) + (1,), sigma**2), np.asarray(holding)[..., None])
 
-    def torque(self, x: np.ndarray, ratio: np.ndarray) -> Rows:
+    def torque(self, x: np.ndarray, ratio: np.ndarray, at_alpha: np.ndarray | None = None) -> Rows:
         """The measured torque ratio (...,) (:mod:`fusion.torque`): z = cos(φ0 + α)/cos φ0 + b_τ + v,
-        with R at the state's own speed (one row; inactive without the torque or a ratio)."""
+        with R at the state's own speed (one row; inactive without the torque or a ratio),
+        linearised at the state, or in α at ``at_alpha`` (rad; the filter's choice of the ratio's
+        branch, :meth:`torque_linearisation_angle`)."""
         ratio = np.asarray(ratio, dtype=float)
         h = np.zeros((*ratio.shape, 1, self.dim))
         if self.offset is None:
@@ -198,11 +200,34 @@ class StateSpace:
             return Rows(h, zeros, zeros + 1.0, np.zeros(ratio.shape + (1,), bool))
         c = math.cos(self.phi0)
         alpha, omega, offset = x[..., 0], x[..., 1], x[..., self.offset]
-        h[..., 0, 0] = -np.sin(self.phi0 + alpha) / c
+        at = alpha if at_alpha is None else at_alpha
+        h[..., 0, 0] = -np.sin(self.phi0 + at) / c
         h[..., 0, self.offset] = 1.0
         active = np.isfinite(ratio)
-        residual = np.where(active, ratio, 0.0) - (np.cos(self.phi0 + alpha) / c + offset)
+        residual = np.where(active, ratio, 0.0) - (np.cos(self.phi0 + at) / c + offset) - h[..., 0, 0] * (alpha - at)
         return Rows(h, residual[..., None], self.config.torque.white_variance(omega)[..., None], active[..., None])
+
+    def torque_linearisation_angle(self, alpha: np.ndarray, ratio: np.ndarray) -> np.ndarray:
+        """Where the filter linearises the ratio (less its offset) for a state at ``alpha`` (rad): at
+        ``alpha``, unless every angle in [0, π] that explains the ratio (exactly, or an end of the
+        range to within 3σ of the ratio's error at rest) lies beyond the ratio's fold from it — then
+        at the nearest such angle. Started below the horizontal (φ0 < 0) the ratio rises to 1/cos φ0
+        at α = −φ0 and falls after: a state left on the near side of that fold by a lagging network,
+        linearised where it is, reads a ratio below 1 (the object far past the fold) as α < 0 and is
+        pushed the wrong way. Where angles on both sides explain the ratio, it does not say which
+        side the object is on, and the state's side is kept."""
+        alpha, phi0 = np.asarray(alpha, dtype=float), self.phi0
+        spread = np.arccos(np.clip(ratio * math.cos(phi0), -1.0, 1.0))
+        exact = np.stack([-phi0 - spread, -phi0 + spread])
+        ends = np.stack([np.zeros_like(exact[0]), np.full_like(exact[0], math.pi)])
+        candidates = np.concatenate([exact, ends])
+        solved = np.abs(ratio * math.cos(phi0)) <= 1.0  # a ratio beyond the extremes has no angle
+        near_end = np.abs(np.cos(phi0 + ends) / math.cos(phi0) - ratio) <= 3.0 * self.config.torque.sigma_rest
+        explains = np.concatenate([solved & (exact >= 0.0) & (exact <= math.pi), near_end])
+        beyond = explains & ((candidates > -phi0) != (alpha > -phi0))
+        flips = explains.any(axis=0) & ~(explains & ~beyond).any(axis=0)
+        nearest = np.argmin(np.where(beyond, np.abs(candidates - alpha), np.inf), axis=0)
+        return np.where(flips, np.take_along_axis(candidates, nearest[None], axis=0)[0], alpha)
 
     def constraints(self, x: np.ndarray) -> Rows:
         """The soft constraints ω ≥ 0 (row 0: ω = 0) and α ∈ [0, π] (row 1: α at its nearer

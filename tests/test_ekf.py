@@ -103,6 +103,20 @@ def test_constraints_keep_the_object_falling_and_in_range():
     assert est.omega_deg_s > -2.0 and est.alpha_deg > -0.5
 
 
+def test_a_constraint_moves_the_mean_to_its_bound_and_leaves_the_covariance():
+    """A state pushed below α = 0 and ω = 0 is moved into the bounds (α to 0 within the
+    constraint's σ; ω to 0 first, then up with α through their correlation), and the covariance is
+    what it was: a bound is not a measurement of where the object is."""
+    ekf = PivotEkf(PivotModel(LINEAR), NO_GATE, phi0_rad=0.0)
+    ekf.kf.x = np.array([[-0.2], [-0.5]])
+    ekf.kf.P = np.array([[0.04, 0.01], [0.01, 0.09]])
+    before = ekf.kf.P.copy()
+    ekf._constrain()
+    alpha, omega = ekf.kf.x.ravel()
+    assert alpha == pytest.approx(0.0, abs=1e-4) and 0.0 <= omega < 0.1
+    np.testing.assert_array_equal(ekf.kf.P, before)
+
+
 def test_a_slide_the_prior_says_friction_holds_still_reaches_omega_and_the_gains():
     """The prior clips ω at 0, where its derivative is 0; the covariance must follow the unclipped
     step (central differences here), or the network's ω could never raise the estimate."""
@@ -319,3 +333,16 @@ def test_the_fit_test_needs_half_the_window_beyond_its_bound_and_then_holds_for_
     assert monitor.failing and extra[0] == pytest.approx(100.0 * bound - 1.0)  # y² − R₁ − H·P⁻·Hᵀ
     assert monitor.inflation(residual=np.array([0.5]), **one)[0] == 0.0  # y² ≤ R₁: nothing to add
     assert monitor.failing
+
+
+def test_frames_the_torque_confirms_do_not_count_against_the_prior():
+    """A network that disagrees with a prior the torque ratio agrees with is the one in error:
+    such frames never fail the fit test; the same residuals unconfirmed do, at half the window."""
+    fallback = PriorFallback(window_samples=4)
+    confirmed, unconfirmed = PriorFitMonitor(fallback), PriorFitMonitor(fallback)
+    one = {"residual": np.array([10.0 * math.sqrt(chi2.ppf(fallback.probability, 1))]),
+           "prior_cov": np.zeros((1, 1)), "frame_var": np.ones(1)}
+    for _ in range(8):
+        assert confirmed.inflation(**one, confirmed=True)[0] == 0.0
+        unconfirmed.inflation(**one)
+    assert not confirmed.failing and unconfirmed.failing

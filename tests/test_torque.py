@@ -19,6 +19,7 @@ from fusion.learned.checkpoint import default_model_path
 from fusion.noise import fit_ratio_noise
 from fusion.sim import select_objects, simulate_trial
 from fusion.sim.protocols import TrialSpec
+from fusion.state_space import EkfConfig, StateSpace
 from fusion.torque import TorqueNoise, TorqueReference, measured_ratios, pad_torque, torque_ratio
 
 REFERENCE = 15
@@ -133,3 +134,55 @@ def test_fusion_params_keep_the_torque_noise_through_json():
     assert FusionParams.from_json_dict(params.to_json_dict()) == params
     without = dataclasses.replace(params, ekf=dataclasses.replace(base.ekf, torque=None))
     assert FusionParams.from_json_dict(without.to_json_dict()).ekf.torque is None
+
+
+FOLD_PHI0 = math.radians(-20.0)  # started below the horizontal: the ratio peaks at α = 20° and is 1 again at 40°
+FOLD_NOISE = TorqueNoise(sigma_rest=0.05, sigma_per_rad_s=0.015, rho=0.96, share=0.7)
+
+
+def _fold_space() -> StateSpace:
+    return StateSpace(PivotModel(_bundled_params().prior, augmented=True), EkfConfig(torque=FOLD_NOISE),
+                      phi0_rad=FOLD_PHI0)
+
+
+@pytest.mark.parametrize(("state_deg", "ratio_at_deg", "expected_deg"), [
+    (0.0, 60.0, 60.0),  # only the far side explains a ratio below 1 (cos(40°)/cos(20°)): linearise there
+    (0.0, 10.0, 0.0),  # 10° and 30° both explain it: which side is not known, the state's is kept
+    (70.0, 10.0, 70.0),  # ... from the far side too
+    (30.0, 0.0, 30.0),  # the ratio at rest: explained by 0° and by 40°, on both sides
+    (70.0, 5.0, 70.0),
+])
+def test_the_filter_linearises_the_ratio_past_its_fold_only_where_nothing_on_the_state_side_explains_it(
+        state_deg, ratio_at_deg, expected_deg):
+    space = _fold_space()
+    ratio = math.cos(FOLD_PHI0 + math.radians(ratio_at_deg)) / math.cos(FOLD_PHI0)
+    at = space.torque_linearisation_angle(np.array(math.radians(state_deg)), np.array(ratio))
+    assert math.degrees(float(at)) == pytest.approx(expected_deg, abs=1e-9)
+    near_rest = 1.0 - 2.5 * FOLD_NOISE.sigma_rest  # below 1, but within 3σ of the ratio at α = 0: no flip
+    assert float(space.torque_linearisation_angle(np.array(0.0), np.array(near_rest))) == 0.0
+    beyond_peak = 1.5 / math.cos(FOLD_PHI0)  # no angle gives this ratio: the state is kept
+    assert float(space.torque_linearisation_angle(np.array(0.5), np.array(beyond_peak))) == 0.5
+
+
+def test_a_state_short_of_the_fold_is_moved_past_it_by_a_ratio_only_the_far_side_explains():
+    """A lagging network left the state at α ≈ 0 while the object rests at 60°. Linearised at the
+    state, the row's Gauss–Newton step points below 0 (the ratio rises with α there); on the far
+    branch it points at 60°. The filter, its covariance wide enough to accept it, follows."""
+    space = _fold_space()
+    x = space.initial_mean()
+    ratio = np.array(math.cos(FOLD_PHI0 + math.radians(60.0)) / math.cos(FOLD_PHI0))
+    at_state = space.torque(x, ratio)
+    assert at_state.residual[0] / at_state.h[0, 0] < 0.0
+    branch = space.torque(x, ratio, at_alpha=space.torque_linearisation_angle(x[0], ratio))
+    assert math.degrees(x[0] + branch.residual[0] / branch.h[0, 0]) == pytest.approx(60.0)
+
+    params = _bundled_params()
+    params = dataclasses.replace(params, ekf=dataclasses.replace(params.ekf, torque=FOLD_NOISE))
+    ekf = PivotEkf(PivotModel(params.prior, augmented=True), params.ekf, phi0_rad=FOLD_PHI0, fallback=None)
+    still = Estimate.from_degrees(alpha_deg=0.0, omega_deg_s=0.0, alpha_std_deg=1.0, omega_std_deg_s=1.0)
+    for _ in range(params.ekf.hold_samples):  # the reference: held at α = 0, 100 N·mm
+        ekf.step(still, normal_n=5.0, gripper_cmd=100.0, torque_nmm=100.0)
+    ekf.kf.P[0, 0] = math.radians(30.0) ** 2  # the state is unsure where the object went
+    for _ in range(30):  # no network (dropped frames), only the ratio of an object at rest at 60°
+        est = ekf.step(None, normal_n=5.0, gripper_cmd=0.0, torque_nmm=100.0 * float(ratio))
+    assert est.alpha_deg == pytest.approx(60.0, abs=3.0)
