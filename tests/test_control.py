@@ -130,36 +130,35 @@ def test_a_slide_slower_than_omega_min_is_predicted_once_it_has_moved():
     assert goal + 1.0 <= closes[math.inf] < goal + 1.0 + step
 
 
-def test_creep_only_when_the_gap_is_worth_a_slide():
-    """After a stop below the goal the controller re-opens only if a new slide (at the first
-    slide's speed, for the dead time) would not carry it past the goal by more than ε. An uncertain
-    estimate (σ 12°) makes it stop well short, so it waits to see where the object rests; a
-    confident one that expects to land near the goal finishes with the close."""
-    params = RiskAwareParams(overshoot_risk=0.1)  # the upper quantile: σ decides how short it stops
+@pytest.mark.parametrize("risk", [0.05, 0.1])
+def test_a_creep_is_taken_only_when_it_keeps_to_the_risk(risk):
+    """After a stop below the goal the controller re-opens only if the stop rule would not already
+    stop a slide re-started there at the first slide's speed (15 °/s, as its estimates said): that
+    slide's rest has the closed form, so from a rest 1° below the boundary where its overshoot
+    probability is the risk it creeps, and from 1° above it finishes. (The first slide's σ of 12°
+    makes it stop well short.) A confident slide that lands near the goal finishes with its close."""
+    params = RiskAwareParams(overshoot_risk=risk)
     predictor = RestPredictor(RAMP_ONLY, PIPELINE, phi0_rad=0.0, still_deg_s=params.still_deg_s)
-    decisions = {}
-    for gap in (3.0, 15.0):
-        c = RiskAwareController(goal_deg=40.0, start_s=0.0, params=params, predictor=predictor)
+    goal, omega, sd_a, sd_w = 40.0, 15.0, 0.2, 1.0
+    travel, slope = _ramp_rest(0.0, math.radians(omega))
+    boundary = goal + params.epsilon_deg - math.degrees(travel) - norm.ppf(1 - risk) * math.hypot(sd_a, slope * sd_w)
+    for rest, creeps in ((boundary - 1.0, True), (boundary + 1.0, False)):
+        c = RiskAwareController(goal_deg=goal, start_s=0.0, params=params, predictor=predictor)
         t, action = 0.0, None
-        for a in np.arange(0.0, 20.0, 0.5):  # a slide at 30 °/s, stopped when the prediction says so
-            action = c.decide(t_s=t, estimate=_estimate(a, 30.0, sd_alpha_deg=12.0, sd_omega_deg_s=1.0), normal_n=0.0)
+        for a in np.arange(0.0, goal, omega / 60):  # the first slide, stopped when the forecast says so
+            action = c.decide(t_s=t, estimate=_estimate(a, omega, sd_alpha_deg=12.0, sd_omega_deg_s=sd_w), normal_n=0.0)
             t += 1 / 60
             if action is GripAction.CLOSE:
                 break
-        assert action is GripAction.CLOSE
-        rest = 40.0 - gap
+        assert action is GripAction.CLOSE and not c.finished and a < rest
         for _ in range(120):  # settled at rest, 2 s
-            action = c.decide(t_s=t, estimate=_estimate(rest, 0.0, sd_alpha_deg=0.2, sd_omega_deg_s=1.0), normal_n=0.0)
+            action = c.decide(t_s=t, estimate=_estimate(rest, 0.0, sd_alpha_deg=sd_a, sd_omega_deg_s=sd_w), normal_n=0.0)
             t += 1 / 60
             if action is not GripAction.HOLD:
                 break
-        decisions[gap] = action, c.finished
-    travel = 30.0 * PIPELINE.dead_time_s  # 15°
-    assert travel > 3.0 + params.epsilon_deg and travel <= 15.0 + params.epsilon_deg
-    assert decisions[3.0] == (GripAction.HOLD, True)  # finished: a creep would overshoot
-    assert decisions[15.0] == (GripAction.REOPEN, False)
-    confident = RiskAwareController(goal_deg=40.0, start_s=0.0, params=params, predictor=predictor)
-    for k, a in enumerate(np.arange(0.0, 40.0, 0.5)):
+        assert (action, c.finished) == ((GripAction.REOPEN, False) if creeps else (GripAction.HOLD, True))
+    confident = RiskAwareController(goal_deg=goal, start_s=0.0, params=params, predictor=predictor)
+    for k, a in enumerate(np.arange(0.0, goal, 0.5)):
         if confident.decide(t_s=k / 60, estimate=_estimate(a, 30.0, sd_alpha_deg=0.2, sd_omega_deg_s=1.0),
                             normal_n=0.0) is GripAction.CLOSE:
             break

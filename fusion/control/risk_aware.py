@@ -14,9 +14,10 @@ takes the one whose overshoot probability is nearer the risk asked for, rather t
 one (at a few hundred °/s a frame is several degrees). Without a calibration map the forecast is
 Gaussian and the rule is μ + ω̂·Δt/2 + z·σ ≥ goal + ε, z = Φ⁻¹(1 − overshoot_risk). Overshoot
 cannot be undone (the object only falls), undershoot can: once the object has settled below the
-goal, it re-opens to where it last slid and stops again — but only if that creep can end near
-the goal: a re-started slide runs at about the speed of the first one for the dead time before
-the grip acts, so the creep is taken only when the gap is at least that travel less ε.
+goal, it re-opens to where it last slid and stops again — but only if that creep keeps to the
+same risk: a re-started slide runs at about the speed of the first one for the dead time before
+the grip acts, so the creep is taken only when the stop rule, applied to such a slide from where
+the object rests, would not already stop it (its overshoot probability is below the risk).
 Opening follows the paper's rule (one count when slower than ω_min for t_wait), and so does what
 counts as sliding: until the estimate has once reached ω_min, or moved ``arm_travel_deg`` from
 where control began (a slide slower than ω_min), the rest forecast is the current angle — a
@@ -29,6 +30,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import enum
+import math
 
 import numpy as np
 
@@ -76,6 +78,7 @@ class RiskAwareController:
         self.last_forecast: RestForecast | None = None
         self._omegas: collections.deque[tuple[float, float]] = collections.deque(maxlen=ACCEL_WINDOW + 1)
         self._slide_deg_s: list[float] = []
+        self._slide_force_n: list[float] = []
         self._armed = False
         self._start_deg: float | None = None
 
@@ -90,6 +93,7 @@ class RiskAwareController:
                             or estimate.alpha_deg - self._start_deg >= p.arm_travel_deg)
             if self._armed and self.creeps == 0 and len(self._slide_deg_s) < SLIDE_SAMPLES:
                 self._slide_deg_s.append(estimate.omega_deg_s)
+                self._slide_force_n.append(normal_n)
             if self._armed:
                 (w0, v0), (w1, v1) = self._omegas[0], self._omegas[-1]
                 span = max(len(self._omegas) - 1, 1) * DT_S
@@ -99,11 +103,12 @@ class RiskAwareController:
                 raw = RestForecast(estimate.alpha_deg, estimate.alpha_std_deg)
             forecast = self.last_forecast = dataclasses.replace(raw, calibration=self.calibration)
             half_frame_deg = 0.5 * max(estimate.omega_deg_s, 0.0) * DT_S
-            if 1.0 - forecast.cdf(self.goal_deg + p.epsilon_deg - half_frame_deg) >= p.overshoot_risk:
+            if self._overshoots(forecast, half_frame_deg):
                 self._phase, self._closed_s, self._still_since = _Phase.STOPPING, t_s, None
-                # Final already if no creep could follow: none left, or the expected gap too small for one.
+                # Final already if no creep could follow: none left, or no gap expected (whether a
+                # creep would keep to the risk is asked once the object has settled and α is known).
                 self.finished = (self.creeps >= p.max_creeps
-                                 or not self._worth_creeping(self.goal_deg - forecast.quantile(0.5)))
+                                 or self.goal_deg - forecast.quantile(0.5) <= p.creep_below_deg)
                 return GripAction.CLOSE
             if estimate.omega_deg_s < p.omega_min_deg_s and t_s - self._last_open_s > p.t_wait_s:
                 self._last_open_s = t_s
@@ -117,19 +122,30 @@ class RiskAwareController:
         waited = t_s - self._closed_s >= self.predictor.pipeline.close_to_rest_s
         if not waited or t_s - self._still_since < p.settle_s:
             return GripAction.HOLD
-        if self._worth_creeping(self.goal_deg - estimate.alpha_deg) and self.creeps < p.max_creeps:
+        if self._creep_is_safe(estimate):
             self.creeps += 1
             self._phase, self._last_open_s = _Phase.OPENING, t_s
             return GripAction.REOPEN
         self.finished = True
         return GripAction.HOLD
 
-    def _worth_creeping(self, gap_deg: float) -> bool:
-        """A creep can help: the gap is real and a new slide would not carry past goal + ε."""
-        return gap_deg > self.params.creep_below_deg and self.creep_travel_deg() <= gap_deg + self.params.epsilon_deg
+    def _overshoots(self, forecast: RestForecast, ahead_deg: float = 0.0) -> bool:
+        """The stop rule: P(rest > goal + ε), read ``ahead_deg`` early, has reached the overshoot risk."""
+        return 1.0 - forecast.cdf(self.goal_deg + self.params.epsilon_deg - ahead_deg) >= self.params.overshoot_risk
 
-    def creep_travel_deg(self) -> float:
-        """How far a re-started slide would carry the object before the grip acts (deg)."""
-        if not self._slide_deg_s:
-            return 0.0
-        return float(np.median(self._slide_deg_s)) * self.predictor.pipeline.dead_time_s
+    def _creep_is_safe(self, estimate: Estimate) -> bool:
+        """A creep from where ``estimate`` has the object can help: one is left, the gap is real, and
+        the stop rule would not already hold for a slide re-started there at the first one's speed
+        (the median of its first frames' estimates, spread as they spread) under the first one's
+        grip force — the least a creep travels, since it closes at the earliest once it slides."""
+        p = self.params
+        if self.creeps >= p.max_creeps or self.goal_deg - estimate.alpha_deg <= p.creep_below_deg or not self._slide_deg_s:
+            return False
+        speeds = np.radians(self._slide_deg_s)
+        mean, cov = np.array(estimate.mean, dtype=float), np.array(estimate.cov, dtype=float)
+        mean[1] = np.median(speeds)
+        cov[1, :] = cov[:, 1] = 0.0
+        cov[1, 1] = max(float(speeds.var()), estimate.cov[1, 1])
+        forecast = self.predictor.predict(Estimate(mean=mean, cov=cov), normal_n=float(np.median(self._slide_force_n)),
+                                          accel=0.0, accel_var=math.inf)
+        return not self._overshoots(dataclasses.replace(forecast, calibration=self.calibration))
