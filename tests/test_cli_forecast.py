@@ -24,6 +24,8 @@ def test_calibrate_forecast_then_bench_risk_with_it(tmp_path, capsys):
     bench = tmp_path / "risk.json"
     assert main(["bench", "risk", "--objects", "toothpaste", "--risks", "0.3,0.5", "--forecast-calibration", str(out),
                  "--json", str(bench), "--plot", str(tmp_path / "risk.png"), "--no-progress"]) == 0
+    header = capsys.readouterr().out
+    assert "trials per risk on the objects asked for (toothpaste)" in header and "never saw" not in header
     result = json.loads(bench.read_text())
     assert result["config"]["forecast"] == "Gaussian"  # calibrated for the oracle only: fused forecasts Gaussian
     assert [r["overshoot_risk"] for r in result["rows"]] == [0.3, 0.5]

@@ -84,7 +84,7 @@ def cmd_bench_control(args: argparse.Namespace) -> int:
     specs = control_specs(select_objects(",".join(names)), goals=GOALS_DEG, approaches=approaches,
                           repeats=args.repeats, seed=args.seed)
     calibrated = sorted(setup.forecasts.maps) if setup.forecasts is not None else []
-    print(f"{len(specs)} trials per pair on objects the model never saw ({', '.join(names)}), "
+    print(f"{len(specs)} trials per pair on {_scored_objects(args, names)}, "
           f"{len(DEFAULT_PAIRS)} pairs; risk-aware rest forecast calibrated for: {', '.join(calibrated) or 'none'} "
           "(the others Gaussian)")
     start = time.perf_counter()
@@ -129,8 +129,8 @@ def cmd_bench_risk(args: argparse.Namespace) -> int:
     specs = control_specs(select_objects(",".join(names)), goals=GOALS_DEG, approaches=APPROACHES_DEG,
                           repeats=args.repeats, seed=args.seed)
     forecast = "Gaussian" if setup.forecasts is None or "fused" not in setup.forecasts.maps else "calibrated"
-    print(f"fused / risk-aware, {forecast} rest forecast, {len(specs)} trials per risk on objects the model never "
-          f"saw ({', '.join(names)})")
+    print(f"fused / risk-aware, {forecast} rest forecast, {len(specs)} trials per risk on "
+          f"{_scored_objects(args, names)}")
     start = time.perf_counter()
     rows = risk_sweep(setup, specs, risks=risks, backend=backend(args),
                       progress=lambda s, desc, n: bars(s, desc, enabled=not args.no_progress, total=n))
@@ -147,6 +147,12 @@ def cmd_bench_risk(args: argparse.Namespace) -> int:
 
         print(f"plot written to {plot_risk_tradeoff(rows, args.plot)}")
     return 0
+
+
+def _scored_objects(args: argparse.Namespace, names: list[str]) -> str:
+    """The benchmark's objects for its header: only the default set is known to be unseen."""
+    where = "the objects asked for" if args.objects else "objects the model never saw"
+    return f"{where} ({', '.join(names)})"
 
 
 def add_parsers(sub, bench) -> None:
