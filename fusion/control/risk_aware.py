@@ -77,8 +77,7 @@ class RiskAwareController:
         self.finished = False
         self.last_forecast: RestForecast | None = None
         self._omegas: collections.deque[tuple[float, float]] = collections.deque(maxlen=ACCEL_WINDOW + 1)
-        self._slide_deg_s: list[float] = []
-        self._slide_force_n: list[float] = []
+        self._slide: list[tuple[float, float]] = []  # the first slide's first frames: (ω̂ deg/s, grip force N)
         self._armed = False
         self._start_deg: float | None = None
 
@@ -91,9 +90,8 @@ class RiskAwareController:
             self._start_deg = estimate.alpha_deg if self._start_deg is None else self._start_deg
             self._armed |= (estimate.omega_deg_s >= p.omega_min_deg_s
                             or estimate.alpha_deg - self._start_deg >= p.arm_travel_deg)
-            if self._armed and self.creeps == 0 and len(self._slide_deg_s) < SLIDE_SAMPLES:
-                self._slide_deg_s.append(estimate.omega_deg_s)
-                self._slide_force_n.append(normal_n)
+            if self._armed and self.creeps == 0 and len(self._slide) < SLIDE_SAMPLES:
+                self._slide.append((estimate.omega_deg_s, normal_n))
             if self._armed:
                 (w0, v0), (w1, v1) = self._omegas[0], self._omegas[-1]
                 span = max(len(self._omegas) - 1, 1) * DT_S
@@ -107,8 +105,7 @@ class RiskAwareController:
                 self._phase, self._closed_s, self._still_since = _Phase.STOPPING, t_s, None
                 # Final already if no creep could follow: none left, or no gap expected (whether a
                 # creep would keep to the risk is asked once the object has settled and α is known).
-                self.finished = (self.creeps >= p.max_creeps
-                                 or self.goal_deg - forecast.quantile(0.5) <= p.creep_below_deg)
+                self.finished = self.creeps >= p.max_creeps or not self._short_of_goal(forecast.quantile(0.5))
                 return GripAction.CLOSE
             if estimate.omega_deg_s < p.omega_min_deg_s and t_s - self._last_open_s > p.t_wait_s:
                 self._last_open_s = t_s
@@ -129,6 +126,10 @@ class RiskAwareController:
         self.finished = True
         return GripAction.HOLD
 
+    def _short_of_goal(self, angle_deg: float) -> bool:
+        """Would a rest at ``angle_deg`` leave a gap to the goal worth a creep?"""
+        return self.goal_deg - angle_deg > self.params.creep_below_deg
+
     def _overshoots(self, forecast: RestForecast, ahead_deg: float = 0.0) -> bool:
         """The stop rule: P(rest > goal + ε), read ``ahead_deg`` early, has reached the overshoot risk."""
         return 1.0 - forecast.cdf(self.goal_deg + self.params.epsilon_deg - ahead_deg) >= self.params.overshoot_risk
@@ -139,13 +140,14 @@ class RiskAwareController:
         (the median of its first frames' estimates, spread as they spread) under the first one's
         grip force — the least a creep travels, since it closes at the earliest once it slides."""
         p = self.params
-        if self.creeps >= p.max_creeps or self.goal_deg - estimate.alpha_deg <= p.creep_below_deg or not self._slide_deg_s:
+        if self.creeps >= p.max_creeps or not self._short_of_goal(estimate.alpha_deg) or not self._slide:
             return False
-        speeds = np.radians(self._slide_deg_s)
+        speeds_deg_s, forces_n = np.array(self._slide).T
+        speeds = np.radians(speeds_deg_s)
         mean, cov = np.array(estimate.mean, dtype=float), np.array(estimate.cov, dtype=float)
         mean[1] = np.median(speeds)
         cov[1, :] = cov[:, 1] = 0.0
         cov[1, 1] = max(float(speeds.var()), estimate.cov[1, 1])
-        forecast = self.predictor.predict(Estimate(mean=mean, cov=cov), normal_n=float(np.median(self._slide_force_n)),
+        forecast = self.predictor.predict(Estimate(mean=mean, cov=cov), normal_n=float(np.median(forces_n)),
                                           accel=0.0, accel_var=math.inf)
         return not self._overshoots(dataclasses.replace(forecast, calibration=self.calibration))
