@@ -5,9 +5,9 @@ The model — state, transition, every measurement and its noise — is :mod:`fu
 which the smoother solves too. Per step: predict with the prior, then update with the network,
 gated on the normalised innovation squared (NIS); a zero-velocity pseudo-measurement while the
 grip holds the object; the pads' torque ratio, gated on its own NIS and linearised on the ratio's
-branch (:meth:`~fusion.state_space.StateSpace.torque_linearisation_angle`: past the fold of
-cos(φ0 + α) where only that side explains it); then the soft constraints (ω ≥ 0, α in [0, π])
-where violated, which move the mean and leave the covariance. The network's errors are strongly
+branch (:meth:`~fusion.state_space.StateSpace.torque_linearisation_angle`: past a fold of
+cos(φ0 + α) where only that side explains it); then the soft constraints (ω ≥ 0, α in [0, π],
+the torque offset within 3σ) where violated, which move the mean and leave the covariance. The network's errors are strongly
 correlated in time; two treatments, both measured on training trials rather than guessed:
 
 * ``Correlation.INFLATION`` (default): R = diag(σ̂²) times the errors' integrated autocorrelation
@@ -26,6 +26,9 @@ the network out step after step). :class:`PriorFitMonitor` tests the prior's fit
 innovations over a short window and, where it fails, inflates the state's covariance to the
 disagreement, so the filter falls back toward the network, honestly uncertain (``PriorFallback``);
 a frame whose torque ratio fits the prior does not count against it (then the network is wrong).
+The network and the prior can also be wrong the same way (a heavy object falls fast, the network
+barely moves); then only the torque ratio disagrees, and the same test on its innovations raises
+P of α to that disagreement, so the ratio is let in instead of gated out.
 Everything in rad / rad/s: the network's estimate in, the fused :class:`~fusion.estimate.Estimate` out.
 """
 
@@ -134,7 +137,8 @@ class PivotEkf:
 
     def __init__(self, model: PivotModel, config: EkfConfig, *, phi0_rad: float,
                  fallback: PriorFallback | None = PriorFallback()) -> None:
-        """``fallback``: the prior-fit test and covariance matching (:class:`PriorFitMonitor`); None: off."""
+        """``fallback``: the fit tests and covariance matching (:class:`PriorFitMonitor`) on the
+        network's innovations and on the torque ratio's; None: both off."""
         self.model, self.config, self.phi0 = model, config, phi0_rad
         self.space = StateSpace(model, config, phi0_rad=phi0_rad)
         self.kf = _PriorEkf(self.space)
@@ -145,7 +149,8 @@ class PivotEkf:
         self._hold = GripMonitor(config.hold_samples)
         self._reference = TorqueReference(phi0_rad, config.hold_samples)
         self._first = True
-        self._fit = None if fallback is None else PriorFitMonitor(fallback)
+        self._fit = None if fallback is None else PriorFitMonitor(fallback)  # on the network's innovations
+        self._torque_fit = None if fallback is None else PriorFitMonitor(fallback)  # on the torque ratio's
 
     def step(self, network: Estimate | None, *, normal_n: float, gripper_cmd: float,
              torque_nmm: float = float("nan")) -> Estimate:
@@ -169,13 +174,16 @@ class PivotEkf:
             self.kf.predict()
         self._first = False
         rows = self.space.network(self._x(), z, var)
-        ratio = self._reference.ratio(torque_nmm)  # kept up to date while falling back, but not used then:
-        falling_back = self._fit is not None and self._match_covariance(rows, var, ratio)
+        ratio = self._reference.ratio(torque_nmm)
+        if self._fit is not None:
+            self._match_covariance(rows, var, ratio)
         nis, gated = self._update_gated(rows, self.space.network_gates)
         if self._hold.update(gripper_cmd=gripper_cmd, normal_n=normal_n):
             self._update(self.space.zero_velocity(self._x(), np.array(True)))
-        if not falling_back:  # cos(φ0 + α) linearised at a state that far off can push α the wrong way
-            self._update_gated(self._torque(ratio), self.space.torque_gates)
+        torque = self._torque(ratio)
+        if self._torque_fit is not None and torque.active.any():
+            self._match_torque_covariance(torque)
+        self._update_gated(torque, self.space.torque_gates)
         self._constrain()
         n = self.model.n
         return Estimate(mean=self.kf.x.ravel()[:n].copy(), cov=self.kf.P[:n, :n].copy(), nis=nis, gated=gated,
@@ -184,14 +192,14 @@ class PivotEkf:
     def _x(self) -> np.ndarray:
         return self.kf.x.ravel()
 
-    def _match_covariance(self, rows: Rows, var: np.ndarray, ratio: float) -> bool:
-        """Raise P⁻ of α, ω while the prior fails its fit test (:class:`PriorFitMonitor`); whether
-        it fails. One frame's network variance: σ̂² with INFLATION; with BIAS, R's white share (the
+    def _match_covariance(self, rows: Rows, var: np.ndarray, ratio: float) -> None:
+        """Raise P⁻ of α, ω while the prior fails its fit test on the network (:class:`PriorFitMonitor`).
+        One frame's network variance: σ̂² with INFLATION; with BIAS, R's white share (the
         correlated share is the error states', already in H·P⁻·Hᵀ). A frame whose torque ratio
         fits the prior does not count against it."""
         active = rows.active
         if not active.any():
-            return self._fit.failing
+            return
         h = rows.h[active]
         frame_var = rows.variance[active] if self.space.bias else var[active]
         torque = self._torque(ratio)
@@ -200,7 +208,20 @@ class PivotEkf:
                                     confirmed=confirmed)
         index = np.flatnonzero(active)  # α, ω are the state's first two entries, as the rows' first two
         self.kf.P[index, index] += extra
-        return self._fit.failing
+
+    def _match_torque_covariance(self, torque: Rows) -> None:
+        """Raise P⁻ of α while the torque ratio (an active row) fails the same fit test on its own
+        innovations: the network and the prior can be wrong the same way (out of range a heavy object
+        falls 100° in 0.4 s while the network's α̂ barely moves and the prior's friction holds it),
+        and a state that far off gates out the one measurement that does not depend on the object,
+        the ratio's geometry. The ratio's excess over its spread, y² − R − H·P⁻·Hᵀ, becomes α's
+        through the ratio's slope at the linearisation point, at most the whole range π²."""
+        h = torque.h[0]
+        extra = self._torque_fit.inflation(residual=torque.residual[0:1], prior_cov=np.atleast_2d(h @ self.kf.P @ h),
+                                           frame_var=torque.variance[0:1])[0]
+        slope = h[0]  # ∂ratio/∂α; zero at a fold, where the ratio says nothing of α
+        if extra > 0.0 and slope != 0.0:
+            self.kf.P[0, 0] += min(extra / slope**2, math.pi**2)
 
     def _torque(self, ratio: float) -> Rows:
         """The torque ratio's row at the current state, linearised on the ratio's branch."""
@@ -239,8 +260,8 @@ class PivotEkf:
         says where the object cannot be, not how sure the filter is of where it is (a bound taken as
         a measurement of σ 0.006° left the filter certain, and gating every measurement after)."""
         rows = self.space.constraints(self._x())
-        for row in range(2):
-            if row and rows.active[0]:  # the ω update moved α: check it again
+        for row in range(len(rows.active)):
+            if row and rows.active[:row].any():  # an earlier update moved the state: check it again
                 rows = self.space.constraints(self._x())
             if rows.active[row]:
                 covariance = self.kf.P.copy()

@@ -13,7 +13,7 @@ All in SI (rad, rad/s, ratio units).
 * Measurements (rows z = h·x + v, linearised at a state), all functions of arrays (..., dim):
   the network's α̂, ω̂ (R from its σ̂: :func:`StateSpace.network_variance`), ω = 0 while the grip
   holds, the pads' torque ratio (R grows with the state's own speed), and the soft constraints
-  ω ≥ 0, α ∈ [0, π] as pseudo-measurements where violated.
+  ω ≥ 0, α ∈ [0, π] and |b_τ| ≤ 3σ as pseudo-measurements where violated.
 * Outliers: a measurement whose normalised squared residual exceeds the χ² quantile of
   ``GATE_PROBABILITY`` (:func:`gate_threshold`) is left out — the EKF's NIS gate, and in the
   smoother a truncated quadratic loss at the same threshold.
@@ -35,6 +35,12 @@ from fusion.torque import TorqueNoise
 GATE_PROBABILITY = 0.9999
 CONSTRAINT_SIGMA_RAD_S = math.radians(1.0)
 ALPHA_CONSTRAINT_SIGMA_RAD = 0.1 * CONSTRAINT_SIGMA_RAD_S
+# The torque offset b_τ (the sensors' tare and drift) stays within this many of its stationary σ.
+# Unbounded, a filter that the network pulls away from the ratio's angle puts the whole disagreement
+# in b_τ (0.5 in ratio units, 7σ, out of range), which makes a wrong state fit the ratio: the
+# disagreement is hidden from the gate, the fit tests and the linearisation's choice of branch.
+OFFSET_BOUND_SIGMAS = 3.0
+OFFSET_CONSTRAINT_SIGMA = 1e-3  # the bound's pseudo-measurement σ (ratio units)
 MIN_VARIANCE = 1e-12  # a variance floor where the model says "exactly" (a zero share, a fixed gain)
 
 
@@ -210,33 +216,47 @@ class StateSpace:
     def torque_linearisation_angle(self, alpha: np.ndarray, ratio: np.ndarray) -> np.ndarray:
         """Where the filter linearises the ratio (less its offset) for a state at ``alpha`` (rad): at
         ``alpha``, unless every angle in [0, π] that explains the ratio (exactly, or an end of the
-        range to within 3σ of the ratio's error at rest) lies beyond the ratio's fold from it — then
-        at the nearest such angle. Started below the horizontal (φ0 < 0) the ratio rises to 1/cos φ0
-        at α = −φ0 and falls after: a state left on the near side of that fold by a lagging network,
+        range to within 3σ of the ratio's error at rest) lies beyond a fold of the ratio from it —
+        then at the nearest such angle. The folds are the ratio's maximum 1/cos φ0 at α = −φ0 and
+        its minimum at α = π − φ0. Started below the horizontal (φ0 < 0) the ratio rises to the
+        first and falls after: a state left on the near side of that fold by a lagging network,
         linearised where it is, reads a ratio below 1 (the object far past the fold) as α < 0 and is
-        pushed the wrong way. Where angles on both sides explain the ratio, it does not say which
-        side the object is on, and the state's side is kept."""
+        pushed the wrong way. Started above it, the inertial torque of an object swinging back
+        after a fast fall can read near the minimum for a moment, and a state pushed past the
+        second fold reads the ratio's recovery as α rising towards π. Where angles on both sides
+        explain the ratio, it does not say which side the object is on, and the state's side is kept."""
         alpha, phi0 = np.asarray(alpha, dtype=float), self.phi0
         spread = np.arccos(np.clip(ratio * math.cos(phi0), -1.0, 1.0))
-        exact = np.stack([-phi0 - spread, -phi0 + spread])
+        exact = np.stack([-phi0 - spread, -phi0 + spread, 2.0 * math.pi - phi0 - spread])
         ends = np.stack([np.zeros_like(exact[0]), np.full_like(exact[0], math.pi)])
         candidates = np.concatenate([exact, ends])
         solved = np.abs(ratio * math.cos(phi0)) <= 1.0  # a ratio beyond the extremes has no angle
         near_end = np.abs(np.cos(phi0 + ends) / math.cos(phi0) - ratio) <= 3.0 * self.config.torque.sigma_rest
         explains = np.concatenate([solved & (exact >= 0.0) & (exact <= math.pi), near_end])
-        beyond = explains & ((candidates > -phi0) != (alpha > -phi0))
+        beyond = explains & (self._ratio_branch(candidates) != self._ratio_branch(alpha))
         flips = explains.any(axis=0) & ~(explains & ~beyond).any(axis=0)
         nearest = np.argmin(np.where(beyond, np.abs(candidates - alpha), np.inf), axis=0)
         return np.where(flips, np.take_along_axis(candidates, nearest[None], axis=0)[0], alpha)
 
+    def _ratio_branch(self, alpha: np.ndarray) -> np.ndarray:
+        """Which monotone branch of cos(φ0 + α) ``alpha`` (rad) is on: the folds are at φ0 + α = kπ."""
+        return np.floor((np.asarray(alpha) + self.phi0) / math.pi)
+
     def constraints(self, x: np.ndarray) -> Rows:
-        """The soft constraints ω ≥ 0 (row 0: ω = 0) and α ∈ [0, π] (row 1: α at its nearer
-        bound), active where violated."""
+        """The soft constraints ω ≥ 0 (row 0: ω = 0), α ∈ [0, π] (row 1: α at its nearer bound) and,
+        with the torque, |b_τ| ≤ ``OFFSET_BOUND_SIGMAS``·σ (row 2: b_τ at its nearer bound), active
+        where violated."""
         alpha, omega = x[..., 0], x[..., 1]
-        h = np.zeros((*alpha.shape, 2, self.dim))
+        h = np.zeros((*alpha.shape, 3, self.dim))
         h[..., 0, 1] = h[..., 1, 0] = 1.0
         bound = np.where(alpha < 0.5 * math.pi, 0.0, math.pi)
-        residual = np.stack([-omega, bound - alpha], axis=-1)
-        variance = np.broadcast_to(np.array([CONSTRAINT_SIGMA_RAD_S, ALPHA_CONSTRAINT_SIGMA_RAD]) ** 2, residual.shape)
-        active = np.stack([omega < 0.0, (alpha < 0.0) | (alpha > math.pi)], axis=-1)
+        if self.offset is None:
+            offset, limit = np.zeros_like(alpha), np.inf
+        else:
+            h[..., 2, self.offset] = 1.0
+            offset, limit = x[..., self.offset], OFFSET_BOUND_SIGMAS * math.sqrt(self.config.torque.offset_variance)
+        residual = np.stack([-omega, bound - alpha, np.clip(offset, -limit, limit) - offset], axis=-1)
+        variance = np.broadcast_to(np.array([CONSTRAINT_SIGMA_RAD_S, ALPHA_CONSTRAINT_SIGMA_RAD, OFFSET_CONSTRAINT_SIGMA]) ** 2,
+                                   residual.shape)
+        active = np.stack([omega < 0.0, (alpha < 0.0) | (alpha > math.pi), np.abs(offset) > limit], axis=-1)
         return Rows(h, residual, variance, active)

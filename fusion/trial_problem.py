@@ -34,8 +34,8 @@ from fusion.torque import measured_ratios
 @dataclasses.dataclass(frozen=True)
 class ActiveSet:
     """The choices a linearisation makes at a trajectory, which the smoother holds fixed while it
-    iterates: which measurement rows apply (L, 6: the gates, the violated constraints), their
-    variances (L, 6: the torque's R at the state's speed), and the falls-only clip's branch per
+    iterates: which measurement rows apply (L, 7: the gates, the violated constraints), their
+    variances (L, 7: the torque's R at the state's speed), and the falls-only clip's branch per
     step (L, 2: holding α, ω; see :meth:`fusion.state_space.StateSpace.transition_each`)."""
 
     active: np.ndarray
@@ -116,7 +116,7 @@ class TrialProblem:
         return np.diag(1.0 / self.prior_sigma), -(x0 - self.space.initial_mean()) / self.prior_sigma
 
     def measurement_rows(self, x: np.ndarray, start: int, *, gate: bool) -> Rows:
-        """Every measurement row of steps ``start`` … at states x (L, dim), stacked (L, 6, ...)."""
+        """Every measurement row of steps ``start`` … at states x (L, dim), stacked (L, 7, ...)."""
         steps = slice(start, start + len(x))
         network, torque = self.space.network(x, self.z[steps], self.variance[steps]), self.space.torque(x, self.ratio[steps])
         if gate:

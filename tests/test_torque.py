@@ -11,7 +11,7 @@ import pytest
 
 from fusion.data.trial import Protocol
 from fusion.dynamics import PivotModel, grip_force
-from fusion.ekf import PivotEkf
+from fusion.ekf import PivotEkf, PriorFallback
 from fusion.estimate import Estimate
 from fusion.fused import FusionParams
 from fusion.learned import load
@@ -186,3 +186,56 @@ def test_a_state_short_of_the_fold_is_moved_past_it_by_a_ratio_only_the_far_side
     for _ in range(30):  # no network (dropped frames), only the ratio of an object at rest at 60°
         est = ekf.step(None, normal_n=5.0, gripper_cmd=0.0, torque_nmm=100.0 * float(ratio))
     assert est.alpha_deg == pytest.approx(60.0, abs=3.0)
+
+
+@pytest.mark.parametrize(("state_deg", "ratio_at_deg", "expected_deg"), [
+    (175.0, 100.0, 100.0),  # past the minimum at 160° (φ0 = 20°): only the near side's 100° explains it
+    (150.0, 100.0, 150.0),  # on 100°'s own branch: linearised where the state is
+])
+def test_the_ratio_has_a_second_fold_at_its_minimum_when_started_above_the_horizontal(state_deg, ratio_at_deg,
+                                                                                      expected_deg):
+    space = StateSpace(PivotModel(_bundled_params().prior, augmented=True), EkfConfig(torque=FOLD_NOISE),
+                       phi0_rad=-FOLD_PHI0)
+    ratio = math.cos(-FOLD_PHI0 + math.radians(ratio_at_deg)) / math.cos(FOLD_PHI0)
+    at = space.torque_linearisation_angle(np.array(math.radians(state_deg)), np.array(ratio))
+    assert math.degrees(float(at)) == pytest.approx(expected_deg, abs=1e-9)
+
+
+def test_the_torque_offset_is_bounded_at_three_sigma():
+    space = _fold_space()
+    bound = 3.0 * math.sqrt(FOLD_NOISE.offset_variance)
+    for offset, active in ((0.9 * bound, False), (1.5 * bound, True), (-2.0 * bound, True)):
+        x = space.initial_mean()
+        x[space.offset] = offset
+        rows = space.constraints(x)
+        assert bool(rows.active[2]) is active
+        if active:
+            assert x[space.offset] + rows.residual[2] == pytest.approx(math.copysign(bound, offset))
+
+
+def _held_still(ekf: PivotEkf, network: Estimate) -> None:
+    for _ in range(ekf.config.hold_samples):  # the reference: held at α = 0, 100 N·mm
+        ekf.step(network, normal_n=5.0, gripper_cmd=100.0, torque_nmm=100.0)
+
+
+@pytest.mark.parametrize("fallback", [True, False])
+def test_a_ratio_that_keeps_failing_its_fit_test_is_let_in_where_network_and_prior_agree_wrongly(fallback):
+    """Out of range: the object fell to 60° and rests there, but the network still says 0° ± 1°
+    and the prior agrees. Gated against so tight a state, the ratio would be left out for good;
+    its fit test raises P of α to its disagreement, and the filter follows the ratio (with the
+    offset held within its bound, the disagreement cannot hide in b_τ)."""
+    phi0 = math.radians(15.0)
+    params = _bundled_params()
+    params = dataclasses.replace(params, ekf=dataclasses.replace(params.ekf, torque=FOLD_NOISE))
+    ekf = PivotEkf(PivotModel(params.prior, augmented=True), params.ekf, phi0_rad=phi0,
+                   fallback=PriorFallback() if fallback else None)
+    lost = Estimate.from_degrees(alpha_deg=0.0, omega_deg_s=0.0, alpha_std_deg=1.0, omega_std_deg_s=1.0)
+    _held_still(ekf, lost)
+    ratio = math.cos(phi0 + math.radians(60.0)) / math.cos(phi0)
+    for _ in range(60):
+        est = ekf.step(lost, normal_n=5.0, gripper_cmd=0.0, torque_nmm=100.0 * ratio)
+    assert abs(ekf.kf.x[ekf.space.offset, 0]) <= 3.0 * math.sqrt(FOLD_NOISE.offset_variance) + 1e-9
+    if fallback:
+        assert est.alpha_deg == pytest.approx(60.0, abs=10.0)
+    else:
+        assert est.alpha_deg < 10.0
