@@ -90,7 +90,8 @@ class PriorFallback:
     fits. The prior fails where more than half of the last ``window_samples`` frames have ν beyond
     the χ²(m) quantile of ``probability`` (a median: one outlier is the NIS gate's, not this test's),
     and then for the rest of the trial: the object does not change, and a matched filter's
-    innovations look consistent while the prior's error, released, would come back."""
+    innovations look consistent while the prior's error, released, would come back. The same test
+    on the torque ratio's innovations (one frame's spread: its R) tests the state against the ratio."""
 
     window_samples: int = round(FALLBACK_WINDOW_S * SAMPLE_RATE_HZ)
     probability: float = GATE_PROBABILITY

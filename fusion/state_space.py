@@ -213,7 +213,7 @@ class StateSpace:
         residual = np.where(active, ratio, 0.0) - (np.cos(self.phi0 + at) / c + offset) - h[..., 0, 0] * (alpha - at)
         return Rows(h, residual[..., None], self.config.torque.white_variance(omega)[..., None], active[..., None])
 
-    def torque_linearisation_angle(self, alpha: np.ndarray, ratio: np.ndarray) -> np.ndarray:
+    def torque_linearisation_angle(self, alpha: float, ratio: float) -> float:
         """Where the filter linearises the ratio (less its offset) for a state at ``alpha`` (rad): at
         ``alpha``, unless every angle in [0, π] that explains the ratio (exactly, or an end of the
         range to within 3σ of the ratio's error at rest) lies beyond a fold of the ratio from it —
@@ -225,22 +225,21 @@ class StateSpace:
         after a fast fall can read near the minimum for a moment, and a state pushed past the
         second fold reads the ratio's recovery as α rising towards π. Where angles on both sides
         explain the ratio, it does not say which side the object is on, and the state's side is kept."""
-        alpha, phi0 = np.asarray(alpha, dtype=float), self.phi0
-        spread = np.arccos(np.clip(ratio * math.cos(phi0), -1.0, 1.0))
-        exact = np.stack([-phi0 - spread, -phi0 + spread, 2.0 * math.pi - phi0 - spread])
-        ends = np.stack([np.zeros_like(exact[0]), np.full_like(exact[0], math.pi)])
-        candidates = np.concatenate([exact, ends])
-        solved = np.abs(ratio * math.cos(phi0)) <= 1.0  # a ratio beyond the extremes has no angle
-        near_end = np.abs(np.cos(phi0 + ends) / math.cos(phi0) - ratio) <= 3.0 * self.config.torque.sigma_rest
-        explains = np.concatenate([solved & (exact >= 0.0) & (exact <= math.pi), near_end])
-        beyond = explains & (self._ratio_branch(candidates) != self._ratio_branch(alpha))
-        flips = explains.any(axis=0) & ~(explains & ~beyond).any(axis=0)
-        nearest = np.argmin(np.where(beyond, np.abs(candidates - alpha), np.inf), axis=0)
-        return np.where(flips, np.take_along_axis(candidates, nearest[None], axis=0)[0], alpha)
+        phi0, cos_phi0 = self.phi0, math.cos(self.phi0)
+        explaining = [end for end in (0.0, math.pi)
+                      if abs(math.cos(phi0 + end) / cos_phi0 - ratio) <= 3.0 * self.config.torque.sigma_rest]
+        if abs(ratio * cos_phi0) <= 1.0:  # a ratio beyond the extremes has no angle
+            spread = math.acos(ratio * cos_phi0)
+            explaining += [a for a in (-phi0 - spread, -phi0 + spread, 2.0 * math.pi - phi0 - spread) if 0.0 <= a <= math.pi]
+        branch = self._ratio_branch(alpha)
+        beyond = [a for a in explaining if self._ratio_branch(a) != branch]
+        if not beyond or len(beyond) < len(explaining):
+            return alpha
+        return min(beyond, key=lambda a: abs(a - alpha))
 
-    def _ratio_branch(self, alpha: np.ndarray) -> np.ndarray:
+    def _ratio_branch(self, alpha: float) -> int:
         """Which monotone branch of cos(φ0 + α) ``alpha`` (rad) is on: the folds are at φ0 + α = kπ."""
-        return np.floor((np.asarray(alpha) + self.phi0) / math.pi)
+        return math.floor((alpha + self.phi0) / math.pi)
 
     def constraints(self, x: np.ndarray) -> Rows:
         """The soft constraints ω ≥ 0 (row 0: ω = 0), α ∈ [0, π] (row 1: α at its nearer bound) and,
