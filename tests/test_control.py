@@ -244,6 +244,18 @@ def test_closed_loop_smoke_on_one_object(setup, estimator, policy):
         assert out.forecast is None and "n_forecasts" not in row
 
 
+def test_a_fast_controlled_fall_past_the_fold_is_followed_by_the_fused_estimate(setup):
+    """Traced in the control grid (toothpaste from −30°, φ0 ≈ −16°): the object falls past the ratio's
+    fold to 70–100° while the network lags near 0. The network pulled the state back and the torque
+    offset b_τ took up the ratio's whole disagreement, so α̂ stayed at 0 and the trial timed out
+    (the object at 99°); with b_τ held within its 3σ the ratio is followed and the trial finishes."""
+    _, spec = control_specs(select_objects("toothpaste"), goals=[30.0, 45.0], approaches=[-30.0], seed=0)
+    (out,) = run_pair(setup, [spec], estimator=EstimatorKind.FUSED, policy=PolicyKind.PAPER)
+    trial = out.outcome.trial
+    assert not out.failed, out.reason
+    assert trial.extra["est_alpha_deg"][-1] == pytest.approx(trial.alpha_true_deg[-1], abs=10.0)
+
+
 def test_closed_loop_is_deterministic_and_the_oracle_sees_truth_only_through_the_estimator(setup):
     specs = control_specs(select_objects("pill"), goals=[30.0], approaches=[30.0], seed=2)
     a, b = (run_pair(setup, specs, estimator=EstimatorKind.ORACLE, policy=PolicyKind.PAPER)[0] for _ in range(2))
