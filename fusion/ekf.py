@@ -7,8 +7,9 @@ gated on the normalised innovation squared (NIS); a zero-velocity pseudo-measure
 grip holds the object; the pads' torque ratio, gated on its own NIS and linearised on the ratio's
 branch (:meth:`~fusion.state_space.StateSpace.torque_linearisation_angle`: past a fold of
 cos(φ0 + α) where only that side explains it); then the soft constraints (ω ≥ 0, α in [0, π],
-the torque offset within 3σ) where violated, which move the mean and leave the covariance. The network's errors are strongly
-correlated in time; two treatments, both measured on training trials rather than guessed:
+the torque offset within 3σ) where violated, which move the mean and leave the covariance. The
+network's errors are strongly correlated in time; two treatments, both measured on training trials
+rather than guessed:
 
 * ``Correlation.INFLATION`` (default): R = diag(σ̂²) times the errors' integrated autocorrelation
   (:func:`fusion.noise.measure_inflation`): a frame carries less than a frame's worth of information.

@@ -230,7 +230,8 @@ class StateSpace:
                       if abs(math.cos(phi0 + end) / cos_phi0 - ratio) <= 3.0 * self.config.torque.sigma_rest]
         if abs(ratio * cos_phi0) <= 1.0:  # a ratio beyond the extremes has no angle
             spread = math.acos(ratio * cos_phi0)
-            explaining += [a for a in (-phi0 - spread, -phi0 + spread, 2.0 * math.pi - phi0 - spread) if 0.0 <= a <= math.pi]
+            exact = (-phi0 - spread, -phi0 + spread, 2.0 * math.pi - phi0 - spread)
+            explaining += [a for a in exact if 0.0 <= a <= math.pi]
         branch = self._ratio_branch(alpha)
         beyond = [a for a in explaining if self._ratio_branch(a) != branch]
         if not beyond or len(beyond) < len(explaining):
@@ -255,7 +256,7 @@ class StateSpace:
             h[..., 2, self.offset] = 1.0
             offset, limit = x[..., self.offset], OFFSET_BOUND_SIGMAS * math.sqrt(self.config.torque.offset_variance)
         residual = np.stack([-omega, bound - alpha, np.clip(offset, -limit, limit) - offset], axis=-1)
-        variance = np.broadcast_to(np.array([CONSTRAINT_SIGMA_RAD_S, ALPHA_CONSTRAINT_SIGMA_RAD, OFFSET_CONSTRAINT_SIGMA]) ** 2,
-                                   residual.shape)
+        sigmas = np.array([CONSTRAINT_SIGMA_RAD_S, ALPHA_CONSTRAINT_SIGMA_RAD, OFFSET_CONSTRAINT_SIGMA])
+        variance = np.broadcast_to(sigmas**2, residual.shape)
         active = np.stack([omega < 0.0, (alpha < 0.0) | (alpha > math.pi), np.abs(offset) > limit], axis=-1)
         return Rows(h, residual, variance, active)

@@ -13,7 +13,7 @@ from fusion.data.trial import Protocol
 from fusion.dynamics import PivotModel, grip_force
 from fusion.ekf import PivotEkf, PriorFallback
 from fusion.estimate import Estimate
-from fusion.fused import FusionParams
+from fusion.fused import FusionParams, run_fused
 from fusion.learned import load
 from fusion.learned.checkpoint import default_model_path
 from fusion.noise import fit_ratio_noise
@@ -239,3 +239,26 @@ def test_a_ratio_that_keeps_failing_its_fit_test_is_let_in_where_network_and_pri
         assert est.alpha_deg == pytest.approx(60.0, abs=10.0)
     else:
         assert est.alpha_deg < 10.0
+
+
+def test_out_of_range_the_fused_estimate_follows_the_ratio_where_the_network_is_lost():
+    """Freshly drawn heavy, long objects (``OUT_OF_RANGE``, a seed no benchmark uses): most fall
+    60–120° in half a second while the network's α̂ barely moves. The EKF, which reads the fall
+    from the torque ratio, is not worse than the network in DR or SS on any of them (the issue's
+    per-object rule; the EKF before the ratio's fit test and the offset's bound was 1.003× on one),
+    and pooled well below it in the steady state."""
+    from fusion.learned.evaluate import score
+    from fusion.learned.sensor import predict
+    from fusion.studies.out_of_range import draw_objects, simulate
+
+    seqs, _ = simulate(draw_objects(n=3, seed=11), trials_per_object=2, seed=11, progress=False)
+    network, _ = load(default_model_path())
+    nets = [predict(network, s) for s in seqs]
+    fused = [run_fused(_bundled_params(), s, p) for s, p in zip(seqs, nets)]
+    net_rows, ekf_rows = ({r["object"]: r for r in score(estimates, seqs, estimator=name, split="out-of-range")}
+                          for name, estimates in (("lstm", nets), ("ekf", fused)))
+    assert len(net_rows) == 4 and net_rows["all"]["alpha_mae_deg_SS"] > 30.0  # three objects; the network is lost
+    for obj, net_row in net_rows.items():
+        for section in ("DR", "SS"):
+            assert ekf_rows[obj][f"alpha_mae_deg_{section}"] <= net_row[f"alpha_mae_deg_{section}"], (obj, section)
+    assert ekf_rows["all"]["alpha_mae_deg_SS"] < 0.6 * net_rows["all"]["alpha_mae_deg_SS"]
