@@ -93,6 +93,8 @@ class StateSpace:
         self.bias = config.correlation is Correlation.BIAS
         rho = list(config.bias_rho) if self.bias else []
         self.offset = None if config.torque is None else model.n + len(rho)  # index of b_τ
+        self.offset_limit = (math.inf if config.torque is None  # the bound on |b_τ| (ratio units)
+                             else OFFSET_BOUND_SIGMAS * math.sqrt(config.torque.offset_variance))
         if config.torque is not None:
             rho.append(config.torque.rho)
         self.rho = np.asarray(rho, dtype=float)
@@ -250,11 +252,9 @@ class StateSpace:
         h = np.zeros((*alpha.shape, 3, self.dim))
         h[..., 0, 1] = h[..., 1, 0] = 1.0
         bound = np.where(alpha < 0.5 * math.pi, 0.0, math.pi)
-        if self.offset is None:
-            offset, limit = np.zeros_like(alpha), np.inf
-        else:
+        offset, limit = (np.zeros_like(alpha) if self.offset is None else x[..., self.offset]), self.offset_limit
+        if self.offset is not None:
             h[..., 2, self.offset] = 1.0
-            offset, limit = x[..., self.offset], OFFSET_BOUND_SIGMAS * math.sqrt(self.config.torque.offset_variance)
         residual = np.stack([-omega, bound - alpha, np.clip(offset, -limit, limit) - offset], axis=-1)
         sigmas = np.array([CONSTRAINT_SIGMA_RAD_S, ALPHA_CONSTRAINT_SIGMA_RAD, OFFSET_CONSTRAINT_SIGMA])
         variance = np.broadcast_to(sigmas**2, residual.shape)

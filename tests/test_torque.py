@@ -145,6 +145,11 @@ def _fold_space() -> StateSpace:
                       phi0_rad=FOLD_PHI0)
 
 
+def _held_still(ekf: PivotEkf, network: Estimate) -> None:
+    for _ in range(ekf.config.hold_samples):  # the reference: held at α = 0, 100 N·mm
+        ekf.step(network, normal_n=5.0, gripper_cmd=100.0, torque_nmm=100.0)
+
+
 @pytest.mark.parametrize(("state_deg", "ratio_at_deg", "expected_deg"), [
     (0.0, 60.0, 60.0),  # only the far side explains a ratio below 1 (cos(40°)/cos(20°)): linearise there
     (0.0, 10.0, 0.0),  # 10° and 30° both explain it: which side is not known, the state's is kept
@@ -179,9 +184,7 @@ def test_a_state_short_of_the_fold_is_moved_past_it_by_a_ratio_only_the_far_side
     params = _bundled_params()
     params = dataclasses.replace(params, ekf=dataclasses.replace(params.ekf, torque=FOLD_NOISE))
     ekf = PivotEkf(PivotModel(params.prior, augmented=True), params.ekf, phi0_rad=FOLD_PHI0, fallback=None)
-    still = Estimate.from_degrees(alpha_deg=0.0, omega_deg_s=0.0, alpha_std_deg=1.0, omega_std_deg_s=1.0)
-    for _ in range(params.ekf.hold_samples):  # the reference: held at α = 0, 100 N·mm
-        ekf.step(still, normal_n=5.0, gripper_cmd=100.0, torque_nmm=100.0)
+    _held_still(ekf, Estimate.from_degrees(alpha_deg=0.0, omega_deg_s=0.0, alpha_std_deg=1.0, omega_std_deg_s=1.0))
     ekf.kf.P[0, 0] = math.radians(30.0) ** 2  # the state is unsure where the object went
     for _ in range(30):  # no network (dropped frames), only the ratio of an object at rest at 60°
         est = ekf.step(None, normal_n=5.0, gripper_cmd=0.0, torque_nmm=100.0 * float(ratio))
@@ -211,11 +214,6 @@ def test_the_torque_offset_is_bounded_at_three_sigma():
         assert bool(rows.active[2]) is active
         if active:
             assert x[space.offset] + rows.residual[2] == pytest.approx(math.copysign(bound, offset))
-
-
-def _held_still(ekf: PivotEkf, network: Estimate) -> None:
-    for _ in range(ekf.config.hold_samples):  # the reference: held at α = 0, 100 N·mm
-        ekf.step(network, normal_n=5.0, gripper_cmd=100.0, torque_nmm=100.0)
 
 
 @pytest.mark.parametrize("fallback", [True, False])
