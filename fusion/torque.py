@@ -3,8 +3,12 @@
 The pads hold the object by friction, so the torque they carry about the grip axis balances its
 gravity torque m·g·r·cos(φ0 + α) — exactly while they hold it still, and nearly while it slides
 slowly (then the difference is the inertial term I·ω̇, small at the slow slides of a controlled
-pivot). Against the torque carried while held at α = 0 at the trial's start (the reference), the
-ratio
+pivot). At the fast falls of a loosened grip it is not small (the ratio is off by 0.3–0.5 at
+300–400 °/s), and when the slip ends the pillars keep its shear for seconds (the simulator relaxes
+it over 2 s): the noise model below has neither — its σ₁·ω makes the ratio weak while the object
+is fast, not after it has stopped (``tests/test_torque.py`` measures both).
+
+Against the torque carried while held at α = 0 at the trial's start (the reference), the ratio
 
     τ/τ_ref = cos(φ0 + α)/cos(φ0)
 

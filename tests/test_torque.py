@@ -59,6 +59,36 @@ def test_measured_ratio_follows_the_gravity_torque_of_the_simulated_pivot(angle_
             assert error < 0.02
 
 
+@pytest.mark.parametrize("seed", [2, 3])
+def test_in_a_fast_fall_the_pads_carry_the_friction_torque_and_keep_its_shear_after_the_stop(seed):
+    """What the filter's torque model leaves out (measured here, not yet modelled): in a fast fall
+    the pads carry the friction torque, m·g·r·cos(φ0 + α) − I·ω̇, so the ratio reads
+    (cos(φ0 + α) − ω̇/κ)/cos φ0 (κ = m·g·r/I, Newton's law about the grip axis) — off the gravity
+    torque's ratio by 0.3–0.4 at these 300–400 °/s falls, which no white noise explains. When the
+    slip ends the pillars keep the last slip's shear, which relaxes over the simulator's
+    ``residue_relax_s`` (2 s): for seconds after the stop the ratio reads the wrong angle."""
+    from fusion.data.timing import DT_S
+    from fusion.sim.objects import ObjectSpec
+
+    spec = TrialSpec(obj=select_objects("toothpaste")[0], protocol=Protocol.ROTATE_TO_STOP, approach_deg=30.0,
+                     perturb_deg=0.0, taped=False, seed=seed)
+    trial = simulate_trial(spec).trial
+    obj, phi0 = ObjectSpec.from_dict(trial.meta.object), math.radians(trial.meta.phi0_deg)
+    kappa = obj.gravity_torque_max_nm / obj.inertia_kg_m2
+    alpha, omega = np.radians(trial.alpha_true_deg), np.radians(trial.omega_true_deg_s)
+    ratio = measured_ratios(trial.tactile, phi0, REFERENCE)
+    gravity = np.cos(phi0 + alpha) / math.cos(phi0)
+    inertial = gravity - np.gradient(omega, DT_S) / (kappa * math.cos(phi0))
+    sliding = (omega > 0.5) & np.isfinite(ratio)
+    assert trial.omega_true_deg_s.max() > 250.0  # a fast fall
+    gravity_error, inertial_error = (float(np.median(np.abs(ratio - m)[sliding])) for m in (gravity, inertial))
+    assert gravity_error > 0.25 and inertial_error < 0.2 * gravity_error
+    after = (ratio - gravity)[np.flatnonzero(sliding)[-1] + 2:][:round(1.0 / DT_S)]  # the second after the stop
+    assert abs(after[0]) > 0.25 and np.all(after * after[0] > 0)  # a residue of one sign ...
+    relax_s = -1.0 / np.polyfit(np.arange(len(after)) * DT_S, np.log(np.abs(after)), 1)[0]
+    assert 1.5 < relax_s < 3.0  # ... relaxing at the simulator's 2 s
+
+
 def test_reference_refuses_what_it_cannot_divide_by():
     assert math.isnan(TorqueReference(math.radians(85.0), 2).ratio(10.0))  # nearly vertical: no reference
     tiny = TorqueReference(0.0, 2)
