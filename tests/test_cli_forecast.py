@@ -1,5 +1,5 @@
-"""``pivot calibrate-forecast`` and ``pivot bench risk`` end to end on a few closed-loop trials:
-the file written, read back by the controller, and the rows each command promises."""
+"""``pivot calibrate-forecast``, ``pivot bench risk`` and ``pivot bench brake`` end to end on a few
+closed-loop trials: the file written, read back by the controller, and the rows each command promises."""
 
 from __future__ import annotations
 
@@ -31,6 +31,19 @@ def test_calibrate_forecast_then_bench_risk_with_it(tmp_path, capsys):
     assert [r["overshoot_risk"] for r in result["rows"]] == [0.3, 0.5]
     assert all(0 <= r["overshoot"] <= 1 and r["n_trials"] == 9 for r in result["rows"])
     assert (tmp_path / "risk.png").stat().st_size > 0
+
+
+def test_bench_brake_runs_never_and_each_speed_on_the_same_trials(tmp_path, capsys):
+    bench = tmp_path / "brake.json"
+    assert main(["bench", "brake", "--objects", "spray1", "--estimator", "oracle", "--brake-above", "15",
+                 "--json", str(bench), "--no-progress"]) == 0
+    rows = [r for r in json.loads(bench.read_text())["rows"] if r["object"] == "all"]
+    assert [r["brake_above_deg_s"] for r in rows] == [None, 15.0] and all(r["n_trials"] == 9 for r in rows)
+    never, braked = rows
+    assert never["brakes_mean"] == 0 and never["te_vs_unbraked"] == 1.0
+    assert braked["brakes_mean"] > 0 and braked["te_vs_unbraked"] == pytest.approx(braked["te_deg_mean"] / never["te_deg_mean"])
+    assert main(["bench", "brake", "--brake-above", "15,-3"]) == 2
+    assert "speeds above 0 °/s or 'never'" in capsys.readouterr().err
 
 
 def test_calibrate_forecast_refuses_what_it_cannot_do(tmp_path, capsys):

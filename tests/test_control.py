@@ -165,6 +165,34 @@ def test_a_creep_is_taken_only_when_it_keeps_to_the_risk(risk):
     assert confident.finished
 
 
+def test_a_brake_goes_out_once_per_dead_time_and_only_while_the_close_is_further_away():
+    """At 30 °/s (above ``brake_above_deg_s``) from 0° towards a 60° goal: a brake on the first
+    frame, none while it is on its way (a dead time), the next a dead time later, and none once a
+    close a dead time from now would rest at the goal (the forecast's closed form plus ω·T); the
+    close itself comes on the same frame as without braking. Never without ``brake_above_deg_s``."""
+    goal, omega = 60.0, 30.0
+    travel = math.degrees(_ramp_rest(0.0, math.radians(omega))[0])
+    actions = {}
+    for brake in (None, 25.0):
+        params = RiskAwareParams(brake_above_deg_s=brake)
+        c = RiskAwareController(goal_deg=goal, start_s=0.0, params=params,
+                                predictor=RestPredictor(RAMP_ONLY, PIPELINE, phi0_rad=0.0, still_deg_s=params.still_deg_s))
+        actions[brake] = []
+        for k, a in enumerate(np.arange(0.0, goal, omega / 60.0)):
+            actions[brake].append(c.decide(t_s=k / 60.0, estimate=_estimate(a, omega, sd_alpha_deg=0.2, sd_omega_deg_s=1.0),
+                                           normal_n=0.0))
+            if actions[brake][-1] is GripAction.CLOSE:
+                break
+    assert GripAction.BRAKE not in actions[None]
+    braked = actions[25.0]
+    assert braked.index(GripAction.CLOSE) == actions[None].index(GripAction.CLOSE)
+    frames = [k for k, a in enumerate(braked) if a is GripAction.BRAKE]
+    dead_frames = PIPELINE.dead_time_s * 60.0
+    assert frames[0] == 0 and all(dead_frames <= b - a < dead_frames + 1 for a, b in zip(frames, frames[1:]))
+    last_allowed = (goal - travel - omega * PIPELINE.dead_time_s) / (omega / 60.0)  # the frame after which none may go
+    assert frames[-1] < last_allowed <= frames[-1] + dead_frames + 1
+
+
 def test_close_pipeline_measured_from_the_simulated_servo():
     """Measured from Angle-Goal trials: the dead time no shorter than the rig's close path and the
     servo's reaction (the numbers the simulator was built with) and spread as its jitter, the rise
@@ -360,6 +388,63 @@ def test_a_close_with_the_jaws_already_closed_is_the_close_command_and_the_slide
     assert out.outcome.trial.gripper_cmd.min() == MAX_COUNT  # the jaws never opened
     assert events["close_cmd_s"] == pytest.approx(events["loosen_s"] + DT_S, abs=1e-6)  # the first control frame
     assert out.failed and "slid" in out.reason and "during the hold with the jaws fully closed" in out.reason
+
+
+class _BrakeOnce(Policy):
+    """Opens a count every 0.75 s until the object slides (oracle ω > 5 °/s), brakes once 0.3 s into
+    the slide (``brake``; else holds), and closes 2.5 s into it."""
+
+    brake = True
+
+    def __init__(self) -> None:
+        self.slid_s: float | None = None
+        self.opened_s = -math.inf
+        self.braked_s: float | None = None
+
+    def decide(self, *, t_s: float, estimate: Estimate, normal_n: float) -> GripAction:
+        if self.finished:
+            return GripAction.HOLD
+        if self.slid_s is None and estimate.omega_deg_s > 5.0:
+            self.slid_s = t_s
+        if self.slid_s is None:
+            if t_s - self.opened_s > 0.75:
+                self.opened_s = t_s
+                return GripAction.OPEN_ONE
+            return GripAction.HOLD
+        if self.brake and self.braked_s is None and t_s >= self.slid_s + 0.3:
+            self.braked_s = t_s
+            return GripAction.BRAKE
+        if t_s >= self.slid_s + 2.5:
+            self.finished = True
+            return GripAction.CLOSE
+        return GripAction.HOLD
+
+
+class _HoldOn(_BrakeOnce):
+    brake = False
+
+
+def test_a_brake_slows_a_scripted_slide_a_dead_time_later():
+    """The same slide (spray1, the same seed) braked 0.3 s in and not: the brake goes out as one
+    count tighter, the two slides are the same until the close path has passed it to the servo
+    (≈ 0.8 s: the command latency and the rig's close path), and then the braked one is slower (the
+    count's grip force brakes it; in the training objects' slides by 5–10 °/s, here to a stop) and
+    comes to rest short of the other."""
+    (spec,) = control_specs(select_objects("spray1"), goals=[90.0], approaches=[0.0], seed=7)
+    runs = {}
+    for policy in (_BrakeOnce, _HoldOn):
+        policies = []
+        out = simulate_closed_loop(spec, lambda phi0, goal, start, p=policy: ControlLoop(OracleEstimator(None),
+                                                                                        policies.append(p()) or policies[-1]))
+        runs[policy] = (out.outcome.trial, policies[0])
+    (braked, brake), (free, _) = runs[_BrakeOnce], runs[_HoldOn]
+    k = int(np.searchsorted(braked.t_s, brake.braked_s))
+    assert braked.gripper_cmd[k + 1] == braked.gripper_cmd[k] + 1  # one count tighter, from the next frame
+    same, later = slice(k, k + 30), slice(k + 60, k + 78)  # the brake's first 0.5 s; 1.0–1.3 s after it
+    np.testing.assert_allclose(braked.omega_true_deg_s[same], free.omega_true_deg_s[same])
+    slowed = free.omega_true_deg_s[later].mean() - braked.omega_true_deg_s[later].mean()
+    assert slowed > 3.0  # slower (this one to a stop: a count's force is the difference here)
+    assert braked.alpha_true_deg[-1] < free.alpha_true_deg[-1] - 2.0
 
 
 def test_a_policy_that_finishes_without_closing_is_refused():

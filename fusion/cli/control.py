@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 from fusion.cli._args import (
@@ -78,7 +79,9 @@ def _setup(args: argparse.Namespace):
     mlp, _ = load(args.mlp_model or default_mlp_path())
     params = FusionParams.from_checkpoint(info) if info.fusion is not None else None
     pipeline = ClosePipeline.load(args.close_pipeline or default_pipeline_path())
-    risk = RiskAwareParams() if args.overshoot_risk is None else RiskAwareParams(overshoot_risk=args.overshoot_risk)
+    risk = RiskAwareParams(brake_above_deg_s=args.brake_above)
+    if args.overshoot_risk is not None:
+        risk = dataclasses.replace(risk, overshoot_risk=args.overshoot_risk)
     forecasts = None if args.gaussian_forecast else ForecastCalibration.load(
         args.forecast_calibration or default_forecast_calibration_path())
     return ControlSetup(network=network, params=params, mlp=mlp, pipeline=pipeline, risk=risk,
@@ -284,8 +287,9 @@ def _unseen_objects(info, path) -> list[str]:
     return list(names)
 
 
-def _add_models(p: argparse.ArgumentParser, *, stop: bool = True) -> None:
-    """The loops' ingredients (``_setup``'s), and with ``stop`` how the risk-aware policy stops."""
+def _add_models(p: argparse.ArgumentParser, *, stop: bool = True, brake: bool = True) -> None:
+    """The loops' ingredients (``_setup``'s), and with ``stop`` how the risk-aware policy stops
+    (with ``brake``, whether it brakes: ``--brake-above``)."""
     p.add_argument("--model", type=Path, help="recurrent network with fusion parameters (default: the bundled model)")
     p.add_argument("--mlp-model", type=Path, help="window MLP for --estimator mlp (default: the bundled one)")
     p.add_argument("--close-pipeline", type=Path,
@@ -293,7 +297,7 @@ def _add_models(p: argparse.ArgumentParser, *, stop: bool = True) -> None:
     p.add_argument("--seed", type=seed, default=0, help="same seed, same trials (default: 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     if not stop:
-        p.set_defaults(overshoot_risk=None, forecast_calibration=None, gaussian_forecast=False)
+        p.set_defaults(overshoot_risk=None, forecast_calibration=None, gaussian_forecast=False, brake_above=None)
         return
     p.add_argument("--overshoot-risk", type=_probability,
                    help="risk-aware: the chance of coming to rest beyond goal + ε it accepts (default 0.5: "
@@ -303,6 +307,10 @@ def _add_models(p: argparse.ArgumentParser, *, stop: bool = True) -> None:
                         "fitted for the bundled models in the simulator)")
     p.add_argument("--gaussian-forecast", action="store_true",
                    help="risk-aware: stop on the uncalibrated Gaussian rest forecast instead")
+    if brake:
+        p.add_argument("--brake-above", type=float, metavar="DEG_S",
+                       help="risk-aware: re-close by one count to slow a slide faster than this, while the close "
+                            "is more than a dead time away (default: never; what it does: `pivot bench brake`)")
 
 
 def add_parsers(sub) -> None:

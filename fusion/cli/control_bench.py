@@ -149,6 +149,45 @@ def cmd_bench_risk(args: argparse.Namespace) -> int:
     return 0
 
 
+def _thresholds(text: str) -> list[float | None]:
+    """``--brake-above``: speeds (°/s, > 0) or ``never``, comma-separated; ``never`` first for the ratios."""
+    values = [None if v.strip() == "never" else float(v) for v in text.split(",")]
+    if any(v is not None and not v > 0 for v in values):
+        raise ValueError(f"--brake-above: speeds above 0 °/s or 'never', got {text!r}")
+    return [None] + [v for v in values if v is not None]
+
+
+def cmd_bench_brake(args: argparse.Namespace) -> int:
+    from fusion.cli.control import _choices, _setup, _unseen_objects
+    from fusion.control.estimators import EstimatorKind
+    from fusion.sim.objects import select_objects
+    from fusion.studies.control import APPROACHES_DEG, GOALS_DEG, brake_sweep, control_specs
+
+    thresholds = _thresholds(args.brake_speeds)
+    setup, info, path = _setup(args)
+    names = args.objects.split(",") if args.objects else _unseen_objects(info, path)
+    specs = control_specs(select_objects(",".join(names)), goals=GOALS_DEG, approaches=APPROACHES_DEG,
+                          repeats=args.repeats, seed=args.seed)
+    print(f"risk-aware, braking above each speed (°/s) and never, {len(specs)} trials each on "
+          f"{_scored_objects(args, names)}")
+    start = time.perf_counter()
+    rows = brake_sweep(setup, specs, thresholds=thresholds, estimators=_choices(EstimatorKind, args.estimator),
+                       backend=backend(args),
+                       progress=lambda s, desc, n: bars(s, desc, enabled=not args.no_progress, total=n))
+    for r in rows:
+        r["brake_above"] = "never" if r["brake_above_deg_s"] is None else r["brake_above_deg_s"]
+    columns = ["estimator", "brake_above", "n_trials", "te_deg_mean", "te_deg_std", "te_vs_unbraked", "fr",
+               "overshoot", "brakes_mean", "creeps_mean"]
+    print(format_table([r for r in rows if r["object"] == "all"], columns))
+    print()
+    print(format_table([r for r in rows if r["object"] != "all"], ["object", *columns]))
+    print(f"{time.perf_counter() - start:.0f} s")
+    if args.json:
+        write_results(args.json, "bench_brake", {"model": str(path), "objects": names, "repeats": args.repeats,
+                                                 "seed": args.seed}, rows)
+    return 0
+
+
 def _scored_objects(args: argparse.Namespace, names: list[str]) -> str:
     """The benchmark's objects for its header: only the default set is known to be unseen."""
     where = "the objects asked for" if args.objects else "objects the model never saw"
@@ -202,8 +241,18 @@ def add_parsers(sub, bench) -> None:
     _add_unseen_grid(p, plot="TE, FR and overshoot against the risk asked for")
     p.set_defaults(func=cmd_bench_risk)
 
+    p = bench.add_parser("brake", help="what braking a slide does to the risk-aware controller's TE and FR",
+                         description="The risk-aware controller on the paper's control grid of the objects the model "
+                                     "never saw, re-closing by one count while the object slides faster than each "
+                                     "--brake-above speed (and never, for the ratio), on the same trials.")
+    p.add_argument("--estimator", default="oracle,fused", help="estimators, comma-separated (default oracle,fused)")
+    p.add_argument("--brake-above", dest="brake_speeds", default="10,15,20,30",
+                   help="speeds to brake above, °/s, comma-separated (default 10,15,20,30; never is always run)")
+    _add_unseen_grid(p, plot=None, brake=False)
+    p.set_defaults(func=cmd_bench_brake, brake_above=None)  # each run's own, from --brake-above
 
-def _add_unseen_grid(p: argparse.ArgumentParser, *, plot: str) -> None:
+
+def _add_unseen_grid(p: argparse.ArgumentParser, *, plot: str | None, brake: bool = True) -> None:
     """The options of a benchmark on the control grid of the objects the model never saw."""
     from fusion.cli.control import _add_models
 
@@ -211,6 +260,7 @@ def _add_unseen_grid(p: argparse.ArgumentParser, *, plot: str) -> None:
     p.add_argument("--objects", type=object_names,
                    help="comma-separated objects (default: those the model was trained without)")
     p.add_argument("--json", type=output_file, help="write the rows as results JSON ('-' for stdout)")
-    p.add_argument("--plot", type=output_file, help=f"PNG: {plot}")
+    if plot is not None:
+        p.add_argument("--plot", type=output_file, help=f"PNG: {plot}")
     add_backend_args(p, "the trials")
-    _add_models(p)
+    _add_models(p, brake=brake)

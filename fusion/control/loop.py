@@ -40,6 +40,7 @@ class Policy(abc.ABC):
     predicted_rest_deg: float = float("nan")  # where it expects the object to stop, deg
     forecast: RestForecast | None = None  # its predictive distribution of that, where it has one
     creeps: int = 0  # re-openings after a stop
+    brakes: int = 0  # one-count re-closes while sliding
 
     @abc.abstractmethod
     def decide(self, *, t_s: float, estimate: Estimate, normal_n: float) -> GripAction:
@@ -72,7 +73,7 @@ class RiskAwarePolicy(Policy):
 
     def decide(self, *, t_s: float, estimate: Estimate, normal_n: float) -> GripAction:
         action = self.controller.decide(t_s=t_s, estimate=estimate, normal_n=normal_n)
-        self.finished, self.creeps = self.controller.finished, self.controller.creeps
+        self.finished, self.creeps, self.brakes = self.controller.finished, self.controller.creeps, self.controller.brakes
         self.forecast = self.controller.last_forecast
         self.predicted_rest_deg = float("nan") if self.forecast is None else self.forecast.mean_deg
         return action
@@ -145,6 +146,9 @@ class ControlLoop:
                 t_s, *(f"{v:.3g}" for v in (tick.alpha_deg, tick.omega_deg_s, tick.alpha_std_deg, tick.omega_std_deg_s))))
         if action is GripAction.OPEN_ONE:
             self._open_counts = max(gripper_cmd - 1, 0)
+            return self._open_counts
+        if action is GripAction.BRAKE:  # the grip it slides under now: a creep re-opens to it
+            self._open_counts = min(gripper_cmd + 1, MAX_COUNT)
             return self._open_counts
         if action is GripAction.CLOSE:
             return MAX_COUNT

@@ -24,6 +24,7 @@ class GripAction(enum.Enum):
     OPEN_ONE = "open-one"  # one count wider
     CLOSE = "close"  # fully closed
     REOPEN = "reopen"  # back to the last opening command, after a close (creeping on)
+    BRAKE = "brake"  # one count tighter while the object slides: it slows, a close's dead time later
 
 
 @dataclasses.dataclass(frozen=True)

@@ -23,6 +23,12 @@ counts as sliding: until the estimate has once reached ω_min, or moved ``arm_tr
 where control began (a slide slower than ω_min), the rest forecast is the current angle — a
 network's estimate briefly shows motion when the grip changes on an object it never saw, and a
 forecast from that phantom slide would stop the object before it has moved.
+
+Braking (``brake_above_deg_s``, off by default): while the object slides faster than that, re-close
+by one count, which slows it (by 5–10 °/s, or to a stop, at the control grid's 15–25 °/s slides) a dead time
+later — so a brake goes out only while the close is still more than a dead time away (the forecast
+at the median, a dead time of travel further on, still short of the goal), one at a time, so the
+close is decided on the braked slide and its measured grip force.
 """
 
 from __future__ import annotations
@@ -56,6 +62,7 @@ class RiskAwareParams:
     max_creeps: int = 1
     still_deg_s: float = 5.0  # estimated slower than this, the object is held: a close cannot move it
     arm_travel_deg: float = 3.0  # a slide slower than ω_min counts once the estimate has moved this far
+    brake_above_deg_s: float | None = None  # brake a slide faster than this (None: never)
 
 
 class _Phase(enum.Enum):
@@ -74,12 +81,14 @@ class RiskAwareController:
         self._closed_s = start_s
         self._still_since: float | None = None
         self.creeps = 0
+        self.brakes = 0
         self.finished = False
         self.last_forecast: RestForecast | None = None
         self._omegas: collections.deque[tuple[float, float]] = collections.deque(maxlen=ACCEL_WINDOW + 1)
         self._slide: list[tuple[float, float]] = []  # the first slide's first frames: (ω̂ deg/s, grip force N)
         self._armed = False
         self._start_deg: float | None = None
+        self._braked_s = -math.inf
 
     def decide(self, *, t_s: float, estimate: Estimate, normal_n: float) -> GripAction:
         p = self.params
@@ -107,6 +116,10 @@ class RiskAwareController:
                 # creep would keep to the risk is asked once the object has settled and α is known).
                 self.finished = self.creeps >= p.max_creeps or not self._short_of_goal(forecast.quantile(0.5))
                 return GripAction.CLOSE
+            if self._brakes(t_s, estimate, forecast):
+                self._braked_s = self._last_open_s = t_s
+                self.brakes += 1
+                return GripAction.BRAKE
             if estimate.omega_deg_s < p.omega_min_deg_s and t_s - self._last_open_s > p.t_wait_s:
                 self._last_open_s = t_s
                 return GripAction.OPEN_ONE
@@ -125,6 +138,14 @@ class RiskAwareController:
             return GripAction.REOPEN
         self.finished = True
         return GripAction.HOLD
+
+    def _brakes(self, t_s: float, estimate: Estimate, forecast: RestForecast) -> bool:
+        """Brake now? Asked to, sliding faster than asked, no brake still on its way, and the close
+        more than a dead time away: a close then would still stop short of the goal."""
+        p, dead_s = self.params, self.predictor.pipeline.dead_time_s
+        return (p.brake_above_deg_s is not None and self._armed and estimate.omega_deg_s > p.brake_above_deg_s
+                and t_s - self._braked_s >= dead_s
+                and forecast.quantile(0.5) + estimate.omega_deg_s * dead_s < self.goal_deg)
 
     def _short_of_goal(self, angle_deg: float) -> bool:
         """Would a rest at ``angle_deg`` leave a gap to the goal worth a creep?"""

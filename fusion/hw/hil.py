@@ -148,6 +148,7 @@ def run_hil_trial(spec: TrialSpec, make_loop: LoopFactory, *, config: SimConfig 
     outcome = world.finish(reason, extra=tick_series(loop.ticks, index))
     closed_loop = ClosedLoopOutcome(outcome=outcome, rest_deg=float(outcome.trial.alpha_true_deg[-1]),
                                     goal_deg=spec.goal_deg, failed=bool(reason), reason=reason, creeps=loop.policy.creeps,
+                                    brakes=loop.policy.brakes,
                                     tick_s=result.tick_s, missed_ticks=result.missed_ticks,
                                     stopped_by=None if result.stopped_by is None else result.stopped_by.value,
                                     forecast=loop.close_forecast)

@@ -41,6 +41,7 @@ class ClosedLoopOutcome:
     failed: bool
     reason: str
     creeps: int
+    brakes: int  # the policy's one-count re-closes while the object slid
     tick_s: tuple[float, ...] = ()  # the controller's time per frame (estimate + decision; on the HIL path the whole tick), s
     missed_ticks: int = 0  # ticks whose deadline passed (the HIL path's real-time loop)
     stopped_by: str | None = None  # the watchdog that ended the trial (the HIL path's rig loop): a fault, not a miss
@@ -145,4 +146,5 @@ def simulate_closed_loop(spec: TrialSpec, make_loop: LoopFactory, config: SimCon
     outcome = _finish(episode, reason, extra=extra)
     return ClosedLoopOutcome(outcome=outcome, rest_deg=float(outcome.trial.alpha_true_deg[-1]), goal_deg=spec.goal_deg,
                              failed=bool(reason), reason=reason, creeps=episode.loop.policy.creeps,
+                             brakes=episode.loop.policy.brakes,
                              tick_s=tuple(episode.loop.tick_s), forecast=episode.loop.close_forecast)

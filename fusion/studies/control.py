@@ -141,7 +141,7 @@ def _forecast_scores(outcomes: Sequence[ClosedLoopOutcome]) -> dict[str, float]:
 
 def score(outcomes: Sequence[ClosedLoopOutcome], *, estimator: str, policy: str) -> list[dict[str, Any]]:
     """Rows {estimator, policy, object, goal_deg, n_trials, te_deg_mean, te_deg_std, fr, overshoot,
-    creeps_mean}: all trials, then per object (goal_deg ``all``). TE over the trials that did not
+    creeps_mean, brakes_mean}: all trials, then per object (goal_deg ``all``). TE over the trials that did not
     fail, as the paper reports it; ``overshoot``: the share of those that came to rest beyond
     goal + ε. The ``all`` row adds the controller's per-frame time (estimate + decision, p50/p99 ms)
     and, for a policy that forecasts the rest, that forecast scored at the close frame
@@ -159,7 +159,8 @@ def score(outcomes: Sequence[ClosedLoopOutcome], *, estimator: str, policy: str)
                      "te_deg_std": float(te.std()) if len(te) else float("nan"),
                      "fr": float(np.mean([o.failed for o in group])),
                      "overshoot": float(np.mean([o.overshot for o in kept])) if kept else float("nan"),
-                     "creeps_mean": float(np.mean([o.creeps for o in group]))})
+                     "creeps_mean": float(np.mean([o.creeps for o in group])),
+                     "brakes_mean": float(np.mean([o.brakes for o in group]))})
     rows[0].update(_forecast_scores(outcomes))
     ticks_ms = 1000.0 * np.concatenate([o.tick_s for o in outcomes])
     if len(ticks_ms):
@@ -177,3 +178,24 @@ def with_paper(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
             "paper_te_deg": "-", "paper_fr": "-"}
         out.append({**row, **extra})
     return out
+
+
+def brake_sweep(setup: ControlSetup, specs: Sequence[TrialSpec], *, thresholds: Sequence[float | None],
+                estimators: Sequence[EstimatorKind], backend: Backend = Backend(),
+                progress: Callable[[Iterable, str, int], Iterable] = lambda s, _d, _n: s) -> list[dict[str, Any]]:
+    """The risk-aware controller braking slides faster than each threshold (°/s; None: never) on the
+    same trials, per estimator: :func:`score`'s rows (all, then per object) with ``brake_above_deg_s``
+    (None for never) and ``te_vs_unbraked`` (TE over the unbraked controller's, same estimator and
+    object; the first threshold should be None) added."""
+    rows = []
+    for estimator, threshold in itertools.product(estimators, thresholds):
+        run_setup = dataclasses.replace(setup, risk=dataclasses.replace(setup.risk, brake_above_deg_s=threshold))
+        name = f"{estimator.value}, brake {'never' if threshold is None else f'> {threshold:g} °/s'}"
+        runs = run_pair(run_setup, specs, estimator=estimator, policy=PolicyKind.RISK_AWARE, backend=backend,
+                        progress=lambda s, n=name: progress(s, n, len(specs)))
+        rows += [{"brake_above_deg_s": threshold, **r}
+                 for r in score(runs, estimator=estimator.value, policy=PolicyKind.RISK_AWARE.value)]
+    unbraked = {(r["estimator"], r["object"]): r["te_deg_mean"] for r in rows if r["brake_above_deg_s"] is None}
+    for r in rows:
+        r["te_vs_unbraked"] = r["te_deg_mean"] / unbraked.get((r["estimator"], r["object"]), float("nan"))
+    return rows
