@@ -311,12 +311,12 @@ def test_trials_in_worker_processes_are_the_same_trials_in_the_same_order(setup)
     serial = run_pair(setup, specs, estimator=EstimatorKind.ORACLE, policy=PolicyKind.RISK_AWARE)
     seen = []
     parallel = run_pair(setup, specs, estimator=EstimatorKind.ORACLE, policy=PolicyKind.RISK_AWARE,
-                        backend=Backend(workers=2), on_trial=seen.append)
+                        backend=Backend(workers=2), on_trial=lambda i, out: seen.append((i, out)))
     assert [o.outcome.trial.meta.object_name for o in parallel] == ["pill", "magnet"]
     for a, b in zip(serial, parallel):
         np.testing.assert_array_equal(a.outcome.trial.tactile, b.outcome.trial.tactile)
         assert (a.rest_deg, a.forecast.mean_deg) == (b.rest_deg, b.forecast.mean_deg)
-    assert sorted(o.rest_deg for o in seen) == sorted(o.rest_deg for o in parallel)
+    assert sorted((i, o.rest_deg) for i, o in seen) == [(i, o.rest_deg) for i, o in enumerate(parallel)]
 
 
 def test_pivot_control_cli(tmp_path, capsys):
@@ -333,6 +333,23 @@ def test_pivot_control_cli(tmp_path, capsys):
     assert plot.stat().st_size > 0 and len(list((tmp_path / "trials").glob("*.parquet"))) == 2
     assert main(["control", "--sim", "--goal", "35", "--estimator", "camera"]) == 2
     assert "choose from oracle, lstm, mlp, fused" in capsys.readouterr().err
+
+
+def test_saved_trials_are_numbered_by_their_place_in_the_grid_whatever_order_workers_finish_them(tmp_path):
+    """Goal 60 first, goal 30 second: in two worker processes the shorter pivot to 30° finishes
+    first, and is still file 001 of each pair, as the manifest says."""
+    import json
+
+    folder = tmp_path / "trials"
+    assert main(["control", "--sim", "--object", "toothpaste", "--goal", "60,30", "--estimator", "oracle",
+                 "--policy", "paper", "--workers", "2", "--no-progress", "--save-trials", str(folder)]) == 0
+    from fusion.data.trialfile import read_trial
+
+    goals = [read_trial(folder / f"oracle_paper_{i:03d}.parquet").meta.goal_deg for i in range(2)]
+    assert goals == [60.0, 30.0]
+    entries = json.loads((folder / "manifest.json").read_text())["trials"]
+    assert {e["file"]: e["goal_deg"] for e in entries} == {"oracle_paper_000.parquet": 60.0,
+                                                           "oracle_paper_001.parquet": 30.0}
 
 
 def test_pivot_measure_close_cli(tmp_path):

@@ -91,7 +91,9 @@ def _setup(args: argparse.Namespace):
 class _TrialSaver:
     """``--save-trials``: each closed-loop trial written as it finishes (atomically, as every trial file
     is) and the folder's manifest rewritten after it, so an interrupted run keeps every finished trial
-    as a data set (``complete: false`` in the manifest until the run ends)."""
+    as a data set (``complete: false`` in the manifest until the run ends). Files are numbered by
+    the trial's place in the grid, whatever order worker processes finish them in, so the same
+    number is the same trial in every pair."""
 
     def __init__(self, folder: Path, *, config: dict) -> None:
         from fusion.data.dataset import MANIFEST_NAME
@@ -99,14 +101,13 @@ class _TrialSaver:
         if (folder / MANIFEST_NAME).exists() or any(folder.glob("*.parquet")):
             raise ValueError(f"{folder} already holds trials; choose another --save-trials folder (nothing was "
                              "overwritten)")
-        self.folder, self.config, self.entries, self._done = folder, config, [], {}
+        self.folder, self.config, self.entries = folder, config, []
 
-    def __call__(self, name: str, outcome) -> None:
+    def __call__(self, name: str, index: int, outcome) -> None:
         from fusion.data.dataset import ManifestEntry
         from fusion.data.trialfile import write_trial
 
-        i = self._done[name] = self._done.get(name, -1) + 1
-        file, trial = f"{name.replace('/', '_')}_{i:03d}.parquet", outcome.outcome.trial
+        file, trial = f"{name.replace('/', '_')}_{index:03d}.parquet", outcome.outcome.trial
         write_trial(trial, self.folder / file)
         self.entries.append(ManifestEntry.from_trial(trial, file))
         self._write_manifest(complete=False)
@@ -122,8 +123,8 @@ class _TrialSaver:
 
 
 def _run_pairs(setup, specs, pairs, *, progress: bool, runner=None, on_trial=None, jobs=None):
-    """Every pair on ``specs`` (in ``jobs``, a Backend, if given); ``on_trial(pair name, outcome)`` is
-    called as each trial finishes."""
+    """Every pair on ``specs`` (in ``jobs``, a Backend, if given); ``on_trial(pair name, spec index,
+    outcome)`` is called as each trial finishes."""
     from fusion.sim.closed_loop import simulate_closed_loop
     from fusion.studies.control import run_pair, score
     from fusion.studies.parallel import Backend
@@ -133,7 +134,7 @@ def _run_pairs(setup, specs, pairs, *, progress: bool, runner=None, on_trial=Non
         name = f"{estimator.value}/{policy.value}"
         runs = run_pair(setup, specs, estimator=estimator, policy=policy, runner=runner or simulate_closed_loop,
                         backend=jobs or Backend(),
-                        on_trial=None if on_trial is None else (lambda out, n=name: on_trial(n, out)),
+                        on_trial=None if on_trial is None else (lambda i, out, n=name: on_trial(n, i, out)),
                         progress=lambda s, n=name: bars(s, n, enabled=progress, total=len(specs)))
         outcomes[name] = runs
         rows += score(runs, estimator=estimator.value, policy=policy.value)

@@ -99,9 +99,10 @@ def _one_trial(spec: TrialSpec, *, setup: ControlSetup, estimator: EstimatorKind
 def run_pair(setup: ControlSetup, specs: Sequence[TrialSpec], *, estimator: EstimatorKind, policy: PolicyKind,
              runner: Runner = simulate_closed_loop, progress: Callable[[Iterable], Iterable] = iter,
              backend: Backend = Backend(),
-             on_trial: Callable[[ClosedLoopOutcome], None] | None = None) -> list[ClosedLoopOutcome]:
+             on_trial: Callable[[int, ClosedLoopOutcome], None] | None = None) -> list[ClosedLoopOutcome]:
     """Every spec's trial, in the specs' order; in ``backend``'s processes if it has several (the
-    simulator's closed loop only: the HIL runner is real time). ``on_trial`` sees each as it finishes."""
+    simulator's closed loop only: the HIL runner is real time). ``on_trial`` sees each as it finishes,
+    with its spec's index."""
     specs = list(specs)
     done: dict[int, ClosedLoopOutcome] = {}
     if backend.workers == 1 and backend.ray_address is None:
@@ -114,7 +115,7 @@ def run_pair(setup: ControlSetup, specs: Sequence[TrialSpec], *, estimator: Esti
     for i, out in progress(results):
         done[i] = out
         if on_trial is not None:
-            on_trial(out)
+            on_trial(i, out)
     return [done[i] for i in range(len(specs))]
 
 
