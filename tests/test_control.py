@@ -23,6 +23,7 @@ from fusion.control.risk_aware import RiskAwareController, RiskAwareParams
 from fusion.data.gripper_counts import MAX_COUNT
 from fusion.data.timing import DT_S
 from fusion.data.trial import Protocol
+from fusion.data.trialfile import read_trial
 from fusion.dynamics import PivotModel, PriorParams
 from fusion.estimate import Estimate
 from fusion.sim import SimConfig, sampled_trials, select_objects, simulate_trial
@@ -343,8 +344,6 @@ def test_saved_trials_are_numbered_by_their_place_in_the_grid_whatever_order_wor
     folder = tmp_path / "trials"
     assert main(["control", "--sim", "--object", "toothpaste", "--goal", "60,30", "--estimator", "oracle",
                  "--policy", "paper", "--workers", "2", "--no-progress", "--save-trials", str(folder)]) == 0
-    from fusion.data.trialfile import read_trial
-
     goals = [read_trial(folder / f"oracle_paper_{i:03d}.parquet").meta.goal_deg for i in range(2)]
     assert goals == [60.0, 30.0]
     entries = json.loads((folder / "manifest.json").read_text())["trials"]

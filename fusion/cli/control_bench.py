@@ -66,23 +66,25 @@ def cmd_calibrate_forecast(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_bench_control(args: argparse.Namespace) -> int:
-    from fusion.cli.control import FORECAST_COLUMNS, SUMMARY_COLUMNS, _run_pairs, _setup, _unseen_objects
+def _unseen_grid(args: argparse.Namespace, *, approaches=None):
+    """(setup, model path, object names, specs): the control grid (``approaches``, default the
+    paper's three) on ``--objects`` or the objects the model never saw, ``--repeats`` a cell."""
+    from fusion.cli.control import _setup, _unseen_objects
     from fusion.sim.objects import select_objects
-    from fusion.studies.control import (
-        APPROACHES_DEG,
-        DEFAULT_PAIRS,
-        GOALS_DEG,
-        PAPER_FINE_TUNED_LSTM,
-        control_specs,
-        with_paper,
-    )
+    from fusion.studies.control import APPROACHES_DEG, GOALS_DEG, control_specs
 
     setup, info, path = _setup(args)
     names = args.objects.split(",") if args.objects else _unseen_objects(info, path)
-    approaches = (0.0,) if args.quick else APPROACHES_DEG
-    specs = control_specs(select_objects(",".join(names)), goals=GOALS_DEG, approaches=approaches,
+    specs = control_specs(select_objects(",".join(names)), goals=GOALS_DEG, approaches=approaches or APPROACHES_DEG,
                           repeats=args.repeats, seed=args.seed)
+    return setup, path, names, specs
+
+
+def cmd_bench_control(args: argparse.Namespace) -> int:
+    from fusion.cli.control import FORECAST_COLUMNS, SUMMARY_COLUMNS, _run_pairs
+    from fusion.studies.control import DEFAULT_PAIRS, PAPER_FINE_TUNED_LSTM, with_paper
+
+    setup, path, names, specs = _unseen_grid(args, approaches=(0.0,) if args.quick else None)
     calibrated = sorted(setup.forecasts.maps) if setup.forecasts is not None else []
     print(f"{len(specs)} trials per pair on {_scored_objects(args, names)}, "
           f"{len(DEFAULT_PAIRS)} pairs; risk-aware rest forecast calibrated for: {', '.join(calibrated) or 'none'} "
@@ -118,16 +120,10 @@ def cmd_bench_control(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_risk(args: argparse.Namespace) -> int:
-    from fusion.cli.control import _setup, _unseen_objects
-    from fusion.sim.objects import select_objects
-    from fusion.studies.control import APPROACHES_DEG, GOALS_DEG, control_specs
     from fusion.studies.forecast_calibration import risk_sweep
 
     risks = _risks(args)
-    setup, info, path = _setup(args)
-    names = args.objects.split(",") if args.objects else _unseen_objects(info, path)
-    specs = control_specs(select_objects(",".join(names)), goals=GOALS_DEG, approaches=APPROACHES_DEG,
-                          repeats=args.repeats, seed=args.seed)
+    setup, path, names, specs = _unseen_grid(args)
     forecast = "Gaussian" if setup.forecasts is None or "fused" not in setup.forecasts.maps else "calibrated"
     print(f"fused / risk-aware, {forecast} rest forecast, {len(specs)} trials per risk on "
           f"{_scored_objects(args, names)}")
@@ -158,16 +154,12 @@ def _thresholds(text: str) -> list[float | None]:
 
 
 def cmd_bench_brake(args: argparse.Namespace) -> int:
-    from fusion.cli.control import _choices, _setup, _unseen_objects
+    from fusion.cli.control import _choices
     from fusion.control.estimators import EstimatorKind
-    from fusion.sim.objects import select_objects
-    from fusion.studies.control import APPROACHES_DEG, GOALS_DEG, brake_sweep, control_specs
+    from fusion.studies.control import brake_sweep
 
     thresholds = _thresholds(args.brake_speeds)
-    setup, info, path = _setup(args)
-    names = args.objects.split(",") if args.objects else _unseen_objects(info, path)
-    specs = control_specs(select_objects(",".join(names)), goals=GOALS_DEG, approaches=APPROACHES_DEG,
-                          repeats=args.repeats, seed=args.seed)
+    setup, path, names, specs = _unseen_grid(args)
     print(f"risk-aware, braking above each speed (°/s) and never, {len(specs)} trials each on "
           f"{_scored_objects(args, names)}")
     start = time.perf_counter()

@@ -71,9 +71,20 @@ class RiskAwarePolicy(Policy):
         self.controller = RiskAwareController(goal_deg=goal_deg, start_s=start_s, params=params, calibration=calibration,
                                               predictor=predictor)
 
+    @property
+    def finished(self) -> bool:
+        return self.controller.finished
+
+    @property
+    def creeps(self) -> int:
+        return self.controller.creeps
+
+    @property
+    def brakes(self) -> int:
+        return self.controller.brakes
+
     def decide(self, *, t_s: float, estimate: Estimate, normal_n: float) -> GripAction:
         action = self.controller.decide(t_s=t_s, estimate=estimate, normal_n=normal_n)
-        self.finished, self.creeps, self.brakes = self.controller.finished, self.controller.creeps, self.controller.brakes
         self.forecast = self.controller.last_forecast
         self.predicted_rest_deg = float("nan") if self.forecast is None else self.forecast.mean_deg
         return action

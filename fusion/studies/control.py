@@ -119,6 +119,15 @@ def run_pair(setup: ControlSetup, specs: Sequence[TrialSpec], *, estimator: Esti
     return [done[i] for i in range(len(specs))]
 
 
+def run_risk_aware(setup: ControlSetup, specs: Sequence[TrialSpec], *, estimator: EstimatorKind, backend: Backend,
+                   progress: Callable[[Iterable], Iterable], **changes: Any) -> list[ClosedLoopOutcome]:
+    """:func:`run_pair` of ``estimator`` with the risk-aware policy, its parameters changed by
+    ``changes`` (:class:`~fusion.control.risk_aware.RiskAwareParams` fields): the sweeps' runs."""
+    run_setup = dataclasses.replace(setup, risk=dataclasses.replace(setup.risk, **changes))
+    return run_pair(run_setup, specs, estimator=estimator, policy=PolicyKind.RISK_AWARE, backend=backend,
+                    progress=progress)
+
+
 def _indexed_trial(item: tuple[int, TrialSpec], **shared: Any) -> ClosedLoopOutcome:
     return _one_trial(item[1], **shared)
 
@@ -190,10 +199,9 @@ def brake_sweep(setup: ControlSetup, specs: Sequence[TrialSpec], *, thresholds: 
     object; the first threshold should be None) added."""
     rows = []
     for estimator, threshold in itertools.product(estimators, thresholds):
-        run_setup = dataclasses.replace(setup, risk=dataclasses.replace(setup.risk, brake_above_deg_s=threshold))
         name = f"{estimator.value}, brake {'never' if threshold is None else f'> {threshold:g} °/s'}"
-        runs = run_pair(run_setup, specs, estimator=estimator, policy=PolicyKind.RISK_AWARE, backend=backend,
-                        progress=lambda s, n=name: progress(s, n, len(specs)))
+        runs = run_risk_aware(setup, specs, estimator=estimator, backend=backend, brake_above_deg_s=threshold,
+                              progress=lambda s, n=name: progress(s, n, len(specs)))
         rows += [{"brake_above_deg_s": threshold, **r}
                  for r in score(runs, estimator=estimator.value, policy=PolicyKind.RISK_AWARE.value)]
     unbraked = {(r["estimator"], r["object"]): r["te_deg_mean"] for r in rows if r["brake_above_deg_s"] is None}

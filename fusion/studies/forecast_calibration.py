@@ -29,7 +29,7 @@ from fusion.studies.control import (
     ControlSetup,
     control_specs,
     forecast_pairs,
-    run_pair,
+    run_risk_aware,
     score,
 )
 from fusion.studies.parallel import Backend
@@ -52,11 +52,10 @@ def calibrate_forecasts(setup: ControlSetup, objects: Sequence[ObjectSpec], *, e
         specs = control_specs(objects, goals=GOALS_DEG, approaches=APPROACHES_DEG, repeats=repeats, seed=seed + k)
         for estimator in estimators:
             for risk in risks:
-                run_setup = dataclasses.replace(setup, forecasts=calibration,
-                                                risk=dataclasses.replace(setup.risk, overshoot_risk=risk))
                 name = f"round {k + 1}: {estimator.value} r={risk:g}"
-                runs = run_pair(run_setup, specs, estimator=estimator, policy=PolicyKind.RISK_AWARE, backend=backend,
-                                progress=lambda s, n=name: progress(s, n, len(specs)))
+                runs = run_risk_aware(dataclasses.replace(setup, forecasts=calibration), specs, estimator=estimator,
+                                      backend=backend, overshoot_risk=risk,
+                                      progress=lambda s, n=name: progress(s, n, len(specs)))
                 pairs.setdefault(estimator.value, {}).setdefault(risk, []).extend(forecast_pairs(runs))
                 row = score(runs, estimator=estimator.value, policy=PolicyKind.RISK_AWARE.value)[0]
                 rows.append({"round": k + 1, "overshoot_risk": risk, **row})
@@ -75,9 +74,8 @@ def risk_sweep(setup: ControlSetup, specs: Sequence[TrialSpec], *, risks: Sequen
     per risk (``overshoot_risk`` added), the realised overshoot rate beside the one asked for."""
     rows = []
     for risk in risks:
-        run_setup = dataclasses.replace(setup, risk=dataclasses.replace(setup.risk, overshoot_risk=risk))
-        runs = run_pair(run_setup, specs, estimator=estimator, policy=PolicyKind.RISK_AWARE, backend=backend,
-                        progress=lambda s, n=f"risk {risk:g}": progress(s, n, len(specs)))
+        runs = run_risk_aware(setup, specs, estimator=estimator, backend=backend, overshoot_risk=risk,
+                              progress=lambda s, n=f"risk {risk:g}": progress(s, n, len(specs)))
         rows.append({"overshoot_risk": risk, **score(runs, estimator=estimator.value,
                                                      policy=PolicyKind.RISK_AWARE.value)[0]})
     return rows
