@@ -29,7 +29,12 @@ disagreement, so the filter falls back toward the network, honestly uncertain (`
 a frame whose torque ratio fits the prior does not count against it (then the network is wrong).
 The network and the prior can also be wrong the same way (a heavy object falls fast, the network
 barely moves); then only the torque ratio disagrees, and the same test on its innovations raises
-P of α to that disagreement, so the ratio is let in instead of gated out.
+P of α to that disagreement, so the ratio is let in instead of gated out. What the sources'
+disagreement with the updated state shows beyond their variances is added to the estimate's α
+variance (:class:`~fusion.state_space.DisagreementFloor`, as the smoother adds it): not to the
+filter's own P, whose gains it would change (measured, added to P⁻: NEES in bound 0.931 instead
+of 0.948 on the unseen objects; out of range 42 % instead of 72 %, and 1.56× the network's error
+on the worst object instead of 1.07×).
 Everything in rad / rad/s: the network's estimate in, the fused :class:`~fusion.estimate.Estimate` out.
 """
 
@@ -46,10 +51,8 @@ from scipy.stats import chi2
 from fusion.data.timing import SAMPLE_RATE_HZ
 from fusion.dynamics import PivotModel
 from fusion.estimate import Estimate
-from fusion.state_space import GATE_PROBABILITY, EkfConfig, Rows, StateSpace
+from fusion.state_space import AGREEMENT_WINDOW_S, GATE_PROBABILITY, DisagreementFloor, EkfConfig, Rows, StateSpace
 from fusion.torque import TorqueReference
-
-FALLBACK_WINDOW_S = 0.5  # the prior-fit test's window (s): the IS hold, a third of a typical slide
 
 
 class _PriorEkf(ExtendedKalmanFilter):
@@ -94,7 +97,7 @@ class PriorFallback:
     innovations look consistent while the prior's error, released, would come back. The same test
     on the torque ratio's innovations (one frame's spread: its R) tests the state against the ratio."""
 
-    window_samples: int = round(FALLBACK_WINDOW_S * SAMPLE_RATE_HZ)
+    window_samples: int = round(AGREEMENT_WINDOW_S * SAMPLE_RATE_HZ)
     probability: float = GATE_PROBABILITY
 
 
@@ -149,10 +152,12 @@ class PivotEkf:
         self.kf.P = self.space.initial_covariance()
         self._sigma = None  # the network's last finite σ̂ (rad, rad/s)
         self._hold = GripMonitor(config.hold_samples)
-        self._reference = TorqueReference(phi0_rad, config.hold_samples)
+        self._reference = TorqueReference(phi0_rad, config.hold_samples,
+                                          math.inf if config.torque is None else config.torque.still_tolerance)
         self._first = True
         self._fit = None if fallback is None else PriorFitMonitor(fallback)  # on the network's innovations
         self._torque_fit = None if fallback is None else PriorFitMonitor(fallback)  # on the torque ratio's
+        self._floor = DisagreementFloor()
 
     def step(self, network: Estimate | None, *, normal_n: float, gripper_cmd: float,
              torque_nmm: float = float("nan")) -> Estimate:
@@ -161,7 +166,8 @@ class PivotEkf:
         an α-only network updates α alone); none (``network`` None, a dropped frame) makes it a
         predict-only step. ``torque_nmm``: the pads' torque (:func:`fusion.torque.pad_torque`), for
         the gravity-torque update when configured. Returns the prior's whole state [α, ω(, κ, β)]
-        and its covariance, with the step's NIS (NaN if no update) and the network estimate."""
+        and its covariance (α's with the disagreement floor), with the step's NIS (NaN if no
+        update) and the network estimate."""
         self.kf.u = np.array([normal_n, self.phi0])
         z, var = (np.full(2, np.nan), np.full(2, np.nan)) if network is None else (network.mean[:2], network.cov.diagonal()[:2])
         measured = np.isfinite(z) & np.isfinite(var)
@@ -188,8 +194,9 @@ class PivotEkf:
         self._update_gated(torque, self.space.torque_gates)
         self._constrain()
         n = self.model.n
-        return Estimate(mean=self.kf.x.ravel()[:n].copy(), cov=self.kf.P[:n, :n].copy(), nis=nis, gated=gated,
-                        joint=True, network=network)
+        x, cov = self._x(), self.kf.P[:n, :n].copy()
+        cov[0, 0] += self._floor.add(*self.space.disagreement(x, cov[0, 0], z[0], var[0], np.array(ratio)))
+        return Estimate(mean=x[:n].copy(), cov=cov, nis=nis, gated=gated, joint=True, network=network)
 
     def _x(self) -> np.ndarray:
         return self.kf.x.ravel()

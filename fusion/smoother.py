@@ -11,7 +11,8 @@ the first ungated, then held while Levenberg–Marquardt solves the smooth probl
 starts the held choices can differ and so can the optimum (measured: within 0.2° on toothpaste
 and spray1 trials, costs within 0.1 %; up to 7° on pill and shampoo trials, where a graduated
 start from a rounded clip did not help either). The marginal covariances come from the
-elimination at the solution.
+elimination at the solution, and α's has the sources' disagreement with the solution added, as the
+EKF's has (:class:`~fusion.state_space.DisagreementFloor`, frame by frame along the trial).
 
 The fixed-lag smoother keeps a window of the last ``lag_s`` of states: each new frame joins it,
 one Gauss-Newton iteration relinearises and solves the window, and the oldest state leaves with
@@ -198,7 +199,9 @@ def smooth(params: FusionParams, seq: TrialSequence, net: Estimate,
         warnings.warn(f"the smoother did not converge on trial {seq.name} in {MAX_ITERATIONS} iterations; "
                       "its estimate is the last iterate", RuntimeWarning, stacklevel=2)
     n = problem.space.model.n
-    return Estimate(mean=solution.mean[:, :n], cov=solution.cov[:, :n, :n], joint=True)
+    cov = solution.cov[:, :n, :n].copy()
+    cov[:, 0, 0] += problem.disagreement_floor(solution.mean, cov[:, 0, 0])
+    return Estimate(mean=solution.mean[:, :n], cov=cov, joint=True)
 
 
 def run_smoothed(params: FusionParams, seq: TrialSequence, net: Estimate,

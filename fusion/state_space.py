@@ -14,6 +14,9 @@ All in SI (rad, rad/s, ratio units).
   the network's α̂, ω̂ (R from its σ̂: :func:`StateSpace.network_variance`), ω = 0 while the grip
   holds, the pads' torque ratio (R grows with the state's own speed), and the soft constraints
   ω ≥ 0, α ∈ [0, π] and |b_τ| ≤ 3σ as pseudo-measurements where violated.
+* Disagreement: how far each source of α (the network, the torque ratio) is from a state against
+  how far it should be (:meth:`StateSpace.disagreement`); both fusions add what a window of it
+  shows beyond the variances to their estimate's α variance (:class:`DisagreementFloor`).
 * Outliers: a measurement whose normalised squared residual exceeds the χ² quantile of
   ``GATE_PROBABILITY`` (:func:`gate_threshold`) is left out — the EKF's NIS gate, and in the
   smoother a truncated quadratic loss at the same threshold.
@@ -21,6 +24,7 @@ All in SI (rad, rad/s, ratio units).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import enum
 import math
@@ -29,6 +33,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.stats import chi2
 
+from fusion.data.timing import SAMPLE_RATE_HZ
 from fusion.dynamics import PivotModel
 from fusion.torque import TorqueNoise
 
@@ -41,6 +46,10 @@ ALPHA_CONSTRAINT_SIGMA_RAD = 0.1 * CONSTRAINT_SIGMA_RAD_S
 # disagreement is hidden from the gate, the fit tests and the linearisation's choice of branch.
 OFFSET_BOUND_SIGMAS = 3.0
 OFFSET_CONSTRAINT_SIGMA = 1e-3  # the bound's pseudo-measurement σ (ratio units)
+# The window (s) over which both fusions judge how their sources agree with the state: the prior-fit
+# test (:class:`fusion.ekf.PriorFallback`) and the disagreement floor. The IS hold; a third of a typical slide.
+AGREEMENT_WINDOW_S = 0.5
+AGREEMENT_PROBABILITY = 0.95  # the disagreement floor's test level: the level the fusions' NEES is judged at
 MIN_VARIANCE = 1e-12  # a variance floor where the model says "exactly" (a zero share, a fixed gain)
 
 
@@ -82,6 +91,47 @@ class Rows:
     residual: np.ndarray
     variance: np.ndarray
     active: np.ndarray
+
+
+class DisagreementFloor:
+    """The variance the sources' recent disagreement adds to α's (rad²). For each source, over the
+    frames of the last ``window_samples`` that it measured: where its squared gaps to the state,
+    each over its expected variance (:meth:`StateSpace.disagreement`), sum beyond the χ² quantile
+    of ``AGREEMENT_PROBABILITY`` (the gaps are larger than the variances explain), their mean excess
+    over those variances; the largest, or 0. A Gaussian posterior's covariance does not depend on
+    its innovations, so where the prior, the network and the torque ratio disagree (out of the
+    training range: the prior's friction holding a heavy object that falls, the network barely
+    moving, the ratio reading the fall) the filter's P says nothing of it. This is covariance
+    matching on the state's residuals to each source (Mehra), averaged before it is clipped and
+    only where the test says so: a source that agrees within the variances adds nothing (summed
+    over a window, its chance excess would)."""
+
+    def __init__(self, window_samples: int = round(AGREEMENT_WINDOW_S * SAMPLE_RATE_HZ)) -> None:
+        self._window: collections.deque[np.ndarray] = collections.deque(maxlen=window_samples)
+        self._sums = np.zeros((4, 2))  # over the window, per source: gap², variance, gap²/variance, frames
+
+    def add(self, gap2: np.ndarray, variance: np.ndarray) -> float:
+        """Add this frame's squared gap and its expected variance per source (NaN: not measured);
+        the variance to add to α's."""
+        measured = np.isfinite(gap2) & np.isfinite(variance)
+        g, v = np.where(measured, gap2, 0.0), np.where(measured, variance, 1.0)
+        frame = np.stack([g, np.where(measured, v, 0.0), g / v, measured.astype(float)])
+        if len(self._window) == self._window.maxlen:
+            self._sums -= self._window[0]
+        self._window.append(frame)
+        self._sums += frame
+        gaps, variances, normalised, counts = self._sums
+        floor = 0.0
+        for source in range(len(counts)):
+            frames = round(counts[source])
+            if frames and normalised[source] > _agreement_bound(frames):
+                floor = max(floor, (gaps[source] - variances[source]) / frames)
+        return float(floor)
+
+
+@lru_cache(maxsize=128)
+def _agreement_bound(frames: int) -> float:
+    return float(chi2.ppf(AGREEMENT_PROBABILITY, frames))
 
 
 class StateSpace:
@@ -243,6 +293,36 @@ class StateSpace:
     def _ratio_branch(self, alpha: float) -> int:
         """Which monotone branch of cos(φ0 + α) ``alpha`` (rad) is on: the folds are at φ0 + α = kπ."""
         return math.floor((alpha + self.phi0) / math.pi)
+
+    def disagreement(self, x: np.ndarray, p_alpha: np.ndarray, z_alpha: np.ndarray, var_alpha: np.ndarray,
+                     ratio: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """How far each source of α is from a state, and how far it is expected to be: the squared
+        gaps and their variances (rad², each (..., 2): the network, the torque ratio; NaN where a
+        source did not measure). The network's (α̂_net − α)² against σ̂² + P_αα (one frame's σ̂², not
+        R, whose inflation is for many correlated frames); the ratio's (α_τ − α)² against
+        R_τ/s² + P_αα, where α_τ is the angle nearest α whose ratio is the measured one (the nearer
+        fold where none is), R_τ the ratio's whole variance at the state's speed (its offset's
+        stationary share and the white part: the ratio as a source of its own, not through the
+        filter's estimate of its offset) and s its slope there. Both fusions add what the recent
+        ones show beyond their variances to P_αα (:class:`DisagreementFloor`)."""
+        alpha = x[..., 0]
+        net = np.isfinite(z_alpha) & np.isfinite(var_alpha)
+        gap2 = [np.where(net, (z_alpha - alpha) ** 2, np.nan)]
+        variance = [np.where(net, var_alpha + p_alpha, np.nan)]
+        if self.offset is None:
+            gap2.append(np.full_like(gap2[0], np.nan))
+            variance.append(np.full_like(gap2[0], np.nan))
+        else:
+            c = math.cos(self.phi0)
+            spread = np.arccos(np.clip(np.nan_to_num(ratio) * c, -1.0, 1.0))
+            angles = np.stack([-self.phi0 - spread, -self.phi0 + spread, 2.0 * math.pi - self.phi0 - spread])
+            measured = np.isfinite(ratio)
+            gap2.append(np.where(measured, np.min(np.abs(angles - alpha), axis=0) ** 2, np.nan))
+            slope = np.maximum(np.abs(np.sin(self.phi0 + alpha) / c), 1e-6)
+            noise = self.config.torque
+            ratio_var = (noise.offset_variance + noise.white_variance(x[..., 1])) / slope**2
+            variance.append(np.where(measured, ratio_var + p_alpha, np.nan))
+        return np.stack(gap2, axis=-1), np.stack(variance, axis=-1)
 
     def constraints(self, x: np.ndarray) -> Rows:
         """The soft constraints ω ≥ 0 (row 0: ω = 0), α ∈ [0, π] (row 1: α at its nearer bound) and,

@@ -69,6 +69,12 @@ class TorqueNoise:
         """The offset's process noise per sample."""
         return (1.0 - self.rho**2) * self.offset_variance
 
+    @property
+    def still_tolerance(self) -> float:
+        """How far (relative) a frame of a still grasp's torque can be from its mean: 3σ of the
+        ratio's whole error at rest (:class:`TorqueReference`)."""
+        return 3.0 * self.sigma_rest
+
     def white_variance(self, omega_rad_s: float) -> float:
         """The measurement variance R of the white part at speed ω."""
         return (1.0 - self.share) * self.sigma_rest**2 + (self.sigma_per_rad_s * omega_rad_s) ** 2
@@ -83,26 +89,39 @@ class TorqueNoise:
 
 class TorqueReference:
     """The torque held at α = 0: the mean over a trial's first ``samples`` frames (the grip holds
-    the object still before anything moves), then the measured ratio of each frame."""
+    the object still before anything moves), then the measured ratio of each frame. Unless those
+    frames were not still: a frame further from their mean than ``still_tolerance`` (relative, e.g.
+    3σ of the ratio's error at rest) says the object moved while the reference was taken (out of
+    the training range a grip at the hold width can fail to hold a heavy object, which falls
+    60–100° in the hold's 0.5 s); then the reference is the first frame's alone, the one frame
+    the grasp is known to have held."""
 
-    def __init__(self, phi0_rad: float, samples: int) -> None:
-        self.samples = samples
+    def __init__(self, phi0_rad: float, samples: int, still_tolerance: float = math.inf) -> None:
+        self.samples, self.still_tolerance = samples, still_tolerance
         self._usable = abs(math.cos(phi0_rad)) >= MIN_COS_PHI0
-        self._sum, self._n = 0.0, 0
+        self._taken: list[float] = []
+        self._reference: float | None = None
+        self.moved = False  # the reference's frames were not still
 
     def ratio(self, torque_nmm: float) -> float:
         """τ/τ_ref for this frame's pad torque; nan while the reference is being taken, for a
         non-finite frame, and for a trial without a usable reference."""
         if not (self._usable and math.isfinite(torque_nmm)):
             return float("nan")
-        if self._n < self.samples:
-            self._sum, self._n = self._sum + torque_nmm, self._n + 1
+        if self._reference is None:
+            self._taken.append(torque_nmm)
+            if len(self._taken) == self.samples:
+                mean = sum(self._taken) / len(self._taken)
+                spread = max(abs(t / mean - 1.0) for t in self._taken) if abs(mean) >= MIN_REFERENCE_NMM else 0.0
+                self.moved = spread > self.still_tolerance
+                self._reference = self._taken[0] if self.moved else mean
             return float("nan")
-        reference = self._sum / self._n
-        return torque_nmm / reference if abs(reference) >= MIN_REFERENCE_NMM else float("nan")
+        return torque_nmm / self._reference if abs(self._reference) >= MIN_REFERENCE_NMM else float("nan")
 
 
-def measured_ratios(tactile: np.ndarray, phi0_rad: float, samples: int) -> np.ndarray:
-    """The measured ratio of each frame of a logged trial (nan where there is none)."""
-    reference = TorqueReference(phi0_rad, samples)
+def measured_ratios(tactile: np.ndarray, phi0_rad: float, samples: int,
+                    still_tolerance: float = math.inf) -> np.ndarray:
+    """The measured ratio of each frame of a logged trial (nan where there is none); ``still_tolerance``
+    as :class:`TorqueReference`'s."""
+    reference = TorqueReference(phi0_rad, samples, still_tolerance)
     return np.array([reference.ratio(float(t)) for t in pad_torque(tactile)])

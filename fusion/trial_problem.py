@@ -27,7 +27,7 @@ from fusion.dynamics import PivotModel, grip_force
 from fusion.ekf import GripMonitor
 from fusion.estimate import Estimate
 from fusion.fused import FusionParams
-from fusion.state_space import MIN_VARIANCE, Rows, StateSpace
+from fusion.state_space import MIN_VARIANCE, DisagreementFloor, Rows, StateSpace
 from fusion.torque import measured_ratios
 
 
@@ -87,7 +87,8 @@ class TrialProblem:
         self.variance = np.asarray(net.cov.diagonal(axis1=1, axis2=2)[:, :2], dtype=float)
         hold = GripMonitor(params.ekf.hold_samples)
         self.holding = np.array([hold.update(gripper_cmd=c, normal_n=n) for c, n in zip(seq.gripper_cmd, force)])
-        self.ratio = (measured_ratios(frames, seq.phi0_rad, params.ekf.hold_samples) if params.ekf.torque is not None
+        self.ratio = (measured_ratios(frames, seq.phi0_rad, params.ekf.hold_samples, params.ekf.torque.still_tolerance)
+                      if params.ekf.torque is not None
                       else np.full(self.steps, np.nan))
         sigma = _last_known(np.sqrt(np.where(np.isfinite(self.z), self.variance, np.nan)))
         self.process_sigma = np.sqrt(np.maximum(self.space.process_variance(np.nan_to_num(sigma)), MIN_VARIANCE))
@@ -114,6 +115,13 @@ class TrialProblem:
     def prior_rows(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The initial prior's whitened rows (A, b) at the first state x0."""
         return np.diag(1.0 / self.prior_sigma), -(x0 - self.space.initial_mean()) / self.prior_sigma
+
+    def disagreement_floor(self, mean: np.ndarray, alpha_var: np.ndarray) -> np.ndarray:
+        """(T,) rad²: what the sources' recent disagreement with a trajectory (T, dim) of α variances
+        (T,) adds to α's — the EKF's floor (:class:`~fusion.state_space.DisagreementFloor`), frame by frame."""
+        floor = DisagreementFloor()
+        gap2, variance = self.space.disagreement(mean, alpha_var, self.z[:, 0], self.variance[:, 0], self.ratio)
+        return np.array([floor.add(g, v) for g, v in zip(gap2, variance)])
 
     def measurement_rows(self, x: np.ndarray, start: int, *, gate: bool) -> Rows:
         """Every measurement row of steps ``start`` … at states x (L, dim), stacked (L, 7, ...)."""

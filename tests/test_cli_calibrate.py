@@ -126,7 +126,8 @@ def test_a_scaling_map_is_the_ekf_on_scaled_sigmas_and_on_r_scaled_by_the_square
     inflation = tuple(r * f**2 for r, f in zip(PARAMS.ekf.r_inflation, FACTORS))
     inflated = dataclasses.replace(PARAMS, ekf=dataclasses.replace(PARAMS.ekf, r_inflation=inflation))
     r_scaled = run_fused(inflated, seq, net)
-    for field in ("alpha_deg", "omega_deg_s", "alpha_std_deg", "omega_std_deg_s", "nis"):
+    # not α's σ: the disagreement floor reads one frame's σ̂², which the map scales and r_inflation does not
+    for field in ("alpha_deg", "omega_deg_s", "omega_std_deg_s", "nis"):
         np.testing.assert_allclose(getattr(mapped, field), getattr(r_scaled, field), rtol=1e-9, atol=1e-9,
                                    err_msg=field)
     plain = run_fused(PARAMS, seq, net)

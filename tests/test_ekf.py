@@ -21,7 +21,8 @@ from fusion.fused import FusedEstimator, FusionParams, run_fused
 from fusion.learned import ModelConfig, ModelKind, build, predict
 from fusion.learned.evaluate import NEES_BOUND_95
 from fusion.noise import measure_bias, measure_inflation
-from fusion.state_space import Correlation, EkfConfig
+from fusion.state_space import Correlation, DisagreementFloor, EkfConfig, StateSpace
+from fusion.torque import TorqueNoise
 
 LINEAR = PriorParams(kappa=0.0, beta=0.0, damping=0.8, kappa_std=0, beta_std=0, sigma_alpha=2e-3, sigma_omega=0.05,
                      sigma_kappa_step=0, sigma_beta_step=0, falls_only=False)
@@ -43,6 +44,16 @@ def _measurements(n: int, seed: int = 0):
     return alpha, omega, var
 
 
+def _filter_covariance(ekf: PivotEkf, est: Estimate) -> np.ndarray:
+    """The filter's own P of the estimate's states (what filterpy's KF carries): the estimate differs
+    from it only by the disagreement floor it adds to α's variance (≥ 0)."""
+    n = len(est.mean)
+    p = ekf.kf.P[:n, :n]
+    extra = est.cov - p
+    assert extra[0, 0] >= 0.0 and not extra.ravel()[1:].any()
+    return p
+
+
 def test_ekf_equals_filterpy_kalman_filter_on_a_linear_model():
     """No gravity and no friction: the prior is linear, so our EKF must be filterpy's KF exactly."""
     model = PivotModel(LINEAR)
@@ -59,7 +70,7 @@ def test_ekf_equals_filterpy_kalman_filter_on_a_linear_model():
             kf.predict()
         kf.update(np.array([[alpha[k]], [omega[k]]]), R=np.diag(var[k]))
         np.testing.assert_allclose(got.mean, kf.x.ravel(), rtol=0, atol=1e-9)
-        np.testing.assert_allclose(got.cov, kf.P, rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(_filter_covariance(ekf, got), kf.P, rtol=1e-6, atol=1e-12)
 
 
 def test_an_estimate_without_omega_variance_is_a_one_row_update_as_filterpy_makes_it():
@@ -79,7 +90,7 @@ def test_an_estimate_without_omega_variance_is_a_one_row_update_as_filterpy_make
             kf.predict()
         kf.update(np.array([[alpha[k]]]), R=np.array([[var[k, 0]]]))
         np.testing.assert_allclose(got.mean, kf.x.ravel(), rtol=0, atol=1e-9)
-        np.testing.assert_allclose(got.cov, kf.P, rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(_filter_covariance(ekf, got), kf.P, rtol=1e-6, atol=1e-12)
         assert math.isfinite(got.nis)
 
 
@@ -225,7 +236,7 @@ def test_bias_state_ekf_equals_filterpy_on_the_augmented_linear_system():
             kf.predict()
         kf.update(np.array([[alpha[k]], [omega[k]]]))
         np.testing.assert_allclose(got.mean, kf.x[:2, 0], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(got.cov, kf.P[:2, :2], rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(_filter_covariance(ekf, got), kf.P[:2, :2], rtol=1e-6, atol=1e-12)
 
 
 def test_a_corrupt_frame_online_is_a_predict_only_step_not_a_crash():
@@ -293,7 +304,8 @@ def test_with_the_fallback_the_ekf_follows_the_network_and_its_covariance_covers
 
 def test_the_fallback_never_triggers_on_a_consistent_trial():
     """A trial drawn from the filter's own model (a damped slide, measurements with their stated
-    variance): the EKF with the fallback is the one without it to the last bit, and filterpy's KF."""
+    variance): the EKF with the fallback is the one without it to the last bit, and filterpy's KF, and the
+    disagreement floor adds nothing on nearly every frame (5 % of them at most)."""
     model = PivotModel(dataclasses.replace(LINEAR, sigma_alpha=1e-4, sigma_omega=1e-3))
     rng = np.random.default_rng(11)
     q, r = model.process_noise(), np.diag([1e-4, 2.5e-3])
@@ -304,6 +316,7 @@ def test_the_fallback_never_triggers_on_a_consistent_trial():
     _, a = model.step_jacobian(np.zeros(2), [0.0, 0.0])
     kf = KalmanFilter(dim_x=2, dim_z=2)
     kf.F, kf.H, kf.Q, kf.x, kf.P = a, np.eye(2), q, x.reshape(-1, 1).copy(), model.initial_covariance()
+    floored = 0
     for k in range(300):
         if k:
             x = a @ x + rng.multivariate_normal(np.zeros(2), q)
@@ -315,7 +328,9 @@ def test_the_fallback_never_triggers_on_a_consistent_trial():
         np.testing.assert_array_equal(got.mean, plain.mean)
         np.testing.assert_array_equal(got.cov, plain.cov)
         np.testing.assert_allclose(got.mean, kf.x.ravel(), rtol=0, atol=1e-9)
+        floored += got.cov[0, 0] > _filter_covariance(with_fallback, got)[0, 0]
     assert not with_fallback._fit.failing
+    assert floored <= 15, floored  # the network agrees with the state within their variances: no floor
 
 
 def test_the_fit_test_needs_half_the_window_beyond_its_bound_and_then_holds_for_the_trial():
@@ -346,3 +361,34 @@ def test_frames_the_torque_confirms_do_not_count_against_the_prior():
         assert confirmed.inflation(**one, confirmed=True)[0] == 0.0
         unconfirmed.inflation(**one)
     assert not confirmed.failing and unconfirmed.failing
+
+
+# --- the disagreement floor --------------------------------------------------------------------
+
+def test_disagreement_is_each_sources_squared_gap_and_its_expected_variance():
+    noise = TorqueNoise(sigma_rest=0.05, sigma_per_rad_s=0.02, rho=0.9, share=0.6)
+    phi0, p_alpha = 0.3, 1e-4
+    space = StateSpace(PivotModel(LINEAR), EkfConfig(torque=noise), phi0_rad=phi0)
+    x = np.zeros(space.dim)
+    x[:2] = 0.2, 0.5  # the state: α 0.2 rad at 0.5 rad/s
+    ratio = math.cos(phi0 + 0.5) / math.cos(phi0)  # the ratio of the object at 0.5 rad
+    gap2, variance = space.disagreement(x, p_alpha, 0.25, 4e-4, np.array(ratio))
+    slope = math.sin(phi0 + 0.2) / math.cos(phi0)
+    np.testing.assert_allclose(gap2, [0.05**2, 0.3**2])
+    np.testing.assert_allclose(variance, [4e-4 + p_alpha, (0.05**2 + (0.02 * 0.5) ** 2) / slope**2 + p_alpha])
+    gap2, variance = space.disagreement(x, p_alpha, math.nan, math.nan, np.array(math.nan))
+    assert np.isnan(gap2).all() and np.isnan(variance).all()  # neither source measured
+
+
+def test_the_floor_is_a_sources_mean_excess_where_its_window_fails_the_chi2_test():
+    nan = math.nan
+    agreeing = DisagreementFloor(window_samples=4)
+    assert all(agreeing.add(np.array([1.0, 0.5]), np.array([1.0, 1.0])) == 0.0 for _ in range(10))  # ≤ χ² quantile
+    floor = DisagreementFloor(window_samples=4)
+    assert floor.add(np.array([9.0, nan]), np.array([1.0, nan])) == pytest.approx(8.0)  # 9 > χ²₁ 3.84: 9 − 1
+    assert floor.add(np.array([9.0, 30.0]), np.array([1.0, 2.0])) == pytest.approx(28.0)  # the larger source's
+    assert floor.add(np.array([0.0, nan]), np.array([1.0, nan])) == pytest.approx(28.0)  # the ratio: one frame
+    assert floor.add(np.array([0.0, nan]), np.array([1.0, nan])) == pytest.approx(28.0)
+    # the first frame left: the network's window 9, 0, 0, 0 sums to 9 ≤ χ²₄ 9.49; the ratio's still 30 − 2
+    assert floor.add(np.array([0.0, nan]), np.array([1.0, nan])) == pytest.approx(28.0)
+    assert floor.add(np.array([0.0, nan]), np.array([1.0, nan])) == 0.0  # and now the ratio's frame has left

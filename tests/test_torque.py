@@ -99,6 +99,18 @@ def test_reference_refuses_what_it_cannot_divide_by():
     assert pad_torque(np.eye(142)[[0]]).shape == (1,)
 
 
+def test_a_reference_whose_frames_were_not_still_is_its_first_frame():
+    """Within the tolerance of their mean the reference is the mean; a frame beyond it (the object
+    fell while the reference was taken) leaves the first frame alone, the one the grasp held."""
+    still = TorqueReference(0.0, 3, still_tolerance=0.1)
+    assert all(math.isnan(still.ratio(t)) for t in (100.0, 105.0, 95.0))
+    assert not still.moved and still.ratio(50.0) == pytest.approx(0.5)
+    fell = TorqueReference(0.0, 3, still_tolerance=0.1)
+    assert all(math.isnan(fell.ratio(t)) for t in (100.0, 70.0, 65.0))  # frame 0 is 28 % above their mean
+    assert fell.moved and fell.ratio(50.0) == pytest.approx(0.5)  # against the mean it would read 0.64
+    assert TorqueNoise(sigma_rest=0.05, sigma_per_rad_s=0.0, rho=0.9, share=0.5).still_tolerance == pytest.approx(0.15)
+
+
 def test_noise_fit_recovers_known_parameters():
     """Residuals made of an AR(1) offset (ρ, share of σ₀²) and white noise growing with ω."""
     rng = np.random.default_rng(3)
@@ -274,7 +286,7 @@ def test_out_of_range_the_fused_estimate_follows_the_ratio_where_the_network_is_
     60–120° in half a second while the network's α̂ barely moves. The EKF, which reads the fall
     from the torque ratio, is not worse than the network in DR or SS on any of them (the issue's
     per-object rule; the EKF before the ratio's fit test and the offset's bound was 1.003× on one),
-    and pooled well below it in the steady state."""
+    and pooled well below it in the steady state, with a covariance that covers its error on most steps."""
     from fusion.learned.evaluate import score
     from fusion.learned.sensor import predict
     from fusion.studies.out_of_range import draw_objects, simulate
@@ -290,3 +302,5 @@ def test_out_of_range_the_fused_estimate_follows_the_ratio_where_the_network_is_
         for section in ("DR", "SS"):
             assert ekf_rows[obj][f"alpha_mae_deg_{section}"] <= net_row[f"alpha_mae_deg_{section}"], (obj, section)
     assert ekf_rows["all"]["alpha_mae_deg_SS"] < 0.6 * net_rows["all"]["alpha_mae_deg_SS"]
+    # its covariance says how wrong it is on most steps (the disagreement floor; without it 39 % here)
+    assert ekf_rows["all"]["nees_in_bounds"] > 0.6

@@ -38,6 +38,11 @@ from fusion.sim.random_objects import RandomObjectRanges, random_objects_report
 OUT_OF_RANGE = RandomObjectRanges(length_mm=(200.0, 320.0), mass_g=(150.0, 400.0), grip_to_com_mm=(40.0, 134.4),
                                   rigid_stiffness_n_per_mm=(6.0, 20.0), deformable_stiffness_n_per_mm=(1.5, 5.0))
 PROTOCOLS = (Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL)
+# An object that turned more than this (deg) by the end of the 0.5 s hold was not held by the hold
+# width: the grip force stops at the gripper's force limit, which holds no object this heavy and
+# this far from its CoM. Nothing the fusions see says how far it went before the torque's reference
+# was taken (:class:`fusion.torque.TorqueReference`).
+HOLD_SLIP_DEG = 5.0
 RATIO_LIMIT = 1.25  # the fused α MAE may exceed the network's by at most this factor on any object
 
 
@@ -71,12 +76,15 @@ FALLBACKS = {"ekf": PriorFallback(), "ekf_no_fallback": None}
 def compare(network: Estimator, params: FusionParams, seqs: Sequence[TrialSequence], *,
             progress=lambda items, desc: items) -> list[dict[str, Any]]:
     """One row per object (then ``all``): network and fused α MAE DR/SS (deg), the fused/network ratios,
-    and the fused NEES-in-bound share, for each of :data:`FALLBACKS`."""
+    and the fused NEES-in-bound share, for each of :data:`FALLBACKS`; the ``all`` row also has the
+    share of trials whose object slipped during the hold (:data:`HOLD_SLIP_DEG`) and the NEES share
+    on those and on the rest."""
     nets = [predict(network, s) for s in progress(seqs, "network")]
     scored = {"lstm": {r["object"]: r for r in score(nets, seqs, estimator="lstm", split="out-of-range")}}
+    fused_by: dict[str, list] = {}
     for name, fallback in FALLBACKS.items():
-        fused = [run_fused(params, s, p, fallback=fallback) for s, p in progress(list(zip(seqs, nets)), name)]
-        scored[name] = {r["object"]: r for r in score(fused, seqs, estimator=name, split="out-of-range")}
+        fused_by[name] = [run_fused(params, s, p, fallback=fallback) for s, p in progress(list(zip(seqs, nets)), name)]
+        scored[name] = {r["object"]: r for r in score(fused_by[name], seqs, estimator=name, split="out-of-range")}
     rows = []
     for obj, net_row in scored["lstm"].items():
         row: dict[str, Any] = {"object": obj, "n_trials": net_row["n_trials"]}
@@ -90,12 +98,28 @@ def compare(network: Estimator, params: FusionParams, seqs: Sequence[TrialSequen
         for name in FALLBACKS:
             row[f"{name}_nees_in_bounds"] = scored[name][obj]["nees_in_bounds"]
         rows.append(row)
+    overall = next(r for r in rows if r["object"] == "all")
+    slipped = np.array([s.alpha_true_deg[IS_SAMPLES - 1] > HOLD_SLIP_DEG for s in seqs])
+    overall["share_slipped_in_hold"] = float(slipped.mean())
+    for name in FALLBACKS:
+        for label, group in (("held", ~slipped), ("slipped", slipped)):
+            picked = np.flatnonzero(group)
+            overall[f"{name}_nees_in_bounds_{label}"] = _nees_share([fused_by[name][i] for i in picked],
+                                                                    [seqs[i] for i in picked])
     return rows
+
+
+def _nees_share(preds: Sequence, seqs: Sequence[TrialSequence]) -> float:
+    """The NEES-in-bound share over these trials (NaN for none)."""
+    if not seqs:
+        return float("nan")
+    return next(r for r in score(preds, seqs, estimator="fused", split="out-of-range") if r["object"] == "all")["nees_in_bounds"]
 
 
 def summary(rows: Sequence[dict[str, Any]], estimator: str) -> dict[str, Any]:
     """Over the objects (not ``all``): the share whose fused α MAE is at most the network's in both
-    DR and SS, the worst ratio, and the overall NEES-in-bound share (the ``all`` row's)."""
+    DR and SS, the worst ratio, and the overall NEES-in-bound share (the ``all`` row's), also apart
+    for the trials whose object slipped during the hold and the rest."""
     objects = [r for r in rows if r["object"] != "all"]
     ratios = np.array([[r[f"{estimator}_ratio_DR"], r[f"{estimator}_ratio_SS"]] for r in objects])
     overall = next(r for r in rows if r["object"] == "all")
@@ -108,4 +132,7 @@ def summary(rows: Sequence[dict[str, Any]], estimator: str) -> dict[str, Any]:
             "lstm_alpha_mae_deg_SS": overall["lstm_alpha_mae_deg_SS"],
             "alpha_mae_deg_DR": overall[f"{estimator}_alpha_mae_deg_DR"],
             "alpha_mae_deg_SS": overall[f"{estimator}_alpha_mae_deg_SS"],
-            "nees_in_bounds": overall[f"{estimator}_nees_in_bounds"]}
+            "nees_in_bounds": overall[f"{estimator}_nees_in_bounds"],
+            "share_slipped_in_hold": overall["share_slipped_in_hold"],
+            "nees_in_bounds_held": overall[f"{estimator}_nees_in_bounds_held"],
+            "nees_in_bounds_slipped": overall[f"{estimator}_nees_in_bounds_slipped"]}
