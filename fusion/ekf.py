@@ -141,9 +141,11 @@ class PivotEkf:
     """The filter over one trial, one :meth:`step` per frame."""
 
     def __init__(self, model: PivotModel, config: EkfConfig, *, phi0_rad: float,
-                 fallback: PriorFallback | None = PriorFallback()) -> None:
+                 fallback: PriorFallback | None = PriorFallback(), floor: bool = True) -> None:
         """``fallback``: the fit tests and covariance matching (:class:`PriorFitMonitor`) on the
-        network's innovations and on the torque ratio's; None: both off."""
+        network's innovations and on the torque ratio's; None: both off. ``floor``: the estimate's α
+        variance has the disagreement floor added (False: the filter's own P, which the process
+        noise's fit judges)."""
         self.model, self.config, self.phi0 = model, config, phi0_rad
         self.space = StateSpace(model, config, phi0_rad=phi0_rad)
         self.kf = _PriorEkf(self.space)
@@ -157,7 +159,7 @@ class PivotEkf:
         self._first = True
         self._fit = None if fallback is None else PriorFitMonitor(fallback)  # on the network's innovations
         self._torque_fit = None if fallback is None else PriorFitMonitor(fallback)  # on the torque ratio's
-        self._floor = DisagreementFloor()
+        self._floor = DisagreementFloor() if floor else None
 
     def step(self, network: Estimate | None, *, normal_n: float, gripper_cmd: float,
              torque_nmm: float = float("nan")) -> Estimate:
@@ -195,7 +197,8 @@ class PivotEkf:
         self._constrain()
         n = self.model.n
         x, cov = self._x(), self.kf.P[:n, :n].copy()
-        cov[0, 0] += self._floor.add(*self.space.disagreement(x, cov[0, 0], z[0], var[0], np.array(ratio)))
+        if self._floor is not None:
+            cov[0, 0] += self._floor.add(*self.space.disagreement(x, cov[0, 0], z[0], var[0], np.array(ratio)))
         return Estimate(mean=x[:n].copy(), cov=cov, nis=nis, gated=gated, joint=True, network=network)
 
     def _x(self) -> np.ndarray:

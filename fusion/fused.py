@@ -89,7 +89,9 @@ def fit(network: Estimator, seqs: Sequence[TrialSequence], *,
     scale (and with ``torque`` the ratio's σ₁, the fitted one or one of ``TORQUE_SPEED_SIGMAS``):
     of ``NOISE_SCALES``, the one whose EKF has the lowest α MAE over DR and SS on (up to
     ``NOISE_SCALE_TRIALS`` of) the trials, among those whose NEES stays inside its 95 % bound on
-    at least ``MIN_NEES_IN_BOUNDS`` of the steps (the smallest scale if none does)."""
+    at least ``MIN_NEES_IN_BOUNDS`` of the steps (the smallest scale if none does) — the NEES of the
+    filter's own covariance: the process noise is the model's, and the disagreement floor is for what
+    the model does not explain, not a margin for a prior that is too sure of itself."""
     prior = identify([PivotRecord.from_sequence(s) for s in seqs])
     preds = [predict(network, s) for s in seqs]
     inflation, rho, share = [], [], []
@@ -125,27 +127,29 @@ def _choose_noise_scale(params: FusionParams, seqs: Sequence[TrialSequence],
                   for t in torques for scale in NOISE_SCALES]
     best, best_error = None, float("inf")
     for candidate in candidates:
-        row = score([run_fused(candidate, s, p) for s, p in zip(seqs, preds)], seqs, estimator="ekf", split="fit")[0]
+        row = score([run_fused(candidate, s, p, floor=False) for s, p in zip(seqs, preds)], seqs, estimator="ekf",
+                    split="fit")[0]
         error = row["alpha_mae_deg_DR"] + row["alpha_mae_deg_SS"]
         if row["nees_in_bounds"] >= MIN_NEES_IN_BOUNDS and error < best_error:
             best, best_error = candidate, error
     return best or candidates[0]
 
 
-def _filter(params: FusionParams, phi0_rad: float, fallback: PriorFallback | None = PriorFallback()) -> PivotEkf:
+def _filter(params: FusionParams, phi0_rad: float, fallback: PriorFallback | None = PriorFallback(),
+            floor: bool = True) -> PivotEkf:
     return PivotEkf(PivotModel(params.prior, augmented=params.augmented), params.ekf, phi0_rad=phi0_rad,
-                    fallback=fallback)
+                    fallback=fallback, floor=floor)
 
 
 def run_fused(params: FusionParams, seq: TrialSequence, net: Estimate, *,
-              fallback: PriorFallback | None = PriorFallback()) -> Estimate:
+              fallback: PriorFallback | None = PriorFallback(), floor: bool = True) -> Estimate:
     """The EKF over a logged trial, given the network's raw estimate of it (its batch pass equals
     its streaming one, so this is what the online loop would have estimated); σ̂ is mapped by
     ``params.network_map`` first, as :class:`FusedEstimator` does. ``fallback``: the filter's
     prior-fit fallback (None: off, for comparisons). Returns the prior's state per frame, with the NIS."""
     if seq.phi0_rad is None or seq.gripper_cmd is None:
         raise ValueError(f"trial {seq.name} lacks φ0 or the gripper command; the EKF needs both")
-    ekf = _filter(params, seq.phi0_rad, fallback)
+    ekf = _filter(params, seq.phi0_rad, fallback, floor)
     net = net.mapped(params.network_map)
     frames = seq.frames.astype(np.float64)
     return Estimate.stack([ekf.step(net.at(t), normal_n=n, gripper_cmd=c, torque_nmm=tq)

@@ -58,19 +58,21 @@ def test_ekf_equals_filterpy_kalman_filter_on_a_linear_model():
     """No gravity and no friction: the prior is linear, so our EKF must be filterpy's KF exactly."""
     model = PivotModel(LINEAR)
     alpha, omega, var = _measurements(200)
-    ekf = PivotEkf(model, NO_GATE, phi0_rad=0.0)
+    ekf, bare = PivotEkf(model, NO_GATE, phi0_rad=0.0), PivotEkf(model, NO_GATE, phi0_rad=0.0, floor=False)
     _, a = model.step_jacobian(np.zeros(2), [0.0, 0.0])
     kf = KalmanFilter(dim_x=2, dim_z=2)
     kf.F, kf.H, kf.Q = a, np.eye(2), model.process_noise()
     kf.x, kf.P = np.zeros((2, 1)), model.initial_covariance()
     for k in range(len(alpha)):
-        got = ekf.step(Estimate(mean=np.array([alpha[k], omega[k]]), cov=np.diag(var[k])),
-                       normal_n=1.0, gripper_cmd=100.0 - k)  # the grip only opens: no zero-velocity updates
+        net = Estimate(mean=np.array([alpha[k], omega[k]]), cov=np.diag(var[k]))
+        got = ekf.step(net, normal_n=1.0, gripper_cmd=100.0 - k)  # the grip only opens: no zero-velocity updates
+        without_floor = bare.step(net, normal_n=1.0, gripper_cmd=100.0 - k)
         if k:
             kf.predict()
         kf.update(np.array([[alpha[k]], [omega[k]]]), R=np.diag(var[k]))
         np.testing.assert_allclose(got.mean, kf.x.ravel(), rtol=0, atol=1e-9)
         np.testing.assert_allclose(_filter_covariance(ekf, got), kf.P, rtol=1e-6, atol=1e-12)
+        np.testing.assert_allclose(without_floor.cov, kf.P, rtol=1e-6, atol=1e-12)
 
 
 def test_an_estimate_without_omega_variance_is_a_one_row_update_as_filterpy_makes_it():

@@ -41,7 +41,7 @@ def cmd_bench_out_of_range(args: argparse.Namespace) -> int:
 
     from fusion.cli._args import progress
     from fusion.learned import default_model_path, load
-    from fusion.studies.out_of_range import FALLBACKS, OUT_OF_RANGE, compare, draw_objects, simulate, summary
+    from fusion.studies.out_of_range import OUT_OF_RANGE, VARIANTS, compare, draw_objects, simulate, summary
 
     path = args.model or default_model_path()
     model, info = load(path)
@@ -53,7 +53,7 @@ def cmd_bench_out_of_range(args: argparse.Namespace) -> int:
     worst = sorted((r for r in rows if r["object"] != "all"),
                    key=lambda r: -max(r["ekf_ratio_DR"], r["ekf_ratio_SS"]))[: args.worst]
     print(format_table(worst))
-    summaries = [summary(rows, name) for name in FALLBACKS]
+    summaries = [summary(rows, name) for name in VARIANTS]
     print()
     print(format_table(summaries))
     print(f"\n{len(seqs)} trials of {len(objects)} objects scored ({counts['n_invalid']} invalid, "
@@ -82,8 +82,9 @@ def add_parsers(sub) -> argparse._SubParsersAction:
     p.add_argument("--lag", type=float, default=1.0, help="the fixed-lag smoother's lag in seconds (default 1)")
     add_json(p, "rows")
     p.set_defaults(func=cmd_bench_fuse)
-    p = bench.add_parser("out-of-range", help="network vs EKF (with and without the prior-fit fallback) on random "
-                                              "objects outside the training range (fusion/studies/out_of_range.py)")
+    p = bench.add_parser("out-of-range", help="network vs EKF (as it runs; without the disagreement floor; without "
+                                              "the prior-fit fallback too) on random objects outside the training "
+                                              "range (fusion/studies/out_of_range.py)")
     p.add_argument("--model", type=Path, help="checkpoint with fusion parameters (default: the bundled model)")
     p.add_argument("--objects", type=positive, default=100, help="random out-of-range objects (default 100)")
     p.add_argument("--object-seed", type=seed, default=0, help="seed of the objects (default 0)")

@@ -20,7 +20,6 @@ import numpy as np
 from fusion.data.sequences import TrialSequence
 from fusion.data.timing import IS_SAMPLES, SS_SAMPLES
 from fusion.data.trial import Protocol
-from fusion.ekf import PriorFallback
 from fusion.fused import FusionParams, run_fused
 from fusion.learned.evaluate import score
 from fusion.learned.models import Estimator
@@ -69,21 +68,22 @@ def simulate(objects: Sequence[ObjectSpec], *, trials_per_object: int, seed: int
     return seqs, counts
 
 
-# the filters compared: the EKF as it runs, and without its prior-fit fallback (as it ran before)
-FALLBACKS = {"ekf": PriorFallback(), "ekf_no_fallback": None}
+# the filters compared (run_fused's options): the EKF as it runs; without the disagreement floor
+# (its estimate's α variance is the filter's own); without the prior-fit fallback either
+VARIANTS = {"ekf": {}, "ekf_no_floor": {"floor": False}, "ekf_no_fallback": {"floor": False, "fallback": None}}
 
 
 def compare(network: Estimator, params: FusionParams, seqs: Sequence[TrialSequence], *,
             progress=lambda items, desc: items) -> list[dict[str, Any]]:
     """One row per object (then ``all``): network and fused α MAE DR/SS (deg), the fused/network ratios,
-    and the fused NEES-in-bound share, for each of :data:`FALLBACKS`; the ``all`` row also has the
+    and the fused NEES-in-bound share, for each of :data:`VARIANTS`; the ``all`` row also has the
     share of trials whose object slipped during the hold (:data:`HOLD_SLIP_DEG`) and the NEES share
     on those and on the rest."""
     nets = [predict(network, s) for s in progress(seqs, "network")]
     scored = {"lstm": {r["object"]: r for r in score(nets, seqs, estimator="lstm", split="out-of-range")}}
     fused_by: dict[str, list] = {}
-    for name, fallback in FALLBACKS.items():
-        fused_by[name] = [run_fused(params, s, p, fallback=fallback) for s, p in progress(list(zip(seqs, nets)), name)]
+    for name, options in VARIANTS.items():
+        fused_by[name] = [run_fused(params, s, p, **options) for s, p in progress(list(zip(seqs, nets)), name)]
         scored[name] = {r["object"]: r for r in score(fused_by[name], seqs, estimator=name, split="out-of-range")}
     rows = []
     for obj, net_row in scored["lstm"].items():
@@ -91,17 +91,17 @@ def compare(network: Estimator, params: FusionParams, seqs: Sequence[TrialSequen
         for section in ("DR", "SS"):
             net_mae = net_row[f"alpha_mae_deg_{section}"]
             row[f"lstm_alpha_mae_deg_{section}"] = net_mae
-            for name in FALLBACKS:
+            for name in VARIANTS:
                 mae = scored[name][obj][f"alpha_mae_deg_{section}"]
                 row[f"{name}_alpha_mae_deg_{section}"] = mae
                 row[f"{name}_ratio_{section}"] = mae / net_mae
-        for name in FALLBACKS:
+        for name in VARIANTS:
             row[f"{name}_nees_in_bounds"] = scored[name][obj]["nees_in_bounds"]
         rows.append(row)
     overall = next(r for r in rows if r["object"] == "all")
     slipped = np.array([s.alpha_true_deg[IS_SAMPLES - 1] > HOLD_SLIP_DEG for s in seqs])
     overall["share_slipped_in_hold"] = float(slipped.mean())
-    for name in FALLBACKS:
+    for name in VARIANTS:
         for label, group in (("held", ~slipped), ("slipped", slipped)):
             picked = np.flatnonzero(group)
             overall[f"{name}_nees_in_bounds_{label}"] = _nees_share([fused_by[name][i] for i in picked],
