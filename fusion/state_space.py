@@ -114,8 +114,8 @@ class DisagreementFloor:
         """Add this frame's squared gap and its expected variance per source (NaN: not measured);
         the variance to add to α's."""
         measured = np.isfinite(gap2) & np.isfinite(variance)
-        g, v = np.where(measured, gap2, 0.0), np.where(measured, variance, 1.0)
-        frame = np.stack([g, np.where(measured, v, 0.0), g / v, measured.astype(float)])
+        g, v = np.where(measured, gap2, 0.0), np.where(measured, variance, 0.0)
+        frame = np.stack([g, v, np.divide(g, v, out=np.zeros_like(g), where=measured), measured.astype(float)])
         if len(self._window) == self._window.maxlen:
             self._sums -= self._window[0]
         self._window.append(frame)
@@ -281,14 +281,18 @@ class StateSpace:
         explaining = [end for end in (0.0, math.pi)
                       if abs(math.cos(phi0 + end) / cos_phi0 - ratio) <= 3.0 * self.config.torque.sigma_rest]
         if abs(ratio * cos_phi0) <= 1.0:  # a ratio beyond the extremes has no angle
-            spread = math.acos(ratio * cos_phi0)
-            exact = (-phi0 - spread, -phi0 + spread, 2.0 * math.pi - phi0 - spread)
-            explaining += [a for a in exact if 0.0 <= a <= math.pi]
+            explaining += [float(a) for a in self.ratio_angles(np.asarray(ratio)) if 0.0 <= a <= math.pi]
         branch = self._ratio_branch(alpha)
         beyond = [a for a in explaining if self._ratio_branch(a) != branch]
         if not beyond or len(beyond) < len(explaining):
             return alpha
         return min(beyond, key=lambda a: abs(a - alpha))
+
+    def ratio_angles(self, ratio: np.ndarray) -> np.ndarray:
+        """(3, ...) rad: the angles whose ratio cos(φ0 + α)/cos φ0 is ``ratio`` (...,), one on each of
+        the three branches that meet [0, π] (a ratio beyond the extremes: the nearer fold's)."""
+        spread = np.arccos(np.clip(ratio * math.cos(self.phi0), -1.0, 1.0))
+        return np.stack([-self.phi0 - spread, -self.phi0 + spread, 2.0 * math.pi - self.phi0 - spread])
 
     def _ratio_branch(self, alpha: float) -> int:
         """Which monotone branch of cos(φ0 + α) ``alpha`` (rad) is on: the folds are at φ0 + α = kπ."""
@@ -313,12 +317,10 @@ class StateSpace:
             gap2.append(np.full_like(gap2[0], np.nan))
             variance.append(np.full_like(gap2[0], np.nan))
         else:
-            c = math.cos(self.phi0)
-            spread = np.arccos(np.clip(np.nan_to_num(ratio) * c, -1.0, 1.0))
-            angles = np.stack([-self.phi0 - spread, -self.phi0 + spread, 2.0 * math.pi - self.phi0 - spread])
             measured = np.isfinite(ratio)
-            gap2.append(np.where(measured, np.min(np.abs(angles - alpha), axis=0) ** 2, np.nan))
-            slope = np.maximum(np.abs(np.sin(self.phi0 + alpha) / c), 1e-6)
+            gap2.append(np.where(measured, np.min(np.abs(self.ratio_angles(np.nan_to_num(ratio)) - alpha), axis=0) ** 2,
+                                 np.nan))
+            slope = np.maximum(np.abs(np.sin(self.phi0 + alpha) / math.cos(self.phi0)), 1e-6)
             noise = self.config.torque
             ratio_var = (noise.offset_variance + noise.white_variance(x[..., 1])) / slope**2
             variance.append(np.where(measured, ratio_var + p_alpha, np.nan))
