@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 from pathlib import Path
@@ -23,6 +24,7 @@ from fusion.data.dataset import (
     write_manifest,
 )
 from fusion.data.timing import SAMPLE_RATE_HZ
+from fusion.data.sequences import data_hash
 from fusion.data.trial import Protocol
 from fusion.data.trialfile import TrialFileError, read_trial, write_trial
 
@@ -388,3 +390,20 @@ def test_import_csv_refuses_a_missing_source(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(DatasetError, match="no \\*.csv files in this folder"):
         import_csv(tmp_path / "empty", tmp_path / "out")
+
+
+def test_data_hash_names_the_trials_not_the_bytes(tmp_path):
+    """The same trials written with a longer simulator configuration (as after a new config field) are
+    the same data set; a trial of another length is not; an unreadable trial file is named."""
+    trials = _three_trials()
+    first = data_hash(_folder(tmp_path / "first", trials, manifest=False))
+    longer = {name: dataclasses.replace(t, meta=dataclasses.replace(t.meta, config={**t.meta.config, "new": [1.0] * 50}))
+              for name, t in trials.items()}
+    again = _folder(tmp_path / "again", longer, manifest=False)
+    assert (again / "a.parquet").stat().st_size != (tmp_path / "first" / "set" / "a.parquet").stat().st_size
+    assert data_hash(again) == first
+    shorter = {**trials, "a.parquet": make_trial(n=49, seed=2, object_name="toothpaste", protocol=Protocol.ANGLE_GOAL)}
+    assert data_hash(_folder(tmp_path / "shorter", shorter, manifest=False)) != first
+    (again / "b.parquet").write_bytes((again / "b.parquet").read_bytes()[:100])
+    with pytest.raises(TrialFileError, match=r"b\.parquet: not a readable Parquet file"):
+        data_hash(again)

@@ -17,6 +17,7 @@ import numpy as np
 
 from fusion.data.dataset import iter_trials, trial_paths
 from fusion.data.trial import Trial
+from fusion.data.trialfile import sample_count
 
 RANDOM_TEST_SHARE = 0.2
 
@@ -57,10 +58,13 @@ def load_sequences(directory: Path) -> list[TrialSequence]:
 
 
 def data_hash(directory: Path) -> str:
-    """A short hash of the data set's file names and sizes: which data a model was trained on."""
+    """A short hash of the data set's trial names and lengths (samples): which trials a model was trained on.
+
+    Not of the bytes: a file's metadata records the simulator's whole configuration, so the same trials
+    simulated again after a new configuration field was added differ in size, not in what they are."""
     h = hashlib.sha256()
     for p in trial_paths(directory):
-        h.update(f"{p.name}:{p.stat().st_size};".encode())
+        h.update(f"{p.name}:{sample_count(p)};".encode())
     return h.hexdigest()[:16]
 
 

@@ -82,16 +82,7 @@ def read_trial(path: Path) -> Trial:
         with pq.ParquetFile(path, page_checksum_verification=True) as parquet:
             table = parquet.read()
     except (pa.ArrowException, OSError) as err:
-        reason = str(err).splitlines()[0][:_REASON_CHARS]  # arrow may append a whole schema dump
-        if "checksum" in reason.lower():
-            raise TrialFileError(
-                f"{path}: is damaged: a page's checksum does not match its contents ({reason}); the file changed "
-                "on disk or in a copy, so restore it from a backup or write it again"
-            ) from None
-        raise TrialFileError(
-            f"{path}: not a readable Parquet file, it may be truncated or of another format ({reason}); "
-            "write it again with write_trial"
-        ) from None
+        raise _unreadable(path, err) from None
     meta = _read_meta(path, table.schema.metadata or {})
     names = _check_columns(path, table.column_names)
     arrays = {name: _column_values(path, table, name) for name in names}
@@ -103,6 +94,24 @@ def read_trial(path: Path) -> Trial:
         **{name: arrays.get(name) for name in SERIES_COLUMNS if name != TIME_COLUMN},
         extra={name.removeprefix(EXTRA_PREFIX): col for name, col in arrays.items() if name.startswith(EXTRA_PREFIX)},
     )
+
+
+def sample_count(path: Path) -> int:
+    """The number of 60 Hz samples in the trial file ``path``, from its footer (no data is read)."""
+    try:
+        return pq.read_metadata(path).num_rows
+    except (pa.ArrowException, OSError) as err:
+        raise _unreadable(Path(path), err) from None
+
+
+def _unreadable(path: Path, err: Exception) -> TrialFileError:
+    """The error for a file that Parquet cannot read: a failed page checksum, or not Parquet at all."""
+    reason = str(err).splitlines()[0][:_REASON_CHARS]  # arrow may append a whole schema dump
+    if "checksum" in reason.lower():
+        return TrialFileError(f"{path}: is damaged: a page's checksum does not match its contents ({reason}); the "
+                              "file changed on disk or in a copy, so restore it from a backup or write it again")
+    return TrialFileError(f"{path}: not a readable Parquet file, it may be truncated or of another format ({reason}); "
+                          "write it again with write_trial")
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
