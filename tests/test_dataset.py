@@ -23,8 +23,8 @@ from fusion.data.dataset import (
     trial_paths,
     write_manifest,
 )
-from fusion.data.timing import SAMPLE_RATE_HZ
 from fusion.data.sequences import data_hash
+from fusion.data.timing import SAMPLE_RATE_HZ
 from fusion.data.trial import Protocol
 from fusion.data.trialfile import TrialFileError, read_trial, write_trial
 
