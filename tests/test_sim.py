@@ -37,6 +37,7 @@ from fusion.sim import (
 )
 from fusion.sim.gripper import RIGID_STIFFNESS_N_PER_MM, GripperConfig, PressModel, SimGripper
 from fusion.sim.objects import G_M_S2, ObjectSpec, Shape
+from fusion.sim.protocols import TrialSpec
 from fusion.sim.tactile import PILLAR_XY_MM, PITCH_MM, TactileConfig
 
 RTS, AG = Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL
@@ -570,6 +571,30 @@ def test_the_bare_device_acts_at_once_and_moves_at_its_rated_speed():
     expected = config.reaction_s + travel / v + v / a  # cruise plus the ramps' lost time
     assert arrived == pytest.approx(expected, abs=0.01)  # the jaw model's 1200 Hz steps
     assert arrived < 0.3
+
+
+@pytest.mark.parametrize("protocol", [RTS, AG])
+def test_a_force_set_per_object_holds_what_the_20_n_setting_drops(objects, protocol):
+    """A magnet ten times as heavy, gripped near its end, falls out of the 20 N setting's hold; with
+    the force set per object (protocol.force_per_object) the hold holds it and the trial pivots, and an
+    object the 20 N setting holds gets the very same trial either way."""
+    magnet = next(o for o in objects if o.name == "magnet")
+    heavy = dataclasses.replace(magnet, name="heavy magnet", mass_g=300.0, grip_to_com_mm=80.0)
+    per_object = SimConfig(protocol=dataclasses.replace(SimConfig().protocol, force_per_object=True))
+
+    def trial(obj, config):
+        spec = TrialSpec(obj=obj, protocol=protocol, approach_deg=0.0, perturb_deg=0.0, taped=False, seed=3,
+                         goal_deg=45.0 if protocol is AG else None)
+        outcome = simulate_trial(spec, config)
+        assert outcome.valid, outcome.reason
+        return outcome.trial
+
+    assert trial(heavy, SimConfig()).alpha_true_deg[IS_SAMPLES - 1] > 45.0  # fell during the 0.5 s hold
+    held = trial(heavy, per_object)
+    assert np.all(held.alpha_true_deg[:IS_SAMPLES] == 0.0) and held.alpha_true_deg.max() > 30.0
+    light, light_per_object = trial(magnet, SimConfig()), trial(magnet, per_object)
+    np.testing.assert_array_equal(light.tactile, light_per_object.tactile)
+    np.testing.assert_array_equal(light.alpha_true_deg, light_per_object.alpha_true_deg)
 
 
 def test_closing_stalls_at_the_force_limit():

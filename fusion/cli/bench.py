@@ -86,7 +86,8 @@ def add_parsers(sub) -> argparse._SubParsersAction:
                                               "the prior-fit fallback too) on random objects outside the training "
                                               "range (fusion/studies/out_of_range.py)")
     p.add_argument("--model", type=Path, help="checkpoint with fusion parameters (default: the bundled model)")
-    p.add_argument("--objects", type=positive, default=100, help="random out-of-range objects (default 100)")
+    p.add_argument("--objects", type=positive, default=100,
+                   help="random out-of-range objects (default 100), each held with the gripper force it needs")
     p.add_argument("--object-seed", type=seed, default=0, help="seed of the objects (default 0)")
     p.add_argument("--trials-per-object", type=positive, default=4,
                    help="trials per object, the two protocols in turn (default 4)")

@@ -47,12 +47,9 @@ from fusion.hw.robotiq import (
     ObjectState,
     describe_fault,
 )
-from fusion.sim.gripper import GripperConfig, PressModel, SimGripper
+from fusion.sim.gripper import FORCE_RANGE_N, SPEED_RANGE_MM_S, GripperConfig, PressModel, SimGripper
 from fusion.sim.realtime import RealtimeWorld
 
-# 2F-85 data sheet: closing speed 20 … 150 mm/s and grip force 20 … 235 N over the 0 … 255 settings.
-SPEED_RANGE_MM_S = (20.0, 150.0)
-FORCE_RANGE_N = (20.0, 235.0)
 CURRENT_COUNTS_PER_N = 1.0  # the simulator's motor current: 10 mA per newton of grip force
 _BLOCK_REGISTERS = 8  # the manual reserves 16 bytes on each side
 _WRITE_FUNCTIONS = frozenset({6, 16, 23})

@@ -31,6 +31,10 @@ class ProtocolConfig:
     grip_point_jitter_mm: float = 3.0
     friction_jitter: float = 0.05
     hold_margin: float = 1.3  # the hold width grips with this multiple of F_h
+    # The experimenter raises the gripper's force setting (rFR) for an object the configured limit cannot
+    # hold, to what the hold needs (at most the 2F-85's 235 N), as they set the widths per object. Off by
+    # default: the paper's objects and the training ranges need at most the 20 N setting (but 1.5 %).
+    force_per_object: bool = False
     rts_open_range: tuple[float, float] = (0.1, 0.5)  # Rotate-To-Stop opens to this share of F_h
     weight_margin: float = 1.15  # Rotate-To-Stop keeps this multiple of the force that carries the weight
     ag_loosen_margin: float = 1.0  # Angle-Goal loosens to this multiple of the force that holds the listed object at φ0

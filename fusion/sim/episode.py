@@ -19,7 +19,7 @@ from fusion.data.timing import DT_S, SAMPLE_RATE_HZ
 from fusion.data.trial import Protocol, Trial, TrialMeta
 from fusion.sim.camera import SideCamera
 from fusion.sim.config import SimConfig
-from fusion.sim.gripper import SimGripper
+from fusion.sim.gripper import FORCE_RANGE_N, SimGripper
 from fusion.sim.objects import G_M_S2, ObjectSpec
 from fusion.sim.physics import PivotParams, PivotState, step
 from fusion.sim.protocols import TrialSpec
@@ -91,14 +91,18 @@ class _Episode:
         # they follow the object as listed, not this grasp's friction and grip point.
         self.nominal = spec.obj.with_tape() if spec.taped else spec.obj
         # F_h: the per-jaw force that just holds the object horizontal; the hold width grips above it.
-        rho_nominal = self.sensor.friction_radius_m(config.gripper.force_limit_n)
-        self.f_horizontal = self.nominal.gravity_torque_max_nm / (2.0 * self.nominal.mu_static * rho_nominal)
-        self.f_hold = min(p.hold_margin * self.f_horizontal, config.gripper.force_limit_n)
+        gripper = config.gripper
+        self.f_horizontal = self._force_to_hold(gripper.force_limit_n)
+        if p.force_per_object and p.hold_margin * self.f_horizontal > gripper.force_limit_n:
+            limit = min(p.hold_margin * self.f_horizontal, FORCE_RANGE_N[1])
+            gripper = dataclasses.replace(gripper, force_limit_n=limit)
+            self.f_horizontal = self._force_to_hold(limit)
+        self.f_hold = min(p.hold_margin * self.f_horizontal, gripper.force_limit_n)
         self.f_weight = obj.mass_kg * G_M_S2 / (2.0 * obj.mu_static)  # below this it slides out
         rho = self.sensor.friction_radius_m(self.f_hold)
         self.params = PivotParams.for_object(obj, friction_radius_m=rho, friction=config.friction.for_grasp(rng))
         self.press = self.sensor.press_model()
-        self.gripper = SimGripper(config.gripper, object_mm=obj.thickness_mm, press=self.press,
+        self.gripper = SimGripper(gripper, object_mm=obj.thickness_mm, press=self.press,
                                   start_counts=self._counts_for(self.f_hold), rng=rng)
         self.state = PivotState(phi=self.phi0, phi0=self.phi0,
                                 torque=self.params.gravity_torque * math.cos(self.phi0))  # held still
@@ -129,6 +133,12 @@ class _Episode:
         last = self.rec.last()
         return self.contact(*(np.array([last[k]]) for k in ("phi", "omega", "accel", "normal", "torque",
                                                             "slipping", "capacity")))
+
+    def _force_to_hold(self, force_limit_n: float) -> float:
+        """F_h (N per jaw): the force that just holds the listed object horizontal, with the pads' friction
+        radius at the force limit ``force_limit_n`` (N)."""
+        rho = self.sensor.friction_radius_m(force_limit_n)
+        return self.nominal.gravity_torque_max_nm / (2.0 * self.nominal.mu_static * rho)
 
     def _counts_for(self, force_n: float) -> int:
         """The widest jaw position (counts) that still grips with at least ``force_n``."""

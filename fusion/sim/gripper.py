@@ -28,6 +28,9 @@ import numpy as np
 
 from fusion.data.gripper_counts import MAX_COUNT, counts_of, width_of
 
+# 2F-85 data sheet: closing speed 20 … 150 mm/s and grip force 20 … 235 N over the 0 … 255 settings.
+SPEED_RANGE_MM_S = (20.0, 150.0)
+FORCE_RANGE_N = (20.0, 235.0)
 RIGID_STIFFNESS_N_PER_MM = 400.0  # the jaws against bottomed-out pads: the fingers' structure and a hard object
 
 

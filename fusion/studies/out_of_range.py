@@ -12,6 +12,7 @@ and the fused estimate's NEES-in-bound share. The filter must not be worse than 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from typing import Any
 
@@ -25,7 +26,7 @@ from fusion.learned.evaluate import score
 from fusion.learned.models import Estimator
 from fusion.learned.sensor import predict
 from fusion.sim.collect import simulate_many
-from fusion.sim.config import SimConfig
+from fusion.sim.config import ProtocolConfig, SimConfig
 from fusion.sim.objects import ObjectSpec
 from fusion.sim.protocols import sampled_trials
 from fusion.sim.random_objects import RandomObjectRanges, random_objects_report
@@ -37,10 +38,13 @@ from fusion.sim.random_objects import RandomObjectRanges, random_objects_report
 OUT_OF_RANGE = RandomObjectRanges(length_mm=(200.0, 320.0), mass_g=(150.0, 400.0), grip_to_com_mm=(40.0, 134.4),
                                   rigid_stiffness_n_per_mm=(6.0, 20.0), deformable_stiffness_n_per_mm=(1.5, 5.0))
 PROTOCOLS = (Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL)
+# The experimenter raises the gripper's force setting where the 20 N setting cannot grip with the hold's
+# margin (90 % of these trials, 1.5 % of the training range's), as a rig user would: else most trials
+# (69 % at 20 N) would be of an object that falls out of its starting hold, which nobody pivots.
+SIM_CONFIG = SimConfig(protocol=dataclasses.replace(ProtocolConfig(), force_per_object=True))
 # An object that turned more than this (deg) by the end of the 0.5 s hold was not held by the hold
-# width: the grip force stops at the gripper's force limit, which holds no object this heavy and
-# this far from its CoM. Nothing the fusions see says how far it went before the torque's reference
-# was taken (:class:`fusion.torque.TorqueReference`).
+# width (one heavier than even the 235 N setting holds). Nothing the fusions see says how far it went
+# before the torque's reference was taken (:class:`fusion.torque.TorqueReference`).
 HOLD_SLIP_DEG = 5.0
 RATIO_LIMIT = 1.25  # the fused α MAE may exceed the network's by at most this factor on any object
 
@@ -57,7 +61,7 @@ def simulate(objects: Sequence[ObjectSpec], *, trials_per_object: int, seed: int
     sections (a heavy object can fall and settle within the 1.5 s of IS + SS)."""
     specs = sampled_trials(list(objects), list(PROTOCOLS), n_trials=trials_per_object * len(objects), seed=seed)
     seqs, counts = [], {"n_simulated": len(specs), "n_invalid": 0, "n_too_short": 0}
-    for i, outcome in simulate_many(specs, config=SimConfig(), workers=workers, progress=progress,
+    for i, outcome in simulate_many(specs, config=SIM_CONFIG, workers=workers, progress=progress,
                                     desc="simulating out-of-range trials"):
         if not outcome.valid:
             counts["n_invalid"] += 1
