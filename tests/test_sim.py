@@ -576,8 +576,9 @@ def test_the_bare_device_acts_at_once_and_moves_at_its_rated_speed():
 @pytest.mark.parametrize("protocol", [RTS, AG])
 def test_a_force_set_per_object_holds_what_the_20_n_setting_drops(objects, protocol):
     """A magnet ten times as heavy, gripped near its end, falls out of the 20 N setting's hold; with
-    the force set per object (protocol.force_per_object) the hold holds it and the trial pivots, and an
-    object the 20 N setting holds gets the very same trial either way."""
+    the force set per object (protocol.force_per_object) the hold holds it, the trial pivots and records
+    the force setting it was made with, and an object the 20 N setting holds gets the very same trial
+    either way."""
     magnet = next(o for o in objects if o.name == "magnet")
     heavy = dataclasses.replace(magnet, name="heavy magnet", mass_g=300.0, grip_to_com_mm=80.0)
     per_object = SimConfig(protocol=dataclasses.replace(SimConfig().protocol, force_per_object=True))
@@ -592,7 +593,9 @@ def test_a_force_set_per_object_holds_what_the_20_n_setting_drops(objects, proto
     assert trial(heavy, SimConfig()).alpha_true_deg[IS_SAMPLES - 1] > 45.0  # fell during the 0.5 s hold
     held = trial(heavy, per_object)
     assert np.all(held.alpha_true_deg[:IS_SAMPLES] == 0.0) and held.alpha_true_deg.max() > 30.0
+    assert held.meta.config["gripper"]["force_limit_n"] > SimConfig().gripper.force_limit_n  # the setting it held with
     light, light_per_object = trial(magnet, SimConfig()), trial(magnet, per_object)
+    assert light_per_object.meta.config["gripper"] == light.meta.config["gripper"]
     np.testing.assert_array_equal(light.tactile, light_per_object.tactile)
     np.testing.assert_array_equal(light.alpha_true_deg, light_per_object.alpha_true_deg)
 

@@ -270,7 +270,8 @@ def _finish(ep: _Episode, reason: str, *, extra: dict[str, np.ndarray] | None = 
     meta = TrialMeta(
         object_name=obj.name, protocol=spec.protocol, source="sim", goal_deg=spec.goal_deg,
         approach_deg=spec.approach_deg, perturb_deg=spec.perturb_deg, phi0_deg=math.degrees(ep.phi0),
-        taped=spec.taped, seed=spec.seed, object=obj.to_json_dict(), config=config.to_json_dict(),
+        taped=spec.taped, seed=spec.seed, object=obj.to_json_dict(),
+        config=dataclasses.replace(config, gripper=ep.gripper.config).to_json_dict(),  # its force setting
         events={k: round(v, 6) for k, v in ep.events.items()},
     )
     trial = Trial(
