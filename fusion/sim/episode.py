@@ -93,10 +93,10 @@ class _Episode:
         # F_h: the per-jaw force that just holds the object horizontal; the hold width grips above it.
         gripper = config.gripper
         self.f_horizontal = self._force_to_hold(gripper.force_limit_n)
-        if p.force_per_object and p.hold_margin * self.f_horizontal > gripper.force_limit_n:
-            limit = min(p.hold_margin * self.f_horizontal, FORCE_RANGE_N[1])
-            gripper = dataclasses.replace(gripper, force_limit_n=limit)
-            self.f_horizontal = self._force_to_hold(limit)
+        needed = p.hold_margin * self.f_horizontal
+        if p.force_per_object and needed > gripper.force_limit_n:
+            gripper = dataclasses.replace(gripper, force_limit_n=min(needed, FORCE_RANGE_N[1]))
+            self.f_horizontal = self._force_to_hold(gripper.force_limit_n)
         self.f_hold = min(p.hold_margin * self.f_horizontal, gripper.force_limit_n)
         self.f_weight = obj.mass_kg * G_M_S2 / (2.0 * obj.mu_static)  # below this it slides out
         rho = self.sensor.friction_radius_m(self.f_hold)
