@@ -35,26 +35,15 @@ class LinearPrior:
         return self.a, self.b - self.a @ (x - self.x_lin)
 
 
-def graph(blocks: Blocks, prior: tuple[np.ndarray, np.ndarray], damping: float = 0.0) -> gtsam.GaussianFactorGraph:
-    """The blocks as gtsam factors, with ``prior`` (A, b) on the first step's state and, with
-    ``damping`` λ > 0, Marquardt's rows √(λ·diag JᵀJ)·δ = 0 on every state (scaled by each
-    state's own information, so that λ means the same for α, ω and the gains)."""
+def graph(blocks: Blocks, prior: tuple[np.ndarray, np.ndarray]) -> gtsam.GaussianFactorGraph:
+    """The blocks as gtsam factors, with ``prior`` (A, b) on the first step's state."""
     g = gtsam.GaussianFactorGraph()
-    dim, start = blocks.a_cur.shape[2], blocks.start
-    a_prev, a_cur, b = blocks.a_prev, blocks.a_cur, blocks.b
-    if damping > 0.0:
-        length = len(b)
-        information = np.sum(a_cur**2, axis=1)
-        information[:-1] += np.sum(a_prev[1:] ** 2, axis=1)
-        information[0] += np.sum(prior[0] ** 2, axis=0)
-        a_prev = np.concatenate([a_prev, np.zeros((length, dim, dim))], axis=1)
-        a_cur = np.concatenate([a_cur, np.sqrt(damping * information)[:, :, None] * np.eye(dim)], axis=1)
-        b = np.concatenate([b, np.zeros((length, dim))], axis=1)
-    a0, b0 = dataclasses.replace(blocks, a_cur=a_cur, b=b).first_rows(prior)
-    g.add(gtsam.JacobianFactor(start, a0, b0, _unit(len(b0))))
-    rows = b.shape[1]
-    for j in range(1, len(b)):
-        g.add(gtsam.JacobianFactor(start + j - 1, a_prev[j], start + j, a_cur[j], b[j], _unit(rows)))
+    a0, b0 = blocks.first_rows(prior)
+    g.add(gtsam.JacobianFactor(blocks.start, a0, b0, _unit(len(b0))))
+    unit = _unit(blocks.b.shape[1])
+    for j in range(1, len(blocks.b)):
+        g.add(gtsam.JacobianFactor(blocks.start + j - 1, blocks.a_prev[j], blocks.start + j, blocks.a_cur[j],
+                                   blocks.b[j], unit))
     return g
 
 
@@ -65,15 +54,14 @@ def _ordering(keys) -> gtsam.Ordering:
     return ordering
 
 
-def solve(blocks: Blocks, prior: tuple[np.ndarray, np.ndarray], damping: float = 0.0, *,
+def solve(blocks: Blocks, prior: tuple[np.ndarray, np.ndarray], *,
           newest_first: bool = False) -> tuple[np.ndarray, gtsam.GaussianBayesNet]:
-    """The least-squares step δ (L, dim) of the blocks (damped by ``damping``, see :func:`graph`),
-    and the Bayes net of their elimination, oldest first (:func:`marginal_covariances` reads it)
+    """The least-squares step δ (L, dim) of the blocks, and the Bayes net of their elimination, oldest first (:func:`marginal_covariances` reads it)
     or ``newest_first`` (then its last conditional is the oldest state's marginal:
     :func:`oldest_marginal`)."""
     length, dim = blocks.b.shape[0], blocks.a_cur.shape[2]
     keys = range(blocks.start, blocks.start + length)
-    bayes_net = graph(blocks, prior, damping).eliminateSequential(_ordering(reversed(keys) if newest_first else keys))
+    bayes_net = graph(blocks, prior).eliminateSequential(_ordering(reversed(keys) if newest_first else keys))
     return bayes_net.optimize().vector().reshape(length, dim), bayes_net
 
 

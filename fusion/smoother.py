@@ -6,11 +6,12 @@ Each iteration: the trial's residuals and Jacobians in one vectorised pass
 (:class:`fusion.trial_problem.TrialProblem`), one ``JacobianFactor`` per step, gtsam's sequential
 QR for the step (:mod:`fusion.linear_solve`). The linearisation's discrete choices (gates,
 violated constraints, the falls-only clip's branch) are made for a few Gauss-Newton iterations,
-the first ungated, then held while Levenberg–Marquardt solves the smooth problem they define
+the first ungated, then held while Gauss-Newton with a line search solves the smooth problem they define
 (:func:`_gauss_newton`). The clipped problem is not convex in which steps stick: from different
-starts the held choices can differ and so can the optimum (measured: within 0.2° on toothpaste
-and spray1 trials, costs within 0.1 %; up to 7° on pill and shampoo trials, where a graduated
-start from a rounded clip did not help either). The marginal covariances come from the
+starts the held choices can differ and so can the optimum (measured on 60 of the bundled model's
+unseen-object trials, started from the EKF's trajectory instead of the network's: α within 0.1° of
+each other on 58 % of them, median 0.06°, up to 10° where the object swings back up, which the
+falls-only model cannot follow, and the two optima's costs differ by up to 60 %). The marginal covariances come from the
 elimination at the solution, and α's has the sources' disagreement with the solution added, as the
 EKF's has (:class:`~fusion.state_space.DisagreementFloor`, frame by frame along the trial).
 
@@ -53,11 +54,12 @@ from fusion.learned.sensor import predict
 from fusion.linear_solve import LinearPrior, marginal_covariances, marginalise_first, oldest_marginal, solve
 from fusion.trial_problem import ActiveSet, Blocks, TrialProblem
 
-MAX_ITERATIONS = 30
+MAX_ITERATIONS = 30  # linearisations of the trial (line-search points included)
 FREEZE_AFTER = 4
-MIN_DAMPING = 1e-3
 STEP_TOLERANCE = (5e-5, 5e-4)  # converged when no α (rad) and no ω (rad/s) moves more in an accepted step
 COST_TOLERANCE = 1e-6  # … or the step lowered the cost by less than this share of it
+MODEL_AGREEMENT = 0.25  # a step is taken whole when the cost along it bends within this share of its linear model's
+STEP_RANGE = (0.1, 2.0)  # the shares of a Gauss-Newton step a line search may take
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,8 +93,8 @@ def _small(delta: np.ndarray) -> bool:
 def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Callable[[np.ndarray], tuple],
                   *, gate: bool, first_gated: bool) -> tuple[np.ndarray, Any, int, bool, Blocks]:
     """Iterate states x (L, dim) of steps ``start`` … to convergence: (x, the Bayes net of the
-    undamped problem at x, iterations, converged, the blocks at x under the held choices). ``first_gated``: gate from the first
-    iteration on.
+    problem at x, linearisations, converged, the blocks at x under the held choices).
+    ``first_gated``: gate from the first iteration on.
 
     The linearisation's choices (:class:`~fusion.trial_problem.ActiveSet`: gates, violated
     constraints, the torque's R at the state's speed, the clip's branches) are re-made at every
@@ -100,27 +102,66 @@ def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Calla
     at every iterate they cycle (the object stopping within one step or the next, a constraint on
     and off), since the optimum of the clipped problem often sits on such a boundary, which neither
     choice contains. The smooth least-squares problem the held choices define is then solved by
-    Levenberg–Marquardt (a step that raises the cost is taken back and damped harder by
-    Marquardt's λ, an accepted one relaxes λ) until an accepted step is below ``STEP_TOLERANCE``
+    Gauss-Newton with a line search (:func:`_line_search`) until a step is below ``STEP_TOLERANCE``
     or lowers the cost by less than ``COST_TOLERANCE`` of it."""
-    choices, damping, kept, frozen, delta = None, 0.0, None, False, None
-    for iteration in range(1, MAX_ITERATIONS + 1):
-        gated = gate and (first_gated or iteration > 1)
-        blocks = problem.linearise(x, start, gate=gated, choices=choices if frozen else None,
-                                   prior=prior(x[0]))
-        if kept is not None and blocks.cost > kept[1].cost * (1.0 + COST_TOLERANCE):
-            x, blocks = kept  # the step raised the cost: back, and damp harder
-            damping = max(10.0 * damping, MIN_DAMPING)
-        elif kept is not None:
-            if _small(delta) or kept[1].cost - blocks.cost <= COST_TOLERANCE * blocks.cost:
-                return x, solve(blocks, prior(x[0]))[1], iteration, True, blocks
-            damping = damping / 3.0 if damping > MIN_DAMPING else 0.0
+    choices, frozen, iteration = None, False, 1
+    blocks = problem.linearise(x, start, gate=gate and first_gated, prior=prior(x[0]))
+    while iteration < MAX_ITERATIONS:
         frozen = frozen or iteration > FREEZE_AFTER or (choices is not None and blocks.choices.same_as(choices))
-        delta, _ = solve(blocks, prior(x[0]), damping=damping)
-        kept, choices = ((x, blocks) if frozen else None), blocks.choices
-        x = x + delta
-    blocks = problem.linearise(x, start, gate=gate, choices=choices, prior=prior(x[0]))
+        choices = blocks.choices
+        delta, _ = solve(blocks, prior(x[0]))
+        if not frozen:
+            x = x + delta
+            iteration += 1
+            blocks = problem.linearise(x, start, gate=gate, prior=prior(x[0]))
+            continue
+        if _small(delta):  # x is where the held problem's step would take it
+            return x, solve(blocks, prior(x[0]))[1], iteration, True, blocks
+        before = blocks.cost
+        step, blocks, used = _line_search(x, blocks, delta, prior(x[0])[0], MAX_ITERATIONS - iteration,
+                                          lambda y: problem.linearise(y, start, gate=gate, choices=choices,
+                                                                      prior=prior(y[0])))
+        iteration += used
+        if step is None:  # no share of the step lowers the cost: x is as low as the held problem goes
+            return x, solve(blocks, prior(x[0]))[1], iteration, iteration < MAX_ITERATIONS, blocks
+        x = x + step
+        if _small(step) or before - blocks.cost <= COST_TOLERANCE * blocks.cost:
+            return x, solve(blocks, prior(x[0]))[1], iteration, True, blocks
     return x, solve(blocks, prior(x[0]))[1], MAX_ITERATIONS, False, blocks
+
+
+def _line_search(x: np.ndarray, blocks: Blocks, delta: np.ndarray, prior_a: np.ndarray, budget: int,
+                 linearise: Callable[[np.ndarray], Blocks]) -> tuple[np.ndarray | None, Blocks, int]:
+    """The share t·δ of the Gauss-Newton step δ of ``blocks`` (made at x, with the prior's rows
+    ``prior_a`` on the first state) to take, the blocks ``linearise`` makes there, and how many
+    linearisations it took (at most ``budget``); (None, ``blocks``, n) where none tried lowers the cost.
+
+    The whole step is taken when the cost along it is the linear model's quadratic (curvature within
+    ``MODEL_AGREEMENT``); else the quadratic through the cost at 0, its slope there (−2·m, m the
+    model's decrease) and the cost at 1 says where along δ the cost is lowest, and that share
+    (within ``STEP_RANGE``) is tried too, halved until the cost falls (down to a hundredth of the step). On these trials the model
+    is often off by 2× along a weakly observed direction (the gains with the angle): Gauss-Newton
+    then steps to the far side of the valley and back, every step accepted (measured: 26 steps in
+    a row, each the last one reversed, at ~0.3 % of the cost each), where the line search lands
+    near its floor in one."""
+    cost0, model = blocks.cost, blocks.model_decrease(delta, prior_a)
+    tried: list[tuple[float, Blocks]] = []
+    share = 1.0
+    while model > 0.0 and len(tried) < budget and share >= STEP_RANGE[0] ** 2:
+        tried.append((share, linearise(x + share * delta)))
+        if len(tried) > 1:
+            if min(b.cost for _, b in tried) < cost0:
+                break
+            share = min(t for t, _ in tried) / 2.0
+            continue
+        curvature = tried[0][1].cost - cost0 + 2.0 * model  # of the quadratic through φ(0), φ'(0), φ(1)
+        if abs(curvature / model - 1.0) <= MODEL_AGREEMENT:
+            break
+        share = float(np.clip(model / curvature, *STEP_RANGE)) if curvature > 0.0 else STEP_RANGE[1]
+    share, best = min(tried, key=lambda t: t[1].cost, default=(0.0, blocks))
+    if best.cost >= cost0:
+        return None, blocks, len(tried)
+    return share * delta, best, len(tried)
 
 
 def solve_batch(problem: TrialProblem, start: np.ndarray | None = None, *, gate: bool = True) -> Solution:

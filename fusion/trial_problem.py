@@ -66,6 +66,14 @@ class Blocks:
         dim = self.a_cur.shape[2]
         return np.vstack([prior[0], self.a_cur[0, dim:]]), np.concatenate([prior[1], self.b[0, dim:]])
 
+    def model_decrease(self, delta: np.ndarray, prior_a: np.ndarray) -> float:
+        """½‖A·δ‖² for a step δ (L, dim) with the prior's rows ``prior_a`` on the first state: what
+        the linear model says the least-squares step δ lowers the cost by (its slope along δ is
+        −2× that, as Aᵀ(b − Aδ) = 0 there)."""
+        a_delta = np.einsum("kmd,kd->km", self.a_cur, delta)
+        a_delta[1:] += np.einsum("kmd,kd->km", self.a_prev[1:], delta[:-1])
+        return 0.5 * float(np.sum(a_delta**2) + np.sum((prior_a @ delta[0]) ** 2))
+
     @property
     def cost(self) -> float:
         """½·Σ of the whitened residuals squared: the problem's cost at the linearisation point."""

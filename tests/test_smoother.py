@@ -23,10 +23,10 @@ from fusion.fused import FusionParams, run_fused
 from fusion.learned.sensor import predict
 from fusion.sim import select_objects, simulate_trial
 from fusion.sim.protocols import TrialSpec
-from fusion.smoother import Solution, solve_batch, solve_fixed_lag
+from fusion.smoother import STEP_RANGE, Solution, _line_search, solve_batch, solve_fixed_lag
 from fusion.state_space import EkfConfig
 from fusion.torque import TorqueNoise
-from fusion.trial_problem import TrialProblem
+from fusion.trial_problem import Blocks, TrialProblem
 
 LINEAR = PriorParams(kappa=0.0, beta=0.0, damping=0.8, kappa_std=0, beta_std=0, sigma_alpha=2e-3, sigma_omega=0.05,
                      sigma_kappa_step=0, sigma_beta_step=0, falls_only=False)
@@ -76,6 +76,43 @@ def test_batch_smoother_equals_filterpy_rts_on_a_linear_model():
     assert solution.converged and solution.iterations <= 3  # linear: the first step is the answer, the next confirm it
     np.testing.assert_allclose(solution.mean, xs_s, rtol=0, atol=1e-9)
     np.testing.assert_allclose(solution.cov, ps_s, rtol=1e-6, atol=1e-14)
+
+
+def _along(cost0: float, model: float, curvature: float):
+    """The blocks at x = 0 of a one-state problem whose step δ = 1 the linear model says lowers the
+    cost ``cost0`` by ``model``, and a linearisation whose cost along δ is the quadratic
+    cost0 − 2·model·t + curvature·t² (the linear model's: curvature = model)."""
+    def blocks(cost: float) -> Blocks:
+        return Blocks(start=0, a_prev=np.zeros((1, 1, 1)), a_cur=np.full((1, 1, 1), math.sqrt(2.0 * model)),
+                      b=np.array([[math.sqrt(2.0 * cost)]]), choices=None)
+
+    return blocks(cost0), lambda x: blocks(cost0 - 2.0 * model * x[0, 0] + curvature * x[0, 0] ** 2)
+
+
+@pytest.mark.parametrize(("curvature", "share", "linearisations"),
+                         [(1.0, 1.0, 1),  # the cost bends as the model says: the whole step
+                          (1.2, 1.0, 1),  # within MODEL_AGREEMENT of it: the whole step
+                          (2.0, 0.5, 2),  # twice: Gauss-Newton would land on the far side, as far up
+                          (4.0, 0.25, 2),  # the whole step raises the cost: the quadratic's floor
+                          (0.5, 2.0, 2)])  # half: the floor is beyond the step, as far as STEP_RANGE lets
+def test_the_line_search_lands_on_the_floor_along_the_step(curvature, share, linearisations):
+    start, linearise = _along(10.0, 1.0, curvature)
+    step, blocks, used = _line_search(np.zeros((1, 1)), start, np.ones((1, 1)), np.zeros((0, 1)), 30, linearise)
+    assert step[0, 0] == pytest.approx(share) and used == linearisations
+    assert blocks.cost == pytest.approx(10.0 - 2.0 * share + curvature * share**2)
+
+
+def test_the_line_search_gives_up_where_nothing_along_the_step_is_lower():
+    start, _ = _along(10.0, 1.0, 1.0)
+    tried = []
+
+    def rising(x):
+        tried.append(float(x[0, 0]))
+        return _along(10.0 + x[0, 0], 1.0, 1.0)[0]
+
+    step, blocks, used = _line_search(np.zeros((1, 1)), start, np.ones((1, 1)), np.zeros((0, 1)), 30, rising)
+    assert step is None and blocks is start and used == len(tried)
+    assert tried[0] == 1.0 and min(tried) >= STEP_RANGE[0] ** 2 and min(tried) < 2 * STEP_RANGE[0] ** 2  # halved down to a hundredth
 
 
 def test_the_marginal_covariances_are_gtsams_own():

@@ -51,7 +51,9 @@ def bench_infer(*, n_frames: int, seed: int) -> list[dict[str, Any]]:
 
 def bench_fuse(network: Estimator, params, seqs: list[TrialSequence], *, lag_s: float = 1.0) -> list[dict[str, Any]]:
     """Per-tick latency of network + EKF, and of each stage alone, over real trials; then the
-    offline smoother: the batch solve's trials per second (the network's pass not counted), and
+    offline smoother: the batch solve's trials per second (the network's pass not counted; the
+    first trial solved once untimed before, as many trials are smoothed in one process, and that
+    first call's time, casadi's compilation in it, reported beside), and
     the latency per step with ``lag_s`` of our fixed-lag smoother and of gtsam's iSAM2 one on the
     same factors, with how far each lands from the batch solve — all in one run, on one thread.
     Each fixed-lag smoother first runs the first trial untimed, as an online one would warm up:
@@ -82,6 +84,9 @@ def bench_fuse(network: Estimator, params, seqs: list[TrialSequence], *, lag_s: 
             rows.append({"stage": stage, "preset": network.config.kind.value, "p50_ms": p50, "p99_ms": p99,
                          "n": len(samples), "tick_budget_share_p99": p99 / budget_ms})
         problems = [TrialProblem(params, predict(network, s).mapped(params.network_map), s) for s in seqs]
+        start = time.perf_counter()
+        solve_batch(problems[0])  # untimed below: the process's first linearisation compiles casadi's map
+        first_call_ms = (time.perf_counter() - start) * 1000.0
         trial_s, iterations, converged, batches = [], [], [], []
         for problem in problems:
             start = time.perf_counter()
@@ -93,7 +98,8 @@ def bench_fuse(network: Estimator, params, seqs: list[TrialSequence], *, lag_s: 
         p50, p99 = _percentiles(trial_s)
         rows.append({"stage": "smoother_batch", "per_second": len(seqs) / sum(trial_s), "p50_ms": p50, "p99_ms": p99,
                      "n": len(seqs), "mean_steps": float(np.mean([p.steps for p in problems])),
-                     "mean_iterations": float(np.mean(iterations)), "converged_share": float(np.mean(converged))})
+                     "mean_iterations": float(np.mean(iterations)), "converged_share": float(np.mean(converged)),
+                     "first_call_ms": first_call_ms})
         for stage, smoother in (("smoother_fixed_lag_step", FixedLagSmoother), ("isam2_fixed_lag_step", Isam2FixedLag)):
             warm = smoother(problems[0], lag_s)  # untimed: what a first window of each length builds
             for _ in range(problems[0].steps):
