@@ -23,6 +23,7 @@ from fusion.dynamics import PivotModel, PivotRecord, PriorParams, grip_force, id
 from fusion.ekf import PivotEkf, PriorFallback
 from fusion.estimate import Estimate
 from fusion.learned.checkpoint import CheckpointInfo
+from fusion.learned.envelope import InputEnvelope
 from fusion.learned.evaluate import score
 from fusion.learned.models import Estimator
 from fusion.learned.sensor import StreamingSensor, predict
@@ -40,6 +41,7 @@ class FusionParams:
     ekf: EkfConfig
     augmented: bool = True
     recalibration: Recalibration | None = None
+    input_envelope: InputEnvelope | None = None  # the network's training inputs; None: every frame is measured
 
     @classmethod
     def from_checkpoint(cls, info: CheckpointInfo) -> FusionParams:
@@ -55,18 +57,28 @@ class FusionParams:
         """The map applied to the network's σ̂ before the filter uses it (None: σ̂ as predicted)."""
         return None if self.recalibration is None else self.recalibration.network
 
+    def withheld(self, net: Estimate, frames: np.ndarray) -> Estimate:
+        """The network's estimate (a frame's or a trial's) as both fusions measure it: not where its
+        frame is beyond the network's training inputs (:class:`~fusion.learned.envelope.InputEnvelope`)."""
+        return net if self.input_envelope is None else self.input_envelope.withheld(net, frames)
+
     def to_json_dict(self) -> dict[str, Any]:
         ekf = {**dataclasses.asdict(self.ekf), "correlation": self.ekf.correlation.value}
         ekf.update({k: list(ekf[k]) for k in _PAIRS})
         ekf["torque"] = None if self.ekf.torque is None else self.ekf.torque.to_json_dict()
-        return {"prior": self.prior.to_json_dict(), "ekf": ekf, "augmented": self.augmented}
+        out = {"prior": self.prior.to_json_dict(), "ekf": ekf, "augmented": self.augmented}
+        if self.input_envelope is not None:
+            out["input_envelope"] = self.input_envelope.to_json_dict()
+        return out
 
     @classmethod
     def from_json_dict(cls, d: dict[str, Any]) -> FusionParams:
         ekf = {**d["ekf"], "correlation": Correlation(d["ekf"]["correlation"])}
         ekf.update({k: tuple(ekf[k]) for k in _PAIRS})
         ekf["torque"] = None if ekf.get("torque") is None else TorqueNoise.from_json_dict(ekf["torque"])
-        return cls(prior=PriorParams.from_json_dict(d["prior"]), ekf=EkfConfig(**ekf), augmented=d["augmented"])
+        envelope = None if d.get("input_envelope") is None else InputEnvelope.from_json_dict(d["input_envelope"])
+        return cls(prior=PriorParams.from_json_dict(d["prior"]), ekf=EkfConfig(**ekf), augmented=d["augmented"],
+                   input_envelope=envelope)
 
 
 _PAIRS = ("r_inflation", "bias_rho", "bias_share")
@@ -84,7 +96,8 @@ MIN_NEES_IN_BOUNDS = 0.9
 def fit(network: Estimator, seqs: Sequence[TrialSequence], *,
         correlation: Correlation = Correlation.INFLATION, torque: bool = False) -> FusionParams:
     """Identify the prior and measure the network's error correlation on (training) trials; both
-    treatments' numbers are stored, ``correlation`` picks the EKF's. With ``torque``, the noise of
+    treatments' numbers are stored, ``correlation`` picks the EKF's; the trials' frames are the
+    network's input envelope (:class:`~fusion.learned.envelope.InputEnvelope`). With ``torque``, the noise of
     the gravity-torque measurement too (:func:`fit_torque_noise`). Then the process-noise
     scale (and with ``torque`` the ratio's σ₁, the fitted one or one of ``TORQUE_SPEED_SIGMAS``):
     of ``NOISE_SCALES``, the one whose EKF has the lowest α MAE over DR and SS on (up to
@@ -105,7 +118,8 @@ def fit(network: Estimator, seqs: Sequence[TrialSequence], *,
     ekf = EkfConfig(correlation=correlation, r_inflation=tuple(inflation), bias_rho=tuple(rho), bias_share=tuple(share))
     if torque:
         ekf = dataclasses.replace(ekf, torque=fit_torque_noise(seqs, ekf.hold_samples))
-    params = FusionParams(prior=prior, ekf=ekf)
+    envelope = InputEnvelope.of([s.frames for s in seqs], network.input_std.detach().cpu().numpy())
+    params = FusionParams(prior=prior, ekf=ekf, input_envelope=envelope)
     return _choose_noise_scale(params, seqs[:NOISE_SCALE_TRIALS], preds[:NOISE_SCALE_TRIALS])
 
 
@@ -142,16 +156,20 @@ def _filter(params: FusionParams, phi0_rad: float, fallback: PriorFallback | Non
 
 
 def run_fused(params: FusionParams, seq: TrialSequence, net: Estimate, *,
-              fallback: PriorFallback | None = PriorFallback(), floor: bool = True) -> Estimate:
+              fallback: PriorFallback | None = PriorFallback(), floor: bool = True, envelope: bool = True) -> Estimate:
     """The EKF over a logged trial, given the network's raw estimate of it (its batch pass equals
     its streaming one, so this is what the online loop would have estimated); σ̂ is mapped by
-    ``params.network_map`` first, as :class:`FusedEstimator` does. ``fallback``: the filter's
-    prior-fit fallback (None: off, for comparisons). Returns the prior's state per frame, with the NIS."""
+    ``params.network_map`` first and frames beyond the network's input envelope are not measured,
+    as :class:`FusedEstimator` does. ``fallback``: the filter's prior-fit fallback (None: off, for
+    comparisons); ``envelope`` False: every frame measured (for comparisons). Returns the prior's
+    state per frame, with the NIS."""
     if seq.phi0_rad is None or seq.gripper_cmd is None:
         raise ValueError(f"trial {seq.name} lacks φ0 or the gripper command; the EKF needs both")
     ekf = _filter(params, seq.phi0_rad, fallback, floor)
-    net = net.mapped(params.network_map)
     frames = seq.frames.astype(np.float64)
+    net = net.mapped(params.network_map)
+    if envelope:
+        net = params.withheld(net, frames)
     return Estimate.stack([ekf.step(net.at(t), normal_n=n, gripper_cmd=c, torque_nmm=tq)
                            for t, (n, c, tq) in enumerate(zip(grip_force(frames), seq.gripper_cmd, pad_torque(frames)))])
 
@@ -162,20 +180,23 @@ class FusedEstimator:
     A frame with non-finite values (a dropped or corrupt frame) does not reach the network, whose
     hidden state is kept; the filter makes a predict-only step and the returned network estimate
     is None. With ``params.network_map`` the network's variances are mapped before the filter uses
-    them, and the returned estimate's ``network`` carries the mapped ones.
+    them, and the returned estimate's ``network`` carries the mapped ones — also on a frame beyond
+    the network's input envelope, which the filter does not measure (:meth:`FusionParams.withheld`).
     """
 
     def __init__(self, network: Estimator, params: FusionParams, *, phi0_rad: float) -> None:
         self.network = StreamingSensor(network)
         self.ekf = _filter(params, phi0_rad)
         self._last_force = 0.0
-        self._sigma_map = params.network_map
+        self._params = params
 
     def step(self, frame: np.ndarray, *, gripper_cmd: float) -> Estimate:
         """The fused estimate of this frame; its ``network`` is the (mapped) network estimate it used."""
         frame = np.asarray(frame, dtype=np.float64)
         if frame.shape == (N_CHANNELS,) and not np.isfinite(frame).all():
             return self.ekf.step(None, normal_n=self._last_force, gripper_cmd=gripper_cmd)
-        net = self.network.step(frame).mapped(self._sigma_map)  # refuses a wrong channel count
+        net = self.network.step(frame).mapped(self._params.network_map)  # refuses a wrong channel count
         self._last_force = float(grip_force(frame))
-        return self.ekf.step(net, normal_n=self._last_force, gripper_cmd=gripper_cmd, torque_nmm=float(pad_torque(frame)))
+        fused = self.ekf.step(self._params.withheld(net, frame), normal_n=self._last_force, gripper_cmd=gripper_cmd,
+                              torque_nmm=float(pad_torque(frame)))
+        return dataclasses.replace(fused, network=net)  # what the network said, measured or not

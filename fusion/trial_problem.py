@@ -81,13 +81,15 @@ class Blocks:
 
 
 class TrialProblem:
-    """The trial's inputs and measurements, fixed once; :meth:`linearise` at any trajectory."""
+    """The trial's inputs and measurements, fixed once (the network's, less the frames beyond its
+    input envelope, as the EKF: :meth:`~fusion.fused.FusionParams.withheld`); :meth:`linearise` at any trajectory."""
 
     def __init__(self, params: FusionParams, net: Estimate, seq: TrialSequence) -> None:
         if seq.phi0_rad is None or seq.gripper_cmd is None:
             raise ValueError(f"trial {seq.name} lacks φ0 or the gripper command; the smoother needs both")
         self.space = StateSpace(PivotModel(params.prior, augmented=params.augmented), params.ekf, phi0_rad=seq.phi0_rad)
         frames = seq.frames.astype(np.float64)
+        net = params.withheld(net, frames)
         force = grip_force(frames)
         self.steps = len(force)
         self.inputs = np.stack([force, np.full(self.steps, seq.phi0_rad)], axis=1)

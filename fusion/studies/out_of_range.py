@@ -7,7 +7,7 @@ longer, softer objects held further from their centre of mass, so the prior iden
 training objects (its gravity gain κ, its friction) is confidently wrong there. Per object: the
 network's and the fused α MAE in the dynamic range (DR) and the steady state (SS), their ratio,
 and the fused estimate's NEES-in-bound share. The filter must not be worse than its own measurement
-(:mod:`fusion.ekf`'s prior-fit fallback).
+(:mod:`fusion.ekf`'s prior-fit fallback; the network's input envelope, :mod:`fusion.learned.envelope`).
 """
 
 from __future__ import annotations
@@ -72,9 +72,11 @@ def simulate(objects: Sequence[ObjectSpec], *, trials_per_object: int, seed: int
     return seqs, counts
 
 
-# the filters compared (run_fused's options): the EKF as it runs; without the disagreement floor
-# (its estimate's α variance is the filter's own); without the prior-fit fallback either
-VARIANTS = {"ekf": {}, "ekf_no_floor": {"floor": False}, "ekf_no_fallback": {"floor": False, "fallback": None}}
+# the filters compared (run_fused's options): the EKF as it runs; measuring the network on every
+# frame, its input envelope aside; without the disagreement floor (its estimate's α variance is the
+# filter's own); without the prior-fit fallback either
+VARIANTS = {"ekf": {}, "ekf_no_envelope": {"envelope": False}, "ekf_no_floor": {"floor": False},
+            "ekf_no_fallback": {"floor": False, "fallback": None}}
 
 
 def compare(network: Estimator, params: FusionParams, seqs: Sequence[TrialSequence], *,
