@@ -9,6 +9,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from fusion.cli.main import main
+from fusion.data.sequences import load_sequences
+from fusion.fused import FusionParams
+from fusion.learned import load
 
 DESIGN_KEYS = {"estimator", "object", "split", "n_trials", "alpha_mae_deg_IS", "alpha_mae_deg_DR", "alpha_mae_deg_SS",
                "omega_mae_deg_s_IS", "omega_mae_deg_s_DR", "omega_mae_deg_s_SS", "alpha_cov1", "alpha_cov2",
@@ -62,6 +65,10 @@ def test_fit_fusion_then_evaluate_network_and_ekf_side_by_side(data, tmp_path, c
     assert "fit-fusion" in capsys.readouterr().err
     assert main(["model", "fit-fusion", str(model), "--data", str(data)]) == 0
     assert "own training part" in capsys.readouterr().out
+    envelope = FusionParams.from_checkpoint(load(model)[1]).input_envelope  # the network's training inputs
+    training = [s.frames for s in load_sequences(data) if s.object_name != "pill"]
+    assert not any(envelope.outside(f).any() for f in training)
+    assert (np.concatenate(training).max(axis=0) < envelope.high).all()
     assert main(["evaluate", "--model", str(model), "--data", str(data), "--fuse", "none,ekf",
                  "--json", str(tmp_path / "f.json")]) == 0
     rows = json.loads((tmp_path / "f.json").read_text())["rows"]

@@ -141,7 +141,10 @@ def cmd_model_fit_fusion(args: argparse.Namespace) -> int:
               "dropped")
     out = save(model, args.out or args.model, training=info.training, fusion=params.to_json_dict(),
                recalibration=recal)
-    print(json.dumps(params.to_json_dict(), indent=2))
+    shown = params.to_json_dict()
+    if "input_envelope" in shown:  # 2 × 142 bounds: `pivot model info` has them
+        shown["input_envelope"] = f"each channel's range over the {len(seqs)} trials, widened by the network's input σ"
+    print(json.dumps(shown, indent=2))
     print(f"fusion parameters written to {out}")
     return 0
 
