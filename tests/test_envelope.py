@@ -49,6 +49,7 @@ def test_fusion_params_keep_the_envelope_through_json():
     back = FusionParams.from_json_dict(dataclasses.replace(params, input_envelope=envelope).to_json_dict())
     np.testing.assert_array_equal(back.input_envelope.low, envelope.low)
     np.testing.assert_array_equal(back.input_envelope.high, envelope.high)
+    assert back.input_envelope == envelope and back.input_envelope != InputEnvelope(envelope.low, envelope.high + 1.0)
     bare = dataclasses.replace(params, input_envelope=None).to_json_dict()
     assert "input_envelope" not in bare and FusionParams.from_json_dict(bare).input_envelope is None
 

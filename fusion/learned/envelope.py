@@ -24,7 +24,7 @@ from fusion.estimate import Estimate
 MARGIN_STD = 1.0  # the envelope reaches this many of the network's input σ beyond the training extremes
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, eq=False)
 class InputEnvelope:
     """Per-channel bounds (raw units, (N_CHANNELS,) each) of the frames a network was trained on."""
 
@@ -37,6 +37,12 @@ class InputEnvelope:
             if value.shape != (N_CHANNELS,):
                 raise ValueError(f"an input envelope's {name} has one bound per channel ({N_CHANNELS}), got {value.shape}")
             object.__setattr__(self, name, value)
+
+    def __eq__(self, other: object) -> bool:
+        return (isinstance(other, InputEnvelope) and np.array_equal(self.low, other.low)
+                and np.array_equal(self.high, other.high))
+
+    __hash__ = None  # mutable arrays inside
 
     @classmethod
     def of(cls, frames: Sequence[np.ndarray], input_std: np.ndarray) -> InputEnvelope:
