@@ -187,8 +187,9 @@ def test_the_fast_path_is_the_custom_factor_graph(bundled):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 16 is open: the clipped problem is not convex in which steps stick "
-                                       "and different starts find different local optima (measured here: α up to "
-                                       "0.16° apart on Rotate-To-Stop, 0.25° on Angle-Goal; on pill trials up to 7°)")
+                                       "and different starts find different local optima (measured here: the EKF's "
+                                       "and the fixed-lag starts within 0.006°, the perturbed ones up to 0.07° apart "
+                                       "on Rotate-To-Stop and 1.9° on Angle-Goal, at a 2.7 % higher cost)")
 @pytest.mark.parametrize("protocol", [Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL])
 def test_every_start_reaches_the_same_optimum(bundled, protocol):
     """The network's trajectory, the EKF's, the fixed-lag smoother's and two perturbed starts: the

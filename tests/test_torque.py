@@ -284,8 +284,9 @@ def test_a_ratio_that_keeps_failing_its_fit_test_is_let_in_where_network_and_pri
 def test_out_of_range_the_fused_estimate_follows_the_ratio_where_the_network_is_lost():
     """Freshly drawn heavy, long objects (``OUT_OF_RANGE``, a seed no benchmark uses), held with the
     force each needs: they fall 24–180° while the network's α̂ stops well short. The EKF, which reads the
-    fall from the torque ratio, stays within the issue's 1.25× of the network in DR and SS on every one of
-    them, is well below it pooled, and its covariance covers its error on most steps."""
+    fall from the torque ratio and does not take the network's estimate of frames beyond its input
+    envelope, stays within the issue's 1.25× of the network in DR and SS on every one of them, is
+    well below it pooled, and its covariance covers its error on most steps."""
     from fusion.learned.evaluate import score
     from fusion.learned.sensor import predict
     from fusion.studies.out_of_range import RATIO_LIMIT, draw_objects, simulate
@@ -300,7 +301,9 @@ def test_out_of_range_the_fused_estimate_follows_the_ratio_where_the_network_is_
     for obj, net_row in net_rows.items():
         for section in ("DR", "SS"):
             assert ekf_rows[obj][f"alpha_mae_deg_{section}"] <= RATIO_LIMIT * net_row[f"alpha_mae_deg_{section}"], obj
-    assert ekf_rows["all"]["alpha_mae_deg_DR"] < 0.9 * net_rows["all"]["alpha_mae_deg_DR"]
-    assert ekf_rows["all"]["alpha_mae_deg_SS"] < 0.6 * net_rows["all"]["alpha_mae_deg_SS"]
-    # its covariance says how wrong it is on most steps (0.65; without the disagreement floor 0.55)
-    assert ekf_rows["all"]["nees_in_bounds"] > 0.6
+    assert ekf_rows["all"]["alpha_mae_deg_DR"] < 0.6 * net_rows["all"]["alpha_mae_deg_DR"]  # 0.49
+    assert ekf_rows["all"]["alpha_mae_deg_SS"] < 0.2 * net_rows["all"]["alpha_mae_deg_SS"]  # 0.11
+    # its covariance says how wrong it is on most steps: 0.90, measuring the network on every frame 0.65
+    every_frame = [run_fused(_bundled_params(), s, p, envelope=False) for s, p in zip(seqs, nets)]
+    unfenced = next(r for r in score(every_frame, seqs, estimator="ekf", split="out-of-range") if r["object"] == "all")
+    assert ekf_rows["all"]["nees_in_bounds"] > 0.85 and unfenced["nees_in_bounds"] < 0.75
