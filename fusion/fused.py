@@ -96,9 +96,12 @@ MIN_NEES_IN_BOUNDS = 0.9
 def fit(network: Estimator, seqs: Sequence[TrialSequence], *,
         correlation: Correlation = Correlation.INFLATION, torque: bool = False) -> FusionParams:
     """Identify the prior and measure the network's error correlation on (training) trials; both
-    treatments' numbers are stored, ``correlation`` picks the EKF's; the trials' frames are the
-    network's input envelope (:class:`~fusion.learned.envelope.InputEnvelope`). With ``torque``, the noise of
-    the gravity-torque measurement too (:func:`fit_torque_noise`). Then the process-noise
+    treatments' numbers are stored, ``correlation`` picks the EKF's. With ``torque``, the noise of
+    the gravity-torque measurement too (:func:`fit_torque_noise`), and the trials' frames as the
+    network's input envelope (:class:`~fusion.learned.envelope.InputEnvelope`): beyond it the
+    ratio is what places the object, and without the torque the prior alone would (out of range
+    it is the more wrong: a torque-free fusion with an envelope was within 1.25× of the network on
+    44 % of the out-of-range objects, worst 3.46×, against 53 %, 2.45× without). Then the process-noise
     scale (and with ``torque`` the ratio's σ₁, the fitted one or one of ``TORQUE_SPEED_SIGMAS``):
     of ``NOISE_SCALES``, the one whose EKF has the lowest α MAE over DR and SS on (up to
     ``NOISE_SCALE_TRIALS`` of) the trials, among those whose NEES stays inside its 95 % bound on
@@ -118,7 +121,9 @@ def fit(network: Estimator, seqs: Sequence[TrialSequence], *,
     ekf = EkfConfig(correlation=correlation, r_inflation=tuple(inflation), bias_rho=tuple(rho), bias_share=tuple(share))
     if torque:
         ekf = dataclasses.replace(ekf, torque=fit_torque_noise(seqs, ekf.hold_samples))
-    envelope = InputEnvelope.of([s.frames for s in seqs], network.input_std.detach().cpu().numpy())
+    envelope = None
+    if torque:  # without it, the prior would be left alone where the network is not measured
+        envelope = InputEnvelope.of([s.frames for s in seqs], network.input_std.detach().cpu().numpy())
     params = FusionParams(prior=prior, ekf=ekf, input_envelope=envelope)
     return _choose_noise_scale(params, seqs[:NOISE_SCALE_TRIALS], preds[:NOISE_SCALE_TRIALS])
 

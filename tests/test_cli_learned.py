@@ -65,10 +65,7 @@ def test_fit_fusion_then_evaluate_network_and_ekf_side_by_side(data, tmp_path, c
     assert "fit-fusion" in capsys.readouterr().err
     assert main(["model", "fit-fusion", str(model), "--data", str(data)]) == 0
     assert "own training part" in capsys.readouterr().out
-    envelope = FusionParams.from_checkpoint(load(model)[1]).input_envelope  # the network's training inputs
-    training = [s.frames for s in load_sequences(data) if s.object_name != "pill"]
-    assert not any(envelope.outside(f).any() for f in training)
-    assert (np.concatenate(training).max(axis=0) < envelope.high).all()
+    assert FusionParams.from_checkpoint(load(model)[1]).input_envelope is None  # no torque: the network on every frame
     assert main(["evaluate", "--model", str(model), "--data", str(data), "--fuse", "none,ekf",
                  "--json", str(tmp_path / "f.json")]) == 0
     rows = json.loads((tmp_path / "f.json").read_text())["rows"]

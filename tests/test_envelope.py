@@ -101,3 +101,19 @@ def test_the_smoother_does_not_measure_the_network_beyond_the_envelope(cut_trial
     assert np.isnan(problem.z[cut]).all() and np.isfinite(problem.z[~cut]).all()
     reference = TrialProblem(dataclasses.replace(params, input_envelope=None), _unmeasured(mapped, cut), seq)
     np.testing.assert_array_equal(solve_batch(problem).mean, solve_batch(reference).mean)
+
+
+def test_a_fusion_with_the_torque_records_its_trials_envelope_and_one_without_none(pill_earbud_seqs):
+    """``fit`` with the torque: the envelope holds every frame of the trials it was fitted on, with
+    the margin to spare; without the torque there is none (the prior would be left alone)."""
+    from fusion.fused import fit
+
+    network, _ = load(default_model_path())
+    seqs = pill_earbud_seqs[:2]
+    envelope = fit(network, seqs, torque=True).input_envelope
+    frames = np.concatenate([s.frames for s in seqs])
+    assert not envelope.outside(frames).any()
+    margin = MARGIN_STD * network.input_std.numpy()
+    np.testing.assert_allclose(envelope.high, frames.max(axis=0) + margin, rtol=1e-6)
+    np.testing.assert_allclose(envelope.low, frames.min(axis=0) - margin, rtol=1e-6)
+    assert fit(network, seqs, torque=False).input_envelope is None

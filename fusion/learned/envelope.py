@@ -5,7 +5,9 @@ objects held with many times the grip force, softer pads) its inputs leave that 
 the frames of the out-of-range benchmark's objects, against 10 % of the unseen in-range objects'
 — and its estimate there is confidently wrong (measured: error 22° at a σ̂ of 0.8°, median over the
 steps where the fused NEES left its bound). The fusions do not take the network's estimate of a
-frame beyond the envelope: no calibration speaks for it. The envelope is each channel's
+frame beyond the envelope: no calibration speaks for it. (A fusion with the torque measurement
+has one: the ratio places the object there; without it the prior alone would, see
+:func:`fusion.fused.fit`.) The envelope is each channel's
 [min, max] over the training frames, widened by ``MARGIN_STD`` of the network's input standard
 deviation (that channel's), which keeps 99.9 % of the unseen in-range objects' frames inside.
 """
