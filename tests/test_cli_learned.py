@@ -9,7 +9,6 @@ import pyarrow.parquet as pq
 import pytest
 
 from fusion.cli.main import main
-from fusion.data.sequences import load_sequences
 from fusion.fused import FusionParams
 from fusion.learned import load
 
