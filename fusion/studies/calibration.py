@@ -89,8 +89,8 @@ EKF = Fusion(EstimateSource.EKF, run_fused)
 
 def smoother_fusion(config: Any = None, *, raw: bool = False) -> Fusion:
     """The smoother (``fusion.smoother``, gtsam) with ``config`` (default: the whole trial, robust:
-    what ``pivot evaluate --fuse smoother`` runs). ``raw`` off by default: a second pass at about a
-    second a trial buys only the before-everything row."""
+    what ``pivot evaluate --fuse smoother`` runs). ``raw`` off by default: a second pass (25 ms a
+    trial) buys only the before-everything row of a report."""
     from fusion.smoother import SmootherConfig, run_smoothed
 
     config = SmootherConfig() if config is None else config
