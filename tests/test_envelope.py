@@ -109,7 +109,7 @@ def test_a_fusion_with_the_torque_records_its_trials_envelope_and_one_without_no
     from fusion.fused import fit
 
     network, _ = load(default_model_path())
-    seqs = pill_earbud_seqs[:2]
+    seqs = pill_earbud_seqs[:3]
     envelope = fit(network, seqs, torque=True).input_envelope
     frames = np.concatenate([s.frames for s in seqs])
     assert not envelope.outside(frames).any()
