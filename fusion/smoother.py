@@ -21,7 +21,8 @@ its estimate and marginal covariance, marginalised into a linear prior on the ne
 partial elimination). At the trial's end the last window is iterated to convergence, so with a
 lag longer than the trial it is the batch solve. We solve the window ourselves rather than
 through gtsam's ``BatchFixedLagSmoother`` (which re-solves it with Python factor callbacks,
-seconds a trial); its ``IncrementalFixedLagSmoother`` (iSAM2) has not been measured on this model.
+seconds a trial); its ``IncrementalFixedLagSmoother`` (iSAM2), on the same rows as Python factors
+(:mod:`fusion.trial_factors`), is timed beside this one by ``pivot bench fuse``.
 
 A model recalibrated by ``pivot calibrate`` also carries a map of the smoother's covariance
 (``Recalibration.smoother``), from which :func:`calibrated_intervals` reads calibrated intervals.
