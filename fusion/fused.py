@@ -202,6 +202,7 @@ class FusedEstimator:
             return self.ekf.step(None, normal_n=self._last_force, gripper_cmd=gripper_cmd)
         net = self.network.step(frame).mapped(self._params.network_map)  # refuses a wrong channel count
         self._last_force = float(grip_force(frame))
-        fused = self.ekf.step(self._params.withheld(net, frame), normal_n=self._last_force, gripper_cmd=gripper_cmd,
+        measured = self._params.withheld(net, frame)
+        fused = self.ekf.step(measured, normal_n=self._last_force, gripper_cmd=gripper_cmd,
                               torque_nmm=float(pad_torque(frame)))
-        return dataclasses.replace(fused, network=net)  # what the network said, measured or not
+        return fused if measured is net else dataclasses.replace(fused, network=net)  # what the network said

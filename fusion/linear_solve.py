@@ -56,9 +56,9 @@ def _ordering(keys) -> gtsam.Ordering:
 
 def solve(blocks: Blocks, prior: tuple[np.ndarray, np.ndarray], *,
           newest_first: bool = False) -> tuple[np.ndarray, gtsam.GaussianBayesNet]:
-    """The least-squares step δ (L, dim) of the blocks, and the Bayes net of their elimination, oldest first (:func:`marginal_covariances` reads it)
-    or ``newest_first`` (then its last conditional is the oldest state's marginal:
-    :func:`oldest_marginal`)."""
+    """The least-squares step δ (L, dim) of the blocks, and the Bayes net of their elimination,
+    oldest first (:func:`marginal_covariances` reads it) or ``newest_first`` (then its last
+    conditional is the oldest state's marginal: :func:`oldest_marginal`)."""
     length, dim = blocks.b.shape[0], blocks.a_cur.shape[2]
     keys = range(blocks.start, blocks.start + length)
     bayes_net = graph(blocks, prior).eliminateSequential(_ordering(reversed(keys) if newest_first else keys))

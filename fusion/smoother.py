@@ -11,9 +11,9 @@ the first ungated, then held while Gauss-Newton with a line search solves the sm
 starts the held choices can differ and so can the optimum (measured on 60 of the bundled model's
 unseen-object trials, started from the EKF's trajectory instead of the network's: α within 0.1° of
 each other on 58 % of them, median 0.06°, up to 10° where the object swings back up, which the
-falls-only model cannot follow, and the two optima's costs differ by up to 60 %). The marginal covariances come from the
-elimination at the solution, and α's has the sources' disagreement with the solution added, as the
-EKF's has (:class:`~fusion.state_space.DisagreementFloor`, frame by frame along the trial).
+falls-only model cannot follow, and the two optima's costs differ by up to 60 %). The marginal
+covariances come from the elimination at the solution, and α's has the sources' disagreement with
+the solution added, as the EKF's has (:class:`~fusion.state_space.DisagreementFloor`, frame by frame along the trial).
 
 The fixed-lag smoother keeps a window of the last ``lag_s`` of states: each new frame joins it,
 one Gauss-Newton iteration relinearises and solves the window, and the oldest state leaves with
@@ -107,28 +107,33 @@ def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Calla
     or lowers the cost by less than ``COST_TOLERANCE`` of it."""
     choices, frozen, iteration = None, False, 1
     blocks = problem.linearise(x, start, gate=gate and first_gated, prior=prior(x[0]))
+
+    def ended(converged: bool, bayes_net: Any = None) -> tuple[np.ndarray, Any, int, bool, Blocks]:
+        bayes_net = solve(blocks, prior(x[0]))[1] if bayes_net is None else bayes_net
+        return x, bayes_net, min(iteration, MAX_ITERATIONS), converged, blocks
+
     while iteration < MAX_ITERATIONS:
         frozen = frozen or iteration > FREEZE_AFTER or (choices is not None and blocks.choices.same_as(choices))
         choices = blocks.choices
-        delta, _ = solve(blocks, prior(x[0]))
+        delta, bayes_net = solve(blocks, prior(x[0]))
         if not frozen:
             x = x + delta
             iteration += 1
             blocks = problem.linearise(x, start, gate=gate, prior=prior(x[0]))
             continue
         if _small(delta):  # x is where the held problem's step would take it
-            return x, solve(blocks, prior(x[0]))[1], iteration, True, blocks
+            return ended(True, bayes_net)
         before = blocks.cost
         step, blocks, used = _line_search(x, blocks, delta, prior(x[0])[0], MAX_ITERATIONS - iteration,
                                           lambda y: problem.linearise(y, start, gate=gate, choices=choices,
                                                                       prior=prior(y[0])))
         iteration += used
         if step is None:  # no share of the step lowers the cost: x is as low as the held problem goes
-            return x, solve(blocks, prior(x[0]))[1], iteration, iteration < MAX_ITERATIONS, blocks
+            return ended(iteration < MAX_ITERATIONS)
         x = x + step
         if _small(step) or before - blocks.cost <= COST_TOLERANCE * blocks.cost:
-            return x, solve(blocks, prior(x[0]))[1], iteration, True, blocks
-    return x, solve(blocks, prior(x[0]))[1], MAX_ITERATIONS, False, blocks
+            return ended(True)
+    return ended(False)
 
 
 def _line_search(x: np.ndarray, blocks: Blocks, delta: np.ndarray, prior_a: np.ndarray, budget: int,
@@ -140,11 +145,11 @@ def _line_search(x: np.ndarray, blocks: Blocks, delta: np.ndarray, prior_a: np.n
     The whole step is taken when the cost along it is the linear model's quadratic (curvature within
     ``MODEL_AGREEMENT``); else the quadratic through the cost at 0, its slope there (−2·m, m the
     model's decrease) and the cost at 1 says where along δ the cost is lowest, and that share
-    (within ``STEP_RANGE``) is tried too, halved until the cost falls (down to a hundredth of the step). On these trials the model
-    is often off by 2× along a weakly observed direction (the gains with the angle): Gauss-Newton
-    then steps to the far side of the valley and back, every step accepted (measured: 26 steps in
-    a row, each the last one reversed, at ~0.3 % of the cost each), where the line search lands
-    near its floor in one."""
+    (within ``STEP_RANGE``) is tried too, halved until the cost falls (down to a hundredth of the
+    step). On these trials the model is often off by 2× along a weakly observed direction (the gains
+    with the angle): Gauss-Newton then steps to the far side of the valley and back, every step
+    accepted (measured: 26 steps in a row, each the last one reversed, at ~0.3 % of the cost each),
+    where the line search lands near its floor in one."""
     cost0, model = blocks.cost, blocks.model_decrease(delta, prior_a)
     tried: list[tuple[float, Blocks]] = []
     share = 1.0

@@ -112,7 +112,7 @@ def test_the_line_search_gives_up_where_nothing_along_the_step_is_lower():
 
     step, blocks, used = _line_search(np.zeros((1, 1)), start, np.ones((1, 1)), np.zeros((0, 1)), 30, rising)
     assert step is None and blocks is start and used == len(tried)
-    assert tried[0] == 1.0 and min(tried) >= STEP_RANGE[0] ** 2 and min(tried) < 2 * STEP_RANGE[0] ** 2  # halved down to a hundredth
+    assert tried[0] == 1.0 and STEP_RANGE[0] ** 2 <= min(tried) < 2 * STEP_RANGE[0] ** 2  # halved down to a hundredth
 
 
 def test_the_marginal_covariances_are_gtsams_own():

@@ -1,15 +1,15 @@
 """The range of tactile inputs a network was trained on, and the frames beyond it.
 
 A network's σ̂ is calibrated on frames like its training ones. Out of the training range (heavier
-objects held with many times the grip force, softer pads) its inputs leave that range — on 92 % of
-the frames of the out-of-range benchmark's objects, against 10 % of the unseen in-range objects'
+objects held with many times the grip force, softer pads) its inputs leave that range — on 83 % of
+the frames of the out-of-range benchmark's objects, against 0.1 % of the unseen in-range objects'
 — and its estimate there is confidently wrong (measured: error 22° at a σ̂ of 0.8°, median over the
-steps where the fused NEES left its bound). The fusions do not take the network's estimate of a
+steps where the fused NEES left its bound at rest). The fusions do not take the network's estimate of a
 frame beyond the envelope: no calibration speaks for it. (A fusion with the torque measurement
 has one: the ratio places the object there; without it the prior alone would, see
 :func:`fusion.fused.fit`.) The envelope is each channel's
 [min, max] over the training frames, widened by ``MARGIN_STD`` of the network's input standard
-deviation (that channel's), which keeps 99.9 % of the unseen in-range objects' frames inside.
+deviation (that channel's): without it 10 % of the unseen in-range objects' frames were outside.
 """
 
 from __future__ import annotations
@@ -37,7 +37,8 @@ class InputEnvelope:
         for name in ("low", "high"):
             value = np.asarray(getattr(self, name), dtype=float)
             if value.shape != (N_CHANNELS,):
-                raise ValueError(f"an input envelope's {name} has one bound per channel ({N_CHANNELS}), got {value.shape}")
+                raise ValueError(f"an input envelope's {name} has one bound per channel ({N_CHANNELS}), "
+                                 f"got {value.shape}")
             object.__setattr__(self, name, value)
 
     def __eq__(self, other: object) -> bool:
