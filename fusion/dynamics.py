@@ -105,6 +105,32 @@ def _functions(augmented: bool, kappa: float, beta: float, damping: float, gamma
 _COMPILED: dict[tuple, ca.Function] = {}  # this process's compiled functions, by what they were built from
 
 
+class _BufferedCall:
+    """``function`` evaluated in place through casadi's ``FunctionBuffer`` on preallocated numpy
+    arrays: about 5 µs a call from Python, against 40 µs for ``function(x, u)`` and as much again
+    for converting its DM results to numpy — most of a single 60 Hz step's cost in the EKF and the
+    controller. The same evaluation, so the same numbers. Returns each output as a fresh array of
+    its casadi shape (dense, C order). Not for sharing between threads: one set of buffers."""
+
+    def __init__(self, function: ca.Function) -> None:
+        args = function.mx_in()
+        dense = ca.Function(f"{function.name()}_dense", args, [ca.densify(r) for r in function.call(args)])
+        self._shapes = [dense.size_out(i) for i in range(dense.n_out())]
+        self._ins = [np.zeros(dense.numel_in(i)) for i in range(dense.n_in())]
+        self._outs = [np.zeros(dense.numel_out(i)) for i in range(dense.n_out())]
+        self._buffer, self._evaluate = dense.buffer()
+        for i, a in enumerate(self._ins):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, a in enumerate(self._outs):
+            self._buffer.set_res(i, memoryview(a))
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        for buffer, arg in zip(self._ins, args):
+            buffer[:] = np.ravel(arg, order="F")  # casadi's matrices are column-major
+        self._evaluate()
+        return [out.reshape(cols, rows).T.copy() for out, (rows, cols) in zip(self._outs, self._shapes)]
+
+
 def _compiled(key: tuple, build: Callable[[], ca.Function]) -> ca.Function:
     """``build()`` compiled to machine code by the system's C compiler, once per process and ``key``
     (about 0.2 s), for the hot paths whose casadi work outweighs the call's own overhead (about 40 µs
@@ -132,10 +158,18 @@ class PivotModel:
         self.params = params
         self.augmented = augmented
         self.n = 4 if augmented else 2
-        self._final: dict[tuple[int, int], ca.Function] = {}
         self._maps: dict[tuple[str, int], ca.Function] = {}
         self._step, self._jac, self._accel = _functions(augmented, params.kappa, params.beta, params.damping, params.gamma,
                                            params.omega_c, params.falls_only)
+        self._calls: dict[Any, _BufferedCall] = {}  # this instance's in-place evaluations, built on first use
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_calls": {}}  # buffers are this process's memory: rebuilt where unpickled
+
+    def _call(self, key: Any, function: Callable[[], ca.Function]) -> _BufferedCall:
+        if key not in self._calls:
+            self._calls[key] = _BufferedCall(function())
+        return self._calls[key]
 
     def initial_state(self) -> np.ndarray:
         """At rest at α = 0 (the trial's start), with the prior gains when augmented."""
@@ -160,17 +194,17 @@ class PivotModel:
 
     def step(self, x: np.ndarray, u: Sequence[float]) -> np.ndarray:
         """x_{k+1} from x_k and u_k = [N, φ0]."""
-        return np.asarray(self._step(x, u)).ravel()
+        return self._call("step", lambda: self._step)(x, u)[0].ravel()
 
     def step_jacobian(self, x: np.ndarray, u: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
         """(x_{k+1}, ∂x_{k+1}/∂x_k)."""
-        x_next, f = self._jac(x, u)
-        return np.asarray(x_next).ravel(), np.asarray(f)
+        x_next, f = self._call("step_jacobian", lambda: self._jac)(x, u)
+        return x_next.ravel(), f
 
     def acceleration_jacobian(self, x: np.ndarray, u: Sequence[float]) -> tuple[float, np.ndarray]:
         """(ω̇, ∂ω̇/∂x) of the continuous model at x, u: how a measured acceleration informs the state."""
-        a, h = self._accel(x, u)
-        return float(a), np.asarray(h).ravel()
+        a, h = self._call("acceleration_jacobian", lambda: self._accel)(x, u)
+        return float(a[0, 0]), h.ravel()
 
     def _mapped(self, function: ca.Function, count: int) -> ca.Function:
         """``function`` over ``count`` columns at once (built once per count)."""
@@ -198,11 +232,11 @@ class PivotModel:
         for every start, or (m, T, 2), one sequence per start."""
         x0s, inputs = np.asarray(x0s, dtype=float), np.asarray(inputs, dtype=float)
         key = (inputs.shape[-2], len(x0s))
-        if key not in self._final:  # fold: only the last state; map: every start, the inputs broadcast or split
-            self._final[key] = _compiled((self.params, self.augmented, *key),
-                                         lambda: self._step.fold(key[0]).map(key[1]))
-        columns = inputs.T if inputs.ndim == 2 else inputs.transpose(2, 0, 1).reshape(2, -1)
-        return np.asarray(self._final[key](x0s.T, columns)).T
+        # fold: only the last state; map: every start with its own inputs
+        final = self._call(("final", *key), lambda: _compiled((self.params, self.augmented, *key),
+                                                              lambda: self._step.fold(key[0]).map(key[1])))
+        per_start = np.broadcast_to(inputs, (len(x0s), *inputs.shape[-2:]))
+        return final(x0s.T, per_start.transpose(2, 0, 1).reshape(2, -1))[0].T
 
     def simulate(self, x0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """States (T, n) after each of T steps driven by ``inputs`` (T, 2), in one casadi call.

@@ -69,6 +69,11 @@ class _PriorEkf(ExtendedKalmanFilter):
         self.x = x_next.reshape(-1, 1)
 
 
+def _normalised(y: np.ndarray, s: np.ndarray) -> float:
+    """yᵀ·S⁻¹·y; one row (most of the filter's) by a division, as LAPACK's solve would."""
+    return float(y[0] * (y[0] / s[0, 0])) if len(y) == 1 else float(y @ np.linalg.solve(s, y))
+
+
 class GripMonitor:
     """Is the grip holding the object still? The command is at or above its starting position and
     the measured grip force at least the starting one (which held the object), for ``hold_samples``."""
@@ -127,8 +132,7 @@ class PriorFitMonitor:
         ``confirmed``: an independent measurement (the torque ratio) fits the prior this frame, so a
         network that disagrees is the one in error, and the frame does not count against the prior."""
         if not self.failing:
-            above = not confirmed and not self.fits(float(residual @ np.linalg.solve(prior_cov + np.diag(frame_var),
-                                                                                       residual)), len(residual))
+            above = not confirmed and not self.fits(_normalised(residual, prior_cov + np.diag(frame_var)), len(residual))
             self._above += above - (self._window[0] if len(self._window) == self._window.maxlen else 0)
             self._window.append(above)
             self.failing = self._above > self.half
@@ -157,6 +161,7 @@ class PivotEkf:
         self._reference = TorqueReference(phi0_rad, config.hold_samples,
                                           math.inf if config.torque is None else config.torque.still_tolerance)
         self._first = True
+        self._q_pending = True  # Q not yet set
         self._fit = None if fallback is None else PriorFitMonitor(fallback)  # on the network's innovations
         self._torque_fit = None if fallback is None else PriorFitMonitor(fallback)  # on the torque ratio's
         self._floor = DisagreementFloor() if floor else None
@@ -176,11 +181,13 @@ class PivotEkf:
         if measured.any():
             sigma = np.sqrt(var)
             self._sigma = np.where(measured, sigma, np.nan if self._sigma is None else self._sigma)
-        known = None if self._sigma is None else np.nan_to_num(self._sigma)
         if self._first:
-            self.kf.P = self.space.initial_covariance(known)
+            self.kf.P = self.space.initial_covariance(self._known_sigma())
         else:
-            self.kf.Q = np.diag(self.space.process_variance(np.zeros(2) if known is None else known))
+            if self.space.bias or self._q_pending:  # Q depends on σ̂ only through the error states
+                known = self._known_sigma()
+                self.kf.Q = np.diag(self.space.process_variance(np.zeros(2) if known is None else known))
+                self._q_pending = False
             self.kf.predict()
         self._first = False
         rows = self.space.network(self._x(), z, var)
@@ -203,6 +210,10 @@ class PivotEkf:
 
     def _x(self) -> np.ndarray:
         return self.kf.x.ravel()
+
+    def _known_sigma(self) -> np.ndarray | None:
+        """The network's last σ̂ per component (0 where never measured; None: no frame measured yet)."""
+        return None if self._sigma is None else np.nan_to_num(self._sigma)
 
     def _match_covariance(self, rows: Rows, var: np.ndarray, ratio: float) -> None:
         """Raise P⁻ of α, ω while the prior fails its fit test on the network (:class:`PriorFitMonitor`).
@@ -247,7 +258,7 @@ class PivotEkf:
         """The normalised innovation squared of ``rows``' active ones at the current P (some must be)."""
         active = rows.active
         h, y = rows.h[active], rows.residual[active]
-        return float(y @ np.linalg.solve(h @ self.kf.P @ h.T + np.diag(rows.variance[active]), y))
+        return _normalised(y, h @ self.kf.P @ h.T + np.diag(rows.variance[active]))
 
     def _update_gated(self, rows: Rows, gates: dict[int, float]) -> tuple[float, bool]:
         """Update with ``rows``' active ones unless their NIS exceeds the gate for that many rows;
@@ -271,6 +282,8 @@ class PivotEkf:
         move the mean, not the covariance: a bound the prior or a measurement pushed the state past
         says where the object cannot be, not how sure the filter is of where it is (a bound taken as
         a measurement of σ 0.006° left the filter certain, and gating every measurement after)."""
+        if not self.space.violated(self._x()).any():
+            return
         rows = self.space.constraints(self._x())
         for row in range(len(rows.active)):
             if row and rows.active[:row].any():  # an earlier update moved the state: check it again

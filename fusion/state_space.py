@@ -340,5 +340,10 @@ class StateSpace:
         residual = np.stack([-omega, bound - alpha, np.clip(offset, -limit, limit) - offset], axis=-1)
         sigmas = np.array([CONSTRAINT_SIGMA_RAD_S, ALPHA_CONSTRAINT_SIGMA_RAD, OFFSET_CONSTRAINT_SIGMA])
         variance = np.broadcast_to(sigmas**2, residual.shape)
-        active = np.stack([omega < 0.0, (alpha < 0.0) | (alpha > math.pi), np.abs(offset) > limit], axis=-1)
-        return Rows(h, residual, variance, active)
+        return Rows(h, residual, variance, self.violated(x))
+
+    def violated(self, x: np.ndarray) -> np.ndarray:
+        """Which of :meth:`constraints`' rows are active at x (..., dim): (..., 3) bool."""
+        alpha, omega = x[..., 0], x[..., 1]
+        offset = np.zeros_like(alpha) if self.offset is None else x[..., self.offset]
+        return np.stack([omega < 0.0, (alpha < 0.0) | (alpha > math.pi), np.abs(offset) > self.offset_limit], axis=-1)
