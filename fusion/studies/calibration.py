@@ -30,7 +30,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import functools
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -48,10 +48,10 @@ from fusion.studies.parallel import Backend
 # (name, unit, mean field, std field) of the two outputs, in the maps' column order
 OUTPUTS = (("alpha", "deg", "alpha_deg", "alpha_std_deg"), ("omega", "deg_s", "omega_deg_s", "omega_std_deg_s"))
 
-Progress = Callable[[Iterable, str], Iterable]
+Progress = Callable[..., Iterable]  # (items, desc, total=None): the items, drawn as a progress bar
 
 
-def _quiet(items: Iterable, desc: str) -> Iterable:
+def _quiet(items: Iterable, desc: str, total: int | None = None) -> Iterable:
     return items
 
 
@@ -155,19 +155,6 @@ def _fit(kind: MapKind, preds: Sequence[Estimate], refs: Sequence[np.ndarray], w
     return fit_map(kind, mean=np.concatenate(means), std=std, truth=np.concatenate(refs))
 
 
-class _Sized:
-    """Results that arrive in any order, with their count (for progress bars)."""
-
-    def __init__(self, items: Iterator, n: int) -> None:
-        self._items, self._n = items, n
-
-    def __len__(self) -> int:
-        return self._n
-
-    def __iter__(self) -> Iterator:
-        return self._items
-
-
 def _run_one(item: tuple[int, TrialSequence, Estimate], *, run: FusionRun,
              params: FusionParams) -> Estimate:
     return run(params, item[1], item[2])
@@ -180,7 +167,7 @@ def _fuse(fusion: Fusion, params: FusionParams, seqs: Sequence[TrialSequence], n
     results = backend.map_unordered(_run_one, list(zip(range(len(seqs)), seqs, net)),
                                     shared={"run": fusion.run, "params": p})
     out: list[Estimate | None] = [None] * len(seqs)
-    for (i, _, _), pred in progress(_Sized(results, len(seqs)), desc):
+    for (i, _, _), pred in progress(results, desc, total=len(seqs)):  # drawn as they arrive
         out[i] = pred
     return tuple(out)
 
