@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import tempfile
+import threading
 from collections.abc import Callable, Sequence
 from functools import lru_cache
 from typing import Any
@@ -131,6 +132,9 @@ class _BufferedCall:
         return [out.reshape(cols, rows).T.copy() for out, (rows, cols) in zip(self._outs, self._shapes)]
 
 
+_BUFFERED: dict[tuple, _BufferedCall] = {}  # this process's in-place evaluations, per thread (PivotModel._call)
+
+
 def _compiled(key: tuple, build: Callable[[], ca.Function]) -> ca.Function:
     """``build()`` compiled to machine code by the system's C compiler, once per process and ``key``
     (about 0.2 s), for the hot paths whose casadi work outweighs the call's own overhead (about 40 µs
@@ -158,18 +162,18 @@ class PivotModel:
         self.params = params
         self.augmented = augmented
         self.n = 4 if augmented else 2
-        self._maps: dict[tuple[str, int], ca.Function] = {}
         self._step, self._jac, self._accel = _functions(augmented, params.kappa, params.beta, params.damping, params.gamma,
                                            params.omega_c, params.falls_only)
-        self._calls: dict[Any, _BufferedCall] = {}  # this instance's in-place evaluations, built on first use
-
-    def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "_calls": {}}  # buffers are this process's memory: rebuilt where unpickled
+        for key, function in (("step", self._step), ("step_jacobian", self._jac), ("acceleration_jacobian", self._accel)):
+            self._call(key, lambda f=function: f)  # built now, not in the first frame that steps
 
     def _call(self, key: Any, function: Callable[[], ca.Function]) -> _BufferedCall:
-        if key not in self._calls:
-            self._calls[key] = _BufferedCall(function())
-        return self._calls[key]
+        """``function()`` as a :class:`_BufferedCall`, built once per thread, constants and ``key``
+        (about 0.4 ms: a fixed-lag window that grows by a step each frame would pay it every frame)."""
+        full_key = (threading.get_ident(), self.params, self.augmented, key)
+        if full_key not in _BUFFERED:
+            _BUFFERED[full_key] = _BufferedCall(function())
+        return _BUFFERED[full_key]
 
     def initial_state(self) -> np.ndarray:
         """At rest at α = 0 (the trial's start), with the prior gains when augmented."""
@@ -206,25 +210,20 @@ class PivotModel:
         a, h = self._call("acceleration_jacobian", lambda: self._accel)(x, u)
         return float(a[0, 0]), h.ravel()
 
-    def _mapped(self, function: ca.Function, count: int) -> ca.Function:
-        """``function`` over ``count`` columns at once (built once per count)."""
-        key = (function.name(), count)
-        if key not in self._maps:
-            self._maps[key] = function.map(count)
-        return self._maps[key]
-
     def simulate_each(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """One step from each of many states (T, n) with its input (T, 2), in one casadi call."""
-        out = self._mapped(self._step, len(states))(np.asarray(states, float).T, np.asarray(inputs, float).T)
-        return np.asarray(out).T
+        t = len(states)
+        return self._call(("step_each", t), lambda: self._step.map(t))(np.asarray(states, float).T,
+                                                                       np.asarray(inputs, float).T)[0].T
 
     def step_jacobian_each(self, states: np.ndarray, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(x_{k+1} (T, n), ∂x_{k+1}/∂x_k (T, n, n)) from each of many states (T, n) with its input
         (T, 2), in one casadi call."""
         t = len(states)
         jac = _compiled((self.params, self.augmented, "step_jacobian"), lambda: self._jac)  # the smoother's hot path
-        x_next, f = self._mapped(jac, t)(np.asarray(states, float).T, np.asarray(inputs, float).T)
-        return np.asarray(x_next).T, np.asarray(f).reshape(self.n, t, self.n).transpose(1, 0, 2)
+        x_next, f = self._call(("step_jacobian_each", t), lambda: jac.map(t))(np.asarray(states, float).T,
+                                                                              np.asarray(inputs, float).T)
+        return x_next.T, f.reshape(self.n, t, self.n).transpose(1, 0, 2)
 
     def simulate_final(self, x0s: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """The state (m, n) after all of ``inputs`` from each of m starts (m, n), in one casadi call
