@@ -110,16 +110,22 @@ class _BufferedCall:
     """``function`` evaluated in place through casadi's ``FunctionBuffer`` on preallocated numpy
     arrays: about 5 µs a call from Python, against 40 µs for ``function(x, u)`` and as much again
     for converting its DM results to numpy — most of a single 60 Hz step's cost in the EKF and the
-    controller. The same evaluation, so the same numbers. Returns each output as a fresh array of
-    its casadi shape (dense, C order). Not for sharing between threads: one set of buffers."""
+    controller. The function itself is evaluated (a wrapper around it, e.g. one densifying its
+    outputs, would run in casadi's virtual machine even where the function is compiled: 3× slower
+    for the controller's forecast), so the numbers are the same. Inputs are dense; each output comes
+    back as a fresh dense array of its casadi shape, its structural zeros 0. One set of buffers:
+    not for sharing between threads."""
 
     def __init__(self, function: ca.Function) -> None:
-        args = function.mx_in()
-        dense = ca.Function(f"{function.name()}_dense", args, [ca.densify(r) for r in function.call(args)])
-        self._shapes = [dense.size_out(i) for i in range(dense.n_out())]
-        self._ins = [np.zeros(dense.numel_in(i)) for i in range(dense.n_in())]
-        self._outs = [np.zeros(dense.numel_out(i)) for i in range(dense.n_out())]
-        self._buffer, self._evaluate = dense.buffer()
+        if not all(function.sparsity_in(i).is_dense() for i in range(function.n_in())):
+            raise ValueError(f"{function.name()} has a sparse input; in-place evaluation here takes dense ones")
+        self._ins = [np.zeros(function.numel_in(i)) for i in range(function.n_in())]
+        sparsities = [function.sparsity_out(i) for i in range(function.n_out())]
+        self._outs = [np.zeros(sp.nnz()) for sp in sparsities]
+        self._shapes = [sp.size() for sp in sparsities]
+        # the (rows, columns) of each output's stored entries
+        self._where = [tuple(np.array(i, dtype=int) for i in sp.get_triplet()) for sp in sparsities]
+        self._buffer, self._evaluate = function.buffer()
         for i, a in enumerate(self._ins):
             self._buffer.set_arg(i, memoryview(a))
         for i, a in enumerate(self._outs):
@@ -129,7 +135,12 @@ class _BufferedCall:
         for buffer, arg in zip(self._ins, args):
             buffer[:] = np.ravel(arg, order="F")  # casadi's matrices are column-major
         self._evaluate()
-        return [out.reshape(cols, rows).T.copy() for out, (rows, cols) in zip(self._outs, self._shapes)]
+        results = []
+        for values, shape, where in zip(self._outs, self._shapes, self._where):
+            out = np.zeros(shape)
+            out[where] = values
+            results.append(out)
+        return results
 
 
 _BUFFERED: dict[tuple, _BufferedCall] = {}  # this process's in-place evaluations, per thread (PivotModel._call)
