@@ -150,7 +150,7 @@ def _compiled(key: tuple, build: Callable[[], ca.Function]) -> ca.Function:
     """``build()`` compiled to machine code by the system's C compiler, once per process and ``key``
     (about 0.2 s), for the hot paths whose casadi work outweighs the call's own overhead (about 40 µs
     from Python): the controller's forecast (its fold over the horizon, mapped over the sigma
-    points, takes about half the time of casadi's virtual machine) and the smoother's linearisation
+    points, about a quarter of casadi's virtual machine's time) and the smoother's linearisation
     (the step's Jacobian mapped over a window or a trial, a third); without a working compiler, as built."""
     if key not in _COMPILED:
         function = build()
