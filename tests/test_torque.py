@@ -307,3 +307,27 @@ def test_out_of_range_the_fused_estimate_follows_the_ratio_where_the_network_is_
     every_frame = [run_fused(_bundled_params(), s, p, envelope=False) for s, p in zip(seqs, nets)]
     unfenced = next(r for r in score(every_frame, seqs, estimator="ekf", split="out-of-range") if r["object"] == "all")
     assert ekf_rows["all"]["nees_in_bounds"] > 0.85 and unfenced["nees_in_bounds"] < 0.75
+
+
+@pytest.mark.xfail(strict=True, reason="issue 16 is open: the torque fit test's covariance matching raises P of α by "
+                                       "up to π² every frame, without bound in total (σ_α 580°), and an update "
+                                       "then moves α past −2000°, which the sequential soft constraints "
+                                       "do not bring back (the α bound moves b_τ past its bound, whose row "
+                                       "moves α back to −1351°)")
+def test_a_fast_out_of_range_fall_keeps_the_fused_estimate_in_its_range():
+    """A 314 mm, 237 g box held 88 mm from its CoM (``oor2_0053`` of ``pivot bench out-of-range
+    --object-seed 2``, its Rotate-To-Stop trial 306) falls 100° at up to 315 °/s while the network's
+    α̂ stays at 0°: the fused α must stay in [0°, 180°] (within a degree) and its σ within the range."""
+    from fusion.data.sequences import TrialSequence
+    from fusion.learned.sensor import predict
+    from fusion.sim.protocols import sampled_trials
+    from fusion.studies.out_of_range import PROTOCOLS, SIM_CONFIG, draw_objects
+
+    spec = sampled_trials(draw_objects(n=100, seed=2), list(PROTOCOLS), n_trials=400, seed=0)[306]
+    assert spec.obj.name == "oor2_0053"
+    seq = TrialSequence.from_trial(simulate_trial(spec, SIM_CONFIG).trial, "oor2_0053")
+    network, _ = load(default_model_path())
+    fused = run_fused(_bundled_params(), seq, predict(network, seq))
+    assert seq.alpha_true_deg.max() > 90.0  # the fall
+    assert np.all((fused.alpha_deg > -1.0) & (fused.alpha_deg < 181.0))
+    assert np.all(fused.alpha_std_deg < 180.0)
