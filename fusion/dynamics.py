@@ -111,7 +111,7 @@ class _BufferedCall:
     arrays: about 5 µs a call from Python, against 40 µs for ``function(x, u)`` and as much again
     for converting its DM results to numpy — most of a single 60 Hz step's cost in the EKF and the
     controller. The function itself is evaluated (a wrapper around it, e.g. one densifying its
-    outputs, would run in casadi's virtual machine even where the function is compiled: 3× slower
+    outputs, would run in casadi's virtual machine even where the function is compiled: 4× slower
     for the controller's forecast), so the numbers are the same. Inputs are dense; each output comes
     back as a fresh dense array of its casadi shape, its structural zeros 0. One set of buffers:
     not for sharing between threads."""
