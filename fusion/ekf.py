@@ -7,7 +7,9 @@ gated on the normalised innovation squared (NIS); a zero-velocity pseudo-measure
 grip holds the object; the pads' torque ratio, gated on its own NIS and linearised on the ratio's
 branch (:meth:`~fusion.state_space.StateSpace.torque_linearisation_angle`: past a fold of
 cos(φ0 + α) where only that side explains it); then the soft constraints (ω ≥ 0, α in [0, π],
-the torque offset within 3σ) where violated, which move the mean and leave the covariance. The
+the torque offset within 3σ) where violated, which move the mean and leave the covariance (applied
+together where, applied in turn, they undo each other). The estimate's α variance is at most
+(π/2)², the most an angle in [0, π] can have, whatever the filter's own P. The
 network's errors are strongly correlated in time; two treatments, both measured on training trials
 rather than guessed:
 
@@ -53,6 +55,23 @@ from fusion.dynamics import PivotModel
 from fusion.estimate import Estimate
 from fusion.state_space import AGREEMENT_WINDOW_S, GATE_PROBABILITY, DisagreementFloor, EkfConfig, Rows, StateSpace
 from fusion.torque import TorqueReference
+
+ALPHA_VARIANCE_BOUND = (0.5 * math.pi)**2  # rad²: the most an angle in [0, π] can have, half at each end
+CONSTRAINT_SLACK_SIGMAS = 3.0  # a bound broken by more than this many of its σ after the pass is applied again
+
+
+def _bounded_angle_covariance(cov: np.ndarray) -> np.ndarray:
+    """``cov`` with α's variance at most ``ALPHA_VARIANCE_BOUND``: α lies in [0, π], so no honest
+    variance of it is larger, whatever the filter's P_αα (which grows while nothing is measured and
+    where the torque's fit test lets the ratio in; out of range σ_α reached 270° while the grip held
+    the object and 580° in a fast fall). α's row and column are scaled together, which keeps the
+    covariance positive semi-definite and α's correlations."""
+    excess = cov[0, 0] / ALPHA_VARIANCE_BOUND
+    if excess <= 1.0:
+        return cov
+    scale = np.ones(len(cov))
+    scale[0] = 1.0 / math.sqrt(excess)
+    return cov * np.outer(scale, scale)
 
 
 class _PriorEkf(ExtendedKalmanFilter):
@@ -206,7 +225,8 @@ class PivotEkf:
         x, cov = self._x(), self.kf.P[:n, :n].copy()
         if self._floor is not None:
             cov[0, 0] += self._floor.add(*self.space.disagreement(x, cov[0, 0], z[0], var[0], np.array(ratio)))
-        return Estimate(mean=x[:n].copy(), cov=cov, nis=nis, gated=gated, joint=True, network=network)
+        return Estimate(mean=x[:n].copy(), cov=_bounded_angle_covariance(cov), nis=nis, gated=gated, joint=True,
+                        network=network)
 
     def _x(self) -> np.ndarray:
         return self.kf.x.ravel()
@@ -238,7 +258,9 @@ class PivotEkf:
         falls 100° in 0.4 s while the network's α̂ barely moves and the prior's friction holds it),
         and a state that far off gates out the one measurement that does not depend on the object,
         the ratio's geometry. The ratio's excess over its spread, y² − R − H·P⁻·Hᵀ, becomes α's
-        through the ratio's slope at the linearisation point, at most the whole range π²."""
+        through the ratio's slope at the linearisation point, at most the whole range π² a frame:
+        this P lets the ratio in, and may grow past what an angle can have (the estimate's
+        covariance is bounded instead, :func:`_bounded_angle_covariance`)."""
         h = torque.h[0]
         extra = self._torque_fit.inflation(residual=torque.residual[0:1], prior_cov=np.atleast_2d(h @ self.kf.P @ h),
                                            frame_var=torque.variance[0:1])[0]
@@ -281,7 +303,12 @@ class PivotEkf:
         """The soft constraints, ω ≥ 0 first, each checked at the state the one before left. They
         move the mean, not the covariance: a bound the prior or a measurement pushed the state past
         says where the object cannot be, not how sure the filter is of where it is (a bound taken as
-        a measurement of σ 0.006° left the filter certain, and gating every measurement after)."""
+        a measurement of σ 0.006° left the filter certain, and gating every measurement after).
+        A later bound can move the state back past an earlier one through their correlation (out of
+        range, the α bound moved b_τ past its bound, whose row moved α back to −1351°); then the
+        bounds still broken by more than ``CONSTRAINT_SLACK_SIGMAS`` of their σ are applied together
+        with those already applied, which hold where they are, until none is (at most one round
+        per bound)."""
         if not self.space.violated(self._x()).any():
             return
         rows = self.space.constraints(self._x())
@@ -289,9 +316,21 @@ class PivotEkf:
             if row and rows.active[:row].any():  # an earlier update moved the state: check it again
                 rows = self.space.constraints(self._x())
             if rows.active[row]:
-                covariance = self.kf.P.copy()
-                self._apply(rows.h[row:row + 1], rows.residual[row:row + 1], np.diag(rows.variance[row:row + 1]))
-                self.kf.P = covariance
+                self._move(rows.h[row:row + 1], rows.residual[row:row + 1], rows.variance[row:row + 1])
+        held = np.zeros(len(rows.active), dtype=bool)
+        for _ in range(len(held)):
+            rows = self.space.constraints(self._x())
+            broken = rows.active & (np.abs(rows.residual) > CONSTRAINT_SLACK_SIGMAS * np.sqrt(rows.variance))
+            if not broken.any():
+                return
+            held |= broken
+            self._move(rows.h[held], np.where(broken, rows.residual, 0.0)[held], rows.variance[held])
+
+    def _move(self, h: np.ndarray, residual: np.ndarray, variance: np.ndarray) -> None:
+        """Update the mean with constraint rows, leaving the covariance as it was (:meth:`_constrain`)."""
+        covariance = self.kf.P.copy()
+        self._apply(h, residual, np.diag(variance))
+        self.kf.P = covariance
 
     def _apply(self, h: np.ndarray, residual: np.ndarray, r: np.ndarray) -> None:
         """filterpy's update with rows linearised at the current state: z − h(x) = ``residual``."""

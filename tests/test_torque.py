@@ -258,6 +258,25 @@ def test_the_torque_offset_is_bounded_at_three_sigma():
             assert x[space.offset] + rows.residual[2] == pytest.approx(math.copysign(bound, offset))
 
 
+def test_bounds_that_undo_each_other_through_a_correlation_are_applied_together():
+    """α = −115° with b_τ correlated to it at 0.99: applied in turn, the α bound moves b_τ past its
+    own bound, and that row moves α most of the way back (the −1351° of the out-of-range fault);
+    the bounds still broken are then applied together, and all hold, the covariance untouched."""
+    params = _bundled_params()
+    params = dataclasses.replace(params, ekf=dataclasses.replace(params.ekf, torque=FOLD_NOISE))
+    ekf = PivotEkf(PivotModel(params.prior, augmented=True), params.ekf, phi0_rad=FOLD_PHI0, fallback=None)
+    offset, limit = ekf.space.offset, ekf.space.offset_limit
+    ekf.kf.x[0, 0], ekf.kf.x[offset, 0] = -2.0, 0.0
+    p = ekf.kf.P
+    p[0, 0], p[offset, offset] = 100.0, 100.0 * limit**2
+    p[0, offset] = p[offset, 0] = 0.99 * math.sqrt(p[0, 0] * p[offset, offset])
+    before = p.copy()
+    ekf._constrain()
+    x = ekf.kf.x.ravel()
+    assert -1e-3 < x[0] < math.pi + 1e-3 and abs(x[offset]) < limit * (1 + 1e-3) and x[1] >= -1e-3
+    np.testing.assert_array_equal(ekf.kf.P, before)
+
+
 @pytest.mark.parametrize("fallback", [True, False])
 def test_a_ratio_that_keeps_failing_its_fit_test_is_let_in_where_network_and_prior_agree_wrongly(fallback):
     """Out of range: the object fell to 60° and rests there, but the network still says 0° ± 1°
@@ -309,15 +328,11 @@ def test_out_of_range_the_fused_estimate_follows_the_ratio_where_the_network_is_
     assert ekf_rows["all"]["nees_in_bounds"] > 0.85 and unfenced["nees_in_bounds"] < 0.75
 
 
-@pytest.mark.xfail(strict=True, reason="issue 16 is open: the torque fit test's covariance matching raises P of α by "
-                                       "up to π² every frame, without bound in total (σ_α 580°), and an update "
-                                       "then moves α past −2000°, which the sequential soft constraints "
-                                       "do not bring back (the α bound moves b_τ past its bound, whose row "
-                                       "moves α back to −1351°)")
 def test_a_fast_out_of_range_fall_keeps_the_fused_estimate_in_its_range():
     """A 314 mm, 237 g box held 88 mm from its CoM (``oor2_0053`` of ``pivot bench out-of-range
     --object-seed 2``, its Rotate-To-Stop trial 306) falls 100° at up to 315 °/s while the network's
-    α̂ stays at 0°: the fused α must stay in [0°, 180°] (within a degree) and its σ within the range."""
+    α̂ stays at 0°: the fused α must stay in [0°, 180°] (within a degree) and its σ within the range
+    (the filter's own σ_α reached 580°, and its bounds, applied in turn, left α at −1351°)."""
     from fusion.data.sequences import TrialSequence
     from fusion.learned.sensor import predict
     from fusion.sim.protocols import sampled_trials
