@@ -6,7 +6,8 @@ which the smoother solves too. Per step: predict with the prior, then update wit
 gated on the normalised innovation squared (NIS); a zero-velocity pseudo-measurement while the
 grip holds the object; the pads' torque ratio, gated on its own NIS and linearised on the ratio's
 branch (:meth:`~fusion.state_space.StateSpace.torque_linearisation_angle`: past a fold of
-cos(φ0 + α) where only that side explains it); then the soft constraints (ω ≥ 0, α in [0, π],
+cos(φ0 + α) where only that side explains it) and iterated where one step overshoots what its
+linearisation can say (an iterated EKF update); then the soft constraints (ω ≥ 0, α in [0, π],
 the torque offset within 3σ) where violated, which move the mean and leave the covariance (applied
 together where, applied in turn, they undo each other). The estimate's α variance is at most
 (π/2)², the most an angle in [0, π] can have, whatever the filter's own P. The
@@ -58,6 +59,9 @@ from fusion.torque import TorqueReference
 
 ALPHA_VARIANCE_BOUND = (0.5 * math.pi)**2  # rad²: the most an angle in [0, π] can have, half at each end
 CONSTRAINT_SLACK_SIGMAS = 3.0  # a bound broken by more than this many of its σ after the pass is applied again
+RELINEARISE_SIGMAS = 3.0  # a ratio update whose linear row misses by more at its result is iterated
+MAX_RELINEARISATIONS = 20
+ITERATE_TOLERANCE = 1e-9  # the state's change (rad, rad/s, ...) below which an iterate has converged
 
 
 def _bounded_angle_covariance(cov: np.ndarray) -> np.ndarray:
@@ -219,7 +223,10 @@ class PivotEkf:
         torque = self._torque(ratio)
         if self._torque_fit is not None and torque.active.any():
             self._match_torque_covariance(torque)
-        self._update_gated(torque, self.space.torque_gates)
+        prior = self._x().copy(), self.kf.P.copy()
+        _, torque_gated = self._update_gated(torque, self.space.torque_gates)
+        if torque.active.any() and not torque_gated:
+            self._iterate_torque(torque, ratio, *prior)
         self._constrain()
         n = self.model.n
         x, cov = self._x(), self.kf.P[:n, :n].copy()
@@ -267,6 +274,35 @@ class PivotEkf:
         slope = h[0]  # ∂ratio/∂α; zero at a fold, where the ratio says nothing of α
         if extra > 0.0 and slope != 0.0:
             self.kf.P[0, 0] += min(extra / slope**2, math.pi**2)
+
+    def _iterate_torque(self, torque: Rows, ratio: float, x0: np.ndarray, p0: np.ndarray) -> None:
+        """Where the ratio's update (``torque``, linearised at x0) stepped so far that its linear row
+        misses the ratio at the new state by more than ``RELINEARISE_SIGMAS`` of its σ (near a fold
+        of cos(φ0 + α); out of range a step of −200° from 145°), redo it as an iterated EKF from
+        (x0, P0): Gauss-Newton on the update's cost, relinearised at each iterate on the ratio's
+        branch, at most ``MAX_RELINEARISATIONS`` times. R stays the prior's: an iterate's ω can be
+        far off (−1277 °/s there), and R grows with ω. Where the branch's linearisation angle is not
+        the state's, the row does not change with the iterate, and the update stands."""
+        r, x = torque.variance[0], self._x()
+        miss = ratio - self.space.predicted_ratio(x[0], x[self.space.offset])  # z − h(x) at the new state
+        if abs(miss - (torque.residual[0] - torque.h[0] @ (x - x0))) <= RELINEARISE_SIGMAS * math.sqrt(r):
+            return
+        updated, xi = x.copy(), x.copy()
+        for _ in range(MAX_RELINEARISATIONS):
+            rows = self._torque(ratio)
+            h = rows.h[0]
+            gain = p0 @ h / (h @ p0 @ h + r)
+            step = x0 + gain * (rows.residual[0] - h @ (x0 - xi))
+            converged = np.max(np.abs(step - xi)) < ITERATE_TOLERANCE
+            xi = step
+            self.kf.x = xi.reshape(-1, 1)
+            if converged:
+                break
+        if np.max(np.abs(xi - updated)) < ITERATE_TOLERANCE:
+            self.kf.x = updated.reshape(-1, 1)  # the row did not move: keep filterpy's update
+            return
+        self.kf.P = p0 - np.outer(gain, h @ p0)
+        self.kf.P = 0.5 * (self.kf.P + self.kf.P.T)
 
     def _torque(self, ratio: float) -> Rows:
         """The torque ratio's row at the current state, linearised on the ratio's branch."""

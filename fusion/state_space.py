@@ -262,8 +262,12 @@ class StateSpace:
         h[..., 0, 0] = -np.sin(self.phi0 + at) / c
         h[..., 0, self.offset] = 1.0
         active = np.isfinite(ratio)
-        residual = np.where(active, ratio, 0.0) - (np.cos(self.phi0 + at) / c + offset) - h[..., 0, 0] * (alpha - at)
+        residual = np.where(active, ratio, 0.0) - self.predicted_ratio(at, offset) - h[..., 0, 0] * (alpha - at)
         return Rows(h, residual[..., None], self.config.torque.white_variance(omega)[..., None], active[..., None])
+
+    def predicted_ratio(self, alpha: np.ndarray, offset: np.ndarray) -> np.ndarray:
+        """The torque ratio the state says, h = cos(φ0 + α)/cos φ0 + b_τ (α in rad)."""
+        return np.cos(self.phi0 + alpha) / math.cos(self.phi0) + offset
 
     def torque_linearisation_angle(self, alpha: float, ratio: float) -> float:
         """Where the filter linearises the ratio (less its offset) for a state at ``alpha`` (rad): at

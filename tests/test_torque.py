@@ -258,6 +258,41 @@ def test_the_torque_offset_is_bounded_at_three_sigma():
             assert x[space.offset] + rows.residual[2] == pytest.approx(math.copysign(bound, offset))
 
 
+def test_a_ratio_update_near_the_fold_is_iterated_to_the_map():
+    """Started above the horizontal (φ0 = 20°) the ratio has its minimum at α = 160°, where its
+    slope vanishes. A state at 150°, unsure of α (σ 90°), reads the ratio of an object at 110°: one
+    linearised step overshoots to about 38°; the iterated update lands on the update's maximum a
+    posteriori, found here by scipy on the same cost."""
+    from scipy.optimize import minimize
+
+    phi0 = math.radians(20.0)
+    params = _bundled_params()
+    params = dataclasses.replace(params, ekf=dataclasses.replace(params.ekf, torque=FOLD_NOISE))
+    ekf = PivotEkf(PivotModel(params.prior, augmented=True), params.ekf, phi0_rad=phi0, fallback=None)
+    _held_still(ekf, Estimate.from_degrees(alpha_deg=0.0, omega_deg_s=0.0, alpha_std_deg=1.0, omega_std_deg_s=1.0))
+    ekf.kf.x[0, 0] = math.radians(150.0)
+    ekf.kf.P[0, :] = ekf.kf.P[:, 0] = 0.0
+    ekf.kf.P[0, 0] = math.radians(90.0) ** 2
+    ratio = math.cos(phi0 + math.radians(110.0)) / math.cos(phi0)
+    x0, p0 = ekf.kf.x.ravel().copy(), ekf.kf.P.copy()
+    rows = ekf._torque(ratio)
+    _, gated = ekf._update_gated(rows, ekf.space.torque_gates)
+    assert not gated and math.degrees(ekf.kf.x[0, 0]) < 60.0  # the linear step's overshoot
+    ekf._iterate_torque(rows, ratio, x0, p0)
+    offset, r = ekf.space.offset, rows.variance[0]
+    info = np.linalg.inv(p0)
+
+    def cost(x):
+        miss = ratio - math.cos(phi0 + x[0]) / math.cos(phi0) - x[offset]
+        return (x - x0) @ info @ (x - x0) + miss**2 / r
+
+    start = x0.copy()
+    start[0] = math.radians(110.0)
+    best = minimize(cost, start, method="BFGS", options={"gtol": 1e-10}).x
+    np.testing.assert_allclose(ekf.kf.x.ravel(), best, atol=1e-5)
+    assert math.degrees(best[0]) == pytest.approx(110.0, abs=5.0)
+
+
 def test_bounds_that_undo_each_other_through_a_correlation_are_applied_together():
     """α = −115° with b_τ correlated to it at 0.99: applied in turn, the α bound moves b_τ past its
     own bound, and that row moves α most of the way back (the −1351° of the out-of-range fault);
