@@ -105,7 +105,7 @@ def test_bench_fuse_reports_each_stage_and_smoother_throughput(data, torque_free
 
 def test_bench_out_of_range_scores_network_and_ekf_on_fresh_objects(tmp_path):
     """Per object, the EKF/network ratio is its own two MAEs' ratio; the pooled NEES share lies between
-    its held and slipped-in-the-hold parts."""
+    its held and slipped-in-the-hold parts, and between its fast-fall and slower parts."""
     assert main(["bench", "out-of-range", "--objects", "2", "--trials-per-object", "2", "--no-progress",
                  "--json", str(tmp_path / "o.json")]) == 0
     rows = json.loads((tmp_path / "o.json").read_text())["rows"]
@@ -117,11 +117,12 @@ def test_bench_out_of_range_scores_network_and_ekf_on_fresh_objects(tmp_path):
                                                                / r[f"lstm_alpha_mae_deg_{section}"])
     # the NEES share apart for trials the hold held and those it did not is the pooled one's split
     overall = next(r for r in rows if r["object"] == "all")
-    share, held, slipped = (overall[k] for k in ("share_slipped_in_hold", "ekf_nees_in_bounds_held",
-                                                  "ekf_nees_in_bounds_slipped"))
-    assert 0.0 <= share <= 1.0
-    if 0.0 < share < 1.0:
-        assert min(held, slipped) <= overall["ekf_nees_in_bounds"] <= max(held, slipped)
+    for split in (("slipped_in_hold", "held", "slipped"), ("fast_fall", "fast", "slower")):
+        share, one, other = (overall[k] for k in (f"share_{split[0]}", f"ekf_nees_in_bounds_{split[1]}",
+                                                   f"ekf_nees_in_bounds_{split[2]}"))
+        assert 0.0 <= share <= 1.0
+        if 0.0 < share < 1.0:
+            assert min(one, other) <= overall["ekf_nees_in_bounds"] <= max(one, other)
 
 
 def test_fine_tuning_starts_from_the_checkpoint_and_keeps_its_normalisation(data, tmp_path):

@@ -46,6 +46,7 @@ SIM_CONFIG = SimConfig(protocol=dataclasses.replace(ProtocolConfig(), force_per_
 # width (one heavier than even the 235 N setting holds). Nothing the fusions see says how far it went
 # before the torque's reference was taken (:class:`fusion.torque.TorqueReference`).
 HOLD_SLIP_DEG = 5.0
+FAST_FALL_DEG_S = 100.0  # a trial whose object turned faster than this (deg/s) at some frame is a fast fall
 RATIO_LIMIT = 1.25  # the fused α MAE may exceed the network's by at most this factor on any object
 
 
@@ -84,7 +85,7 @@ def compare(network: Estimator, params: FusionParams, seqs: Sequence[TrialSequen
     """One row per object (then ``all``): network and fused α MAE DR/SS (deg), the fused/network ratios,
     and the fused NEES-in-bound share, for each of :data:`VARIANTS`; the ``all`` row also has the
     share of trials whose object slipped during the hold (:data:`HOLD_SLIP_DEG`) and the NEES share
-    on those and on the rest."""
+    on those and on the rest, and the same for the fast falls (:data:`FAST_FALL_DEG_S`)."""
     nets = [predict(network, s) for s in progress(seqs, "network")]
     scored = {"lstm": {r["object"]: r for r in score(nets, seqs, estimator="lstm", split="out-of-range")}}
     fused_by: dict[str, list] = {}
@@ -106,9 +107,10 @@ def compare(network: Estimator, params: FusionParams, seqs: Sequence[TrialSequen
         rows.append(row)
     overall = next(r for r in rows if r["object"] == "all")
     slipped = np.array([s.alpha_true_deg[IS_SAMPLES - 1] > HOLD_SLIP_DEG for s in seqs])
-    overall["share_slipped_in_hold"] = float(slipped.mean())
+    fast = np.array([np.nanmax(np.abs(s.omega_true_deg_s)) > FAST_FALL_DEG_S for s in seqs])
+    overall["share_slipped_in_hold"], overall["share_fast_fall"] = float(slipped.mean()), float(fast.mean())
     for name in VARIANTS:
-        for label, group in (("held", ~slipped), ("slipped", slipped)):
+        for label, group in (("held", ~slipped), ("slipped", slipped), ("fast", fast), ("slower", ~fast)):
             picked = np.flatnonzero(group)
             overall[f"{name}_nees_in_bounds_{label}"] = _nees_share([fused_by[name][i] for i in picked],
                                                                     [seqs[i] for i in picked])
@@ -125,7 +127,7 @@ def _nees_share(preds: Sequence, seqs: Sequence[TrialSequence]) -> float:
 def summary(rows: Sequence[dict[str, Any]], estimator: str) -> dict[str, Any]:
     """Over the objects (not ``all``): the share whose fused α MAE is at most the network's in both
     DR and SS, the worst ratio, and the overall NEES-in-bound share (the ``all`` row's), also apart
-    for the trials whose object slipped during the hold and the rest."""
+    for the trials whose object slipped during the hold and the rest, and for the fast falls and the rest."""
     objects = [r for r in rows if r["object"] != "all"]
     ratios = np.array([[r[f"{estimator}_ratio_DR"], r[f"{estimator}_ratio_SS"]] for r in objects])
     overall = next(r for r in rows if r["object"] == "all")
@@ -141,4 +143,7 @@ def summary(rows: Sequence[dict[str, Any]], estimator: str) -> dict[str, Any]:
             "nees_in_bounds": overall[f"{estimator}_nees_in_bounds"],
             "share_slipped_in_hold": overall["share_slipped_in_hold"],
             "nees_in_bounds_held": overall[f"{estimator}_nees_in_bounds_held"],
-            "nees_in_bounds_slipped": overall[f"{estimator}_nees_in_bounds_slipped"]}
+            "nees_in_bounds_slipped": overall[f"{estimator}_nees_in_bounds_slipped"],
+            "share_fast_fall": overall["share_fast_fall"],
+            "nees_in_bounds_fast": overall[f"{estimator}_nees_in_bounds_fast"],
+            "nees_in_bounds_slower": overall[f"{estimator}_nees_in_bounds_slower"]}
