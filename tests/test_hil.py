@@ -28,6 +28,7 @@ from fusion.fused import FusionParams  # noqa: E402
 from fusion.hw.hil import HilConfig, arm_at, run_hil_trial  # noqa: E402
 from fusion.hw.papillarray import TactileMessageError, frame_values, sensor_states  # noqa: E402
 from fusion.hw.rig import RigConfig, RigConfigError  # noqa: E402
+from fusion.hw.rig_loop import WatchdogConfig  # noqa: E402
 from fusion.hw.robotiq import GripperStatus  # noqa: E402
 from fusion.hw.robotiq_sim import RobotiqSimServer, SimRobotiq, SimRobotiqConfig  # noqa: E402
 from fusion.learned import default_model_path, load  # noqa: E402
@@ -36,6 +37,7 @@ from fusion.sim.objects import select_objects  # noqa: E402
 from fusion.studies.control import ControlSetup, control_specs  # noqa: E402
 
 EXAMPLE = "examples/rig.toml"
+PATIENT = WatchdogConfig(stale_after_s=10.0, max_late_s=10.0)  # real-time tests: the machine's load is not their subject
 SHIFT_FRAMES = 3  # how far the rig loop's commands may drift from the simulated loop's (frames)
 
 
@@ -129,8 +131,11 @@ def test_hil_fault_closes_the_gripper_and_fails_the_trial(setup, specs) -> None:
 
 
 def test_hil_in_real_time(setup, specs) -> None:
-    """The real clock, the world on its own thread: the pivot completes and every tick is timed."""
-    out = run_hil_trial(specs[0], setup.factory(EstimatorKind.LSTM, PolicyKind.PAPER))
+    """The real clock, the world on its own thread: the pivot completes and every tick is timed.
+    The watchdogs' time bounds are widened: under the suite's load a tick once ended 222 ms late,
+    and the machine's load is not this test's subject (the watchdogs have their own tests, on a
+    manual clock and with injected stalls)."""
+    out = run_hil_trial(specs[0], setup.factory(EstimatorKind.LSTM, PolicyKind.PAPER), hil=HilConfig(watchdogs=PATIENT))
     assert not out.failed, out.reason
     assert len(out.tick_s) > 60 and all(t > 0 for t in out.tick_s)
     assert math.isfinite(out.rest_deg)
@@ -250,10 +255,11 @@ def test_calibrate_width_without_a_gripper_says_so(tmp_path, capsys) -> None:
 
 def test_inject_fault_shows_the_watchdog_closing_the_gripper(monkeypatch, capsys) -> None:
     """`control --hil --inject-fault`: the trial is stopped by the fault's watchdog, reported failed,
-    and the run's exit code says a trial ended on a fault."""
+    and the run's exit code says a trial ended on a fault. (The time bounds are widened, as in
+    :func:`test_hil_in_real_time`: a late tick under the suite's load is not the fault injected.)"""
     from fusion.hw import hil
 
-    monkeypatch.setattr(hil, "HilConfig", functools.partial(HilConfig, settle_s=0.0))
+    monkeypatch.setattr(hil, "HilConfig", functools.partial(HilConfig, settle_s=0.0, watchdogs=PATIENT))
     assert main(["control", "--hil", "--goal", "45", "--estimator", "fused", "--policy", "paper", "--no-progress",
                  "--inject-fault", "nan-channel", "--inject-at", "0.6"]) == 1
     captured = capsys.readouterr()
