@@ -54,28 +54,21 @@ from scipy.stats import chi2
 from fusion.data.timing import SAMPLE_RATE_HZ
 from fusion.dynamics import PivotModel
 from fusion.estimate import Estimate
-from fusion.state_space import AGREEMENT_WINDOW_S, GATE_PROBABILITY, DisagreementFloor, EkfConfig, Rows, StateSpace
+from fusion.state_space import (
+    AGREEMENT_WINDOW_S,
+    GATE_PROBABILITY,
+    DisagreementFloor,
+    EkfConfig,
+    Rows,
+    StateSpace,
+    bounded_angle_covariance,
+)
 from fusion.torque import TorqueReference
 
-ALPHA_VARIANCE_BOUND = (0.5 * math.pi)**2  # rad²: the most an angle in [0, π] can have, half at each end
 CONSTRAINT_SLACK_SIGMAS = 3.0  # a bound broken by more than this many of its σ after the pass is applied again
 RELINEARISE_SIGMAS = 3.0  # a ratio update whose linear row misses by more at its result is iterated
 MAX_RELINEARISATIONS = 20
 ITERATE_TOLERANCE = 1e-9  # the state's change (rad, rad/s, ...) below which an iterate has converged
-
-
-def _bounded_angle_covariance(cov: np.ndarray) -> np.ndarray:
-    """``cov`` with α's variance at most ``ALPHA_VARIANCE_BOUND``: α lies in [0, π], so no honest
-    variance of it is larger, whatever the filter's P_αα (which grows while nothing is measured and
-    where the torque's fit test lets the ratio in; out of range σ_α reached 270° while the grip held
-    the object and 580° in a fast fall). α's row and column are scaled together, which keeps the
-    covariance positive semi-definite and α's correlations."""
-    excess = cov[0, 0] / ALPHA_VARIANCE_BOUND
-    if excess <= 1.0:
-        return cov
-    scale = np.ones(len(cov))
-    scale[0] = 1.0 / math.sqrt(excess)
-    return cov * np.outer(scale, scale)
 
 
 class _PriorEkf(ExtendedKalmanFilter):
@@ -232,7 +225,7 @@ class PivotEkf:
         x, cov = self._x(), self.kf.P[:n, :n].copy()
         if self._floor is not None:
             cov[0, 0] += self._floor.add(*self.space.disagreement(x, cov[0, 0], z[0], var[0], np.array(ratio)))
-        return Estimate(mean=x[:n].copy(), cov=_bounded_angle_covariance(cov), nis=nis, gated=gated, joint=True,
+        return Estimate(mean=x[:n].copy(), cov=bounded_angle_covariance(cov), nis=nis, gated=gated, joint=True,
                         network=network)
 
     def _x(self) -> np.ndarray:
@@ -267,7 +260,7 @@ class PivotEkf:
         the ratio's geometry. The ratio's excess over its spread, y² − R − H·P⁻·Hᵀ, becomes α's
         through the ratio's slope at the linearisation point, at most the whole range π² a frame:
         this P lets the ratio in, and may grow past what an angle can have (the estimate's
-        covariance is bounded instead, :func:`_bounded_angle_covariance`)."""
+        covariance is bounded instead, :func:`~fusion.state_space.bounded_angle_covariance`)."""
         h = torque.h[0]
         extra = self._torque_fit.inflation(residual=torque.residual[0:1], prior_cov=np.atleast_2d(h @ self.kf.P @ h),
                                            frame_var=torque.variance[0:1])[0]

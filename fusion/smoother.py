@@ -53,6 +53,7 @@ from fusion.fused import FusionParams
 from fusion.learned.models import Estimator
 from fusion.learned.sensor import predict
 from fusion.linear_solve import LinearPrior, marginal_covariances, marginalise_first, oldest_marginal, solve
+from fusion.state_space import bounded_angle_covariance
 from fusion.trial_problem import ActiveSet, Blocks, TrialProblem
 
 MAX_ITERATIONS = 30  # linearisations of the trial (line-search points included)
@@ -248,7 +249,7 @@ def smooth(params: FusionParams, seq: TrialSequence, net: Estimate,
     n = problem.space.model.n
     cov = solution.cov[:, :n, :n].copy()
     cov[:, 0, 0] += problem.disagreement_floor(solution.mean, cov[:, 0, 0])
-    return Estimate(mean=solution.mean[:, :n], cov=cov, joint=True)
+    return Estimate(mean=solution.mean[:, :n], cov=bounded_angle_covariance(cov), joint=True)
 
 
 def run_smoothed(params: FusionParams, seq: TrialSequence, net: Estimate,

@@ -51,6 +51,22 @@ OFFSET_CONSTRAINT_SIGMA = 1e-3  # the bound's pseudo-measurement σ (ratio units
 AGREEMENT_WINDOW_S = 0.5
 AGREEMENT_PROBABILITY = 0.95  # the disagreement floor's test level: the level the fusions' NEES is judged at
 MIN_VARIANCE = 1e-12  # a variance floor where the model says "exactly" (a zero share, a fixed gain)
+ALPHA_VARIANCE_BOUND = (0.5 * math.pi) ** 2  # rad²: the most an angle in [0, π] can have, half at each end
+
+
+def bounded_angle_covariance(cov: np.ndarray) -> np.ndarray:
+    """``cov`` (..., n, n) with α's variance at most ``ALPHA_VARIANCE_BOUND``: α lies in [0, π], so
+    no honest variance of it is larger, whatever a fusion's own (the EKF's P_αα grows while nothing
+    is measured and where the torque's fit test lets the ratio in; out of range σ_α reached 270°
+    while the grip held the object and 580° in a fast fall). α's row and column are scaled
+    together, which keeps the covariance positive semi-definite and α's correlations. Both fusions'
+    estimates pass through it."""
+    excess = cov[..., 0, 0] / ALPHA_VARIANCE_BOUND
+    if not np.any(excess > 1.0):
+        return cov
+    scale = np.ones(cov.shape[:-1])
+    scale[..., 0] = 1.0 / np.sqrt(np.maximum(excess, 1.0))
+    return cov * (scale[..., :, None] * scale[..., None, :])
 
 
 @lru_cache(maxsize=8)

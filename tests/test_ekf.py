@@ -21,7 +21,14 @@ from fusion.fused import FusedEstimator, FusionParams, run_fused
 from fusion.learned import ModelConfig, ModelKind, build, predict
 from fusion.learned.evaluate import NEES_BOUND_95
 from fusion.noise import measure_bias, measure_inflation
-from fusion.state_space import Correlation, DisagreementFloor, EkfConfig, StateSpace
+from fusion.state_space import (
+    ALPHA_VARIANCE_BOUND,
+    Correlation,
+    DisagreementFloor,
+    EkfConfig,
+    StateSpace,
+    bounded_angle_covariance,
+)
 from fusion.torque import TorqueNoise
 
 LINEAR = PriorParams(kappa=0.0, beta=0.0, damping=0.8, kappa_std=0, beta_std=0, sigma_alpha=2e-3, sigma_omega=0.05,
@@ -106,6 +113,31 @@ def test_gating_rejects_an_outlier_and_a_dropped_frame_only_predicts():
     dropped = ekf.step(None, normal_n=1, gripper_cmd=9)
     assert math.isnan(dropped.nis) and not dropped.gated
     assert dropped.cov[0, 0] > est.cov[0, 0]  # predict-only: the covariance grows
+
+
+def test_an_angle_variance_beyond_its_range_is_bounded_keeping_the_correlations():
+    """Both fusions' estimates: where α's variance exceeds the most an angle in [0, π] can have, it
+    is that bound, the correlations are kept and the covariance stays positive semi-definite;
+    elsewhere nothing changes."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(4, 3, 3))
+    cov = a @ a.transpose(0, 2, 1) + 0.1 * np.eye(3)
+    cov[:2] *= np.array([20.0, 0.01])[:, None, None]  # the first over the bound, the second far inside
+    bounded = bounded_angle_covariance(cov)
+    over = cov[:, 0, 0] > ALPHA_VARIANCE_BOUND
+    assert over[0] and not over[1]
+    np.testing.assert_allclose(bounded[over, 0, 0], ALPHA_VARIANCE_BOUND)
+    np.testing.assert_array_equal(bounded[~over], cov[~over])
+    np.testing.assert_array_equal(bounded[:, 1:, 1:], cov[:, 1:, 1:])
+
+    def correlation(c):
+        d = np.sqrt(np.diagonal(c, axis1=-2, axis2=-1))
+        return c / (d[..., :, None] * d[..., None, :])
+
+    np.testing.assert_allclose(correlation(bounded), correlation(cov), rtol=1e-12)
+    assert np.linalg.eigvalsh(bounded).min() > 0.0
+    inside = cov[1]
+    assert bounded_angle_covariance(inside) is inside  # one frame's, within the bound: as it was
 
 
 def test_constraints_keep_the_object_falling_and_in_range():
