@@ -4,11 +4,14 @@ closed-loop trials: the file written, read back by the controller, and the rows 
 from __future__ import annotations
 
 import json
+import math
 
+import numpy as np
 import pytest
 
 from fusion.cli.main import main
 from fusion.control.rest_forecast import ForecastCalibration
+from fusion.studies.forecast_calibration import chance_within
 
 
 @pytest.mark.slow
@@ -30,7 +33,21 @@ def test_calibrate_forecast_then_bench_risk_with_it(tmp_path, capsys):
     assert result["config"]["forecast"] == "Gaussian"  # calibrated for the oracle only: fused forecasts Gaussian
     assert [r["overshoot_risk"] for r in result["rows"]] == [0.3, 0.5]
     assert all(0 <= r["overshoot"] <= 1 and r["n_trials"] == 9 for r in result["rows"])
+    for r in result["rows"]:  # how far luck alone moves a calibrated controller's rate on this many closes
+        assert r["calibrated_chance_within"] == chance_within(round(9 * (1 - r["fr"])), r["overshoot_risk"])
+    assert "would overshoot within ±5 points of every risk on" in header
     assert (tmp_path / "risk.png").stat().st_size > 0
+
+
+def test_the_chance_a_calibrated_rate_lands_within_the_tolerance_is_the_binomials():
+    """Four closes at risk 0.5 land within ±0.25 unless all or none overshoot: 14 of 16 outcomes; and
+    at the benchmark's sizes it matches drawn runs of a controller calibrated exactly."""
+    assert chance_within(4, 0.5, 0.25) == pytest.approx(14 / 16)
+    rng = np.random.default_rng(0)
+    for n, risk in ((76, 0.5), (52, 0.05), (162, 0.3)):
+        drawn = rng.binomial(n, risk, size=200_000) / n
+        assert chance_within(n, risk) == pytest.approx(np.mean(np.abs(drawn - risk) <= 0.05 + 1e-12), abs=0.005)
+    assert math.isnan(chance_within(0, 0.3))
 
 
 def test_bench_brake_runs_never_and_each_speed_on_the_same_trials(tmp_path, capsys):

@@ -7,6 +7,7 @@ risk`` (what each overshoot risk buys). Thin shells over :mod:`fusion.studies.co
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 from fusion.cli._args import add_backend_args, backend, floats, object_names, output_file, positive
@@ -120,7 +121,7 @@ def cmd_bench_control(args: argparse.Namespace) -> int:
 
 
 def cmd_bench_risk(args: argparse.Namespace) -> int:
-    from fusion.studies.forecast_calibration import risk_sweep
+    from fusion.studies.forecast_calibration import RISK_TOLERANCE, chance_within, risk_sweep
 
     risks = _risks(args)
     setup, path, names, specs = _unseen_grid(args)
@@ -132,8 +133,14 @@ def cmd_bench_risk(args: argparse.Namespace) -> int:
                       progress=lambda s, desc, n: bars(s, desc, enabled=not args.no_progress, total=n))
     for r in rows:
         r["overshoot_minus_risk"] = r["overshoot"] - r["overshoot_risk"]
+        # the overshoot rate is over the trials that did not fail; a calibrated controller's lands this close by luck
+        r["calibrated_chance_within"] = chance_within(round(r["n_trials"] * (1.0 - r["fr"])), r["overshoot_risk"])
     print(format_table(rows, ["overshoot_risk", "n_trials", "te_deg_mean", "te_deg_std", "fr", "overshoot",
-                              "overshoot_minus_risk", "creeps_mean", "n_forecasts", "pit_area", "cov80", "cov95"]))
+                              "overshoot_minus_risk", "calibrated_chance_within", "creeps_mean", "n_forecasts",
+                              "pit_area", "cov80", "cov95"]))
+    every = math.prod(r["calibrated_chance_within"] for r in rows)
+    print(f"a controller calibrated exactly would overshoot within ±{100 * RISK_TOLERANCE:g} points of every risk "
+          f"on {100 * every:.0f} % of runs of this size")
     print(f"{time.perf_counter() - start:.0f} s")
     if args.json:
         write_results(args.json, "bench_risk", {"model": str(path), "objects": names, "forecast": forecast,

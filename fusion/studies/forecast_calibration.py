@@ -18,6 +18,9 @@ import dataclasses
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
+import numpy as np
+from scipy.stats import binom
+
 from fusion.control.estimators import EstimatorKind
 from fusion.control.loop import PolicyKind
 from fusion.control.rest_forecast import ForecastCalibration
@@ -35,6 +38,7 @@ from fusion.studies.control import (
 from fusion.studies.parallel import Backend
 
 RISKS = (0.05, 0.1, 0.2, 0.3, 0.5)  # calibrated at, and scored at
+RISK_TOLERANCE = 0.05  # issue 18's "within ±5 points of r" on one run
 
 
 def calibrate_forecasts(setup: ControlSetup, objects: Sequence[ObjectSpec], *, estimators: Sequence[EstimatorKind],
@@ -79,3 +83,13 @@ def risk_sweep(setup: ControlSetup, specs: Sequence[TrialSpec], *, risks: Sequen
         rows.append({"overshoot_risk": risk, **score(runs, estimator=estimator.value,
                                                      policy=PolicyKind.RISK_AWARE.value)[0]})
     return rows
+
+
+def chance_within(n: int, risk: float, tolerance: float = RISK_TOLERANCE) -> float:
+    """The chance that ``n`` closes of a controller that overshoots with probability exactly ``risk``
+    overshoot at a rate within ``tolerance`` of it (binomial): how well one run of that size can
+    tell a calibrated controller from one that is not (NaN for no trial)."""
+    if n <= 0:
+        return float("nan")
+    k = np.arange(n + 1)
+    return float(binom.pmf(k[np.abs(k / n - risk) <= tolerance + 1e-12], n, risk).sum())
