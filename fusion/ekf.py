@@ -216,10 +216,10 @@ class PivotEkf:
         torque = self._torque(ratio)
         if self._torque_fit is not None and torque.active.any():
             self._match_torque_covariance(torque)
-        prior = self._x().copy(), self.kf.P.copy()
-        _, torque_gated = self._update_gated(torque, self.space.torque_gates)
-        if torque.active.any() and not torque_gated:
-            self._iterate_torque(torque, ratio, *prior)
+        if torque.active.any():  # the prior kept for an iterated update (:meth:`_iterate_torque`)
+            prior = self._x().copy(), self.kf.P.copy()
+            if not self._update_gated(torque, self.space.torque_gates)[1]:
+                self._iterate_torque(torque, ratio, *prior)
         self._constrain()
         n = self.model.n
         x, cov = self._x(), self.kf.P[:n, :n].copy()
