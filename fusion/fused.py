@@ -11,7 +11,7 @@ maps σ̂ before the filter builds R from it.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import numpy as np
@@ -93,8 +93,19 @@ NOISE_SCALE_TRIALS = 150
 MIN_NEES_IN_BOUNDS = 0.9
 
 
-def fit(network: Estimator, seqs: Sequence[TrialSequence], *,
-        correlation: Correlation = Correlation.INFLATION, torque: bool = False) -> FusionParams:
+@dataclasses.dataclass(frozen=True)
+class FusionFit:
+    """What :func:`fit` found: the fusion's parameters, and every process-noise candidate it scored
+    on the fit trials, one row each — ``noise_scale``, ``torque_sigma_per_rad_s`` (None without the
+    torque), the EKF's α MAE in DR and SS (deg) and its NEES share in bound, and ``chosen``: how
+    close the choice was, which the parameters alone do not say."""
+
+    params: FusionParams
+    candidates: tuple[dict[str, Any], ...]
+
+
+def fit(network: Estimator, seqs: Sequence[TrialSequence], *, correlation: Correlation = Correlation.INFLATION,
+        torque: bool = False, progress: Callable[[Sequence, str], Iterable] = lambda items, desc: items) -> FusionFit:
     """Identify the prior and measure the network's error correlation on (training) trials; both
     treatments' numbers are stored, ``correlation`` picks the EKF's. With ``torque``, the noise of
     the gravity-torque measurement too (:func:`fit_torque_noise`), and the trials' frames as the
@@ -107,7 +118,8 @@ def fit(network: Estimator, seqs: Sequence[TrialSequence], *,
     ``NOISE_SCALE_TRIALS`` of) the trials, among those whose NEES stays inside its 95 % bound on
     at least ``MIN_NEES_IN_BOUNDS`` of the steps (the smallest scale if none does) — the NEES of the
     filter's own covariance: the process noise is the model's, and the disagreement floor is for what
-    the model does not explain, not a margin for a prior that is too sure of itself."""
+    the model does not explain, not a margin for a prior that is too sure of itself. ``progress``
+    wraps the candidates as they are scored (a progress bar's signature: items, description)."""
     prior = identify([PivotRecord.from_sequence(s) for s in seqs])
     preds = [predict(network, s) for s in seqs]
     inflation, rho, share = [], [], []
@@ -125,7 +137,7 @@ def fit(network: Estimator, seqs: Sequence[TrialSequence], *,
     if torque:  # without it, the prior would be left alone where the network is not measured
         envelope = InputEnvelope.of([s.frames for s in seqs], network.input_std.detach().cpu().numpy())
     params = FusionParams(prior=prior, ekf=ekf, input_envelope=envelope)
-    return _choose_noise_scale(params, seqs[:NOISE_SCALE_TRIALS], preds[:NOISE_SCALE_TRIALS])
+    return _choose_noise_scale(params, seqs[:NOISE_SCALE_TRIALS], preds[:NOISE_SCALE_TRIALS], progress)
 
 
 def fit_torque_noise(seqs: Sequence[TrialSequence], reference_samples: int) -> TorqueNoise:
@@ -136,22 +148,26 @@ def fit_torque_noise(seqs: Sequence[TrialSequence], reference_samples: int) -> T
                      [s.phi0_rad for s in seqs])
 
 
-def _choose_noise_scale(params: FusionParams, seqs: Sequence[TrialSequence],
-                        preds: Sequence[Estimate]) -> FusionParams:
+def _choose_noise_scale(params: FusionParams, seqs: Sequence[TrialSequence], preds: Sequence[Estimate],
+                        progress: Callable[[Sequence, str], Iterable]) -> FusionFit:
     torque = params.ekf.torque
     torques = [None] if torque is None else [dataclasses.replace(torque, sigma_per_rad_s=s)
                                              for s in (torque.sigma_per_rad_s, *TORQUE_SPEED_SIGMAS)]
     candidates = [dataclasses.replace(params, prior=dataclasses.replace(params.prior, noise_scale=scale),
                                       ekf=dataclasses.replace(params.ekf, torque=t))
                   for t in torques for scale in NOISE_SCALES]
-    best, best_error = None, float("inf")
-    for candidate in candidates:
+    rows, best, best_error = [], 0, float("inf")
+    for i, candidate in enumerate(progress(candidates, "noise candidates")):
         row = score([run_fused(candidate, s, p, floor=False) for s, p in zip(seqs, preds)], seqs, estimator="ekf",
                     split="fit")[0]
         error = row["alpha_mae_deg_DR"] + row["alpha_mae_deg_SS"]
         if row["nees_in_bounds"] >= MIN_NEES_IN_BOUNDS and error < best_error:
-            best, best_error = candidate, error
-    return best or candidates[0]
+            best, best_error = i, error
+        rows.append({"noise_scale": candidate.prior.noise_scale,
+                     "torque_sigma_per_rad_s": None if candidate.ekf.torque is None
+                     else candidate.ekf.torque.sigma_per_rad_s,
+                     **{k: row[k] for k in ("alpha_mae_deg_DR", "alpha_mae_deg_SS", "nees_in_bounds")}})
+    return FusionFit(candidates[best], tuple({**row, "chosen": i == best} for i, row in enumerate(rows)))
 
 
 def _filter(params: FusionParams, phi0_rad: float, fallback: PriorFallback | None = PriorFallback(),

@@ -9,7 +9,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from fusion.cli.main import main
-from fusion.fused import FusionParams
+from fusion.fused import MIN_NEES_IN_BOUNDS, NOISE_SCALES, FusionParams
 from fusion.learned import load
 
 DESIGN_KEYS = {"estimator", "object", "split", "n_trials", "alpha_mae_deg_IS", "alpha_mae_deg_DR", "alpha_mae_deg_SS",
@@ -62,9 +62,18 @@ def test_fit_fusion_then_evaluate_network_and_ekf_side_by_side(data, tmp_path, c
                  "--no-progress"]) == 0
     assert main(["evaluate", "--model", str(model), "--data", str(data), "--fuse", "ekf"]) == 2
     assert "fit-fusion" in capsys.readouterr().err
-    assert main(["model", "fit-fusion", str(model), "--data", str(data)]) == 0
-    assert "own training part" in capsys.readouterr().out
-    assert FusionParams.from_checkpoint(load(model)[1]).input_envelope is None  # no torque: the network on every frame
+    assert main(["model", "fit-fusion", str(model), "--data", str(data), "--json", str(tmp_path / "fit.json"),
+                 "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "own training part" in out and "process-noise candidates" in out
+    fitted = FusionParams.from_checkpoint(load(model)[1])
+    assert fitted.input_envelope is None  # no torque: the network on every frame
+    candidates = json.loads((tmp_path / "fit.json").read_text())["rows"]
+    assert [c["noise_scale"] for c in candidates] == list(NOISE_SCALES)  # one per scale, no torque σ₁ to choose
+    passing = [c for c in candidates if c["nees_in_bounds"] >= MIN_NEES_IN_BOUNDS] or candidates[:1]
+    best = min(passing, key=lambda c: c["alpha_mae_deg_DR"] + c["alpha_mae_deg_SS"])
+    assert [c["chosen"] for c in candidates] == [c is best for c in candidates]
+    assert fitted.prior.noise_scale == best["noise_scale"]
     assert main(["evaluate", "--model", str(model), "--data", str(data), "--fuse", "none,ekf",
                  "--json", str(tmp_path / "f.json")]) == 0
     rows = json.loads((tmp_path / "f.json").read_text())["rows"]

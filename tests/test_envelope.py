@@ -110,10 +110,10 @@ def test_a_fusion_with_the_torque_records_its_trials_envelope_and_one_without_no
 
     network, _ = load(default_model_path())
     seqs = pill_earbud_seqs[:3]
-    envelope = fit(network, seqs, torque=True).input_envelope
+    envelope = fit(network, seqs, torque=True).params.input_envelope
     frames = np.concatenate([s.frames for s in seqs])
     assert not envelope.outside(frames).any()
     margin = MARGIN_STD * network.input_std.numpy()
     np.testing.assert_allclose(envelope.high, frames.max(axis=0) + margin, rtol=1e-6)
     np.testing.assert_allclose(envelope.low, frames.min(axis=0) - margin, rtol=1e-6)
-    assert fit(network, seqs, torque=False).input_envelope is None
+    assert fit(network, seqs, torque=False).params.input_envelope is None

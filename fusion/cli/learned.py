@@ -131,7 +131,9 @@ def cmd_model_fit_fusion(args: argparse.Namespace) -> int:
         print(f"fitting on {whose} of split {own[2]} ({len(seqs)} trials)")
     else:
         print(f"fitting on all {len(seqs)} trials of {args.data} (not the model's training data)")
-    params = fit(model, seqs, correlation=Correlation(args.correlation), torque=args.torque)
+    found = fit(model, seqs, correlation=Correlation(args.correlation), torque=args.torque,
+                progress=lambda items, desc: progress(items, desc, enabled=not args.no_progress, unit="candidate"))
+    params = found.params
     recal = None
     if info.recalibration is not None:  # the network's map still holds; the fusions' described the old fusion
         from calibration import Recalibration
@@ -145,6 +147,11 @@ def cmd_model_fit_fusion(args: argparse.Namespace) -> int:
     if "input_envelope" in shown:  # 2 × 142 bounds: `pivot model info` has them
         shown["input_envelope"] = f"each channel's range over the {len(seqs)} trials, widened by the network's input σ"
     print(json.dumps(shown, indent=2))
+    print("the process-noise candidates on the fit trials (the lowest α DR + SS whose NEES stays in bound):")
+    print(format_table(found.candidates))
+    if args.json:
+        write_results(args.json, "fit-fusion", {"model": str(args.model), "data": str(args.data), "split": args.split,
+                                                "torque": args.torque, "fusion": shown}, found.candidates)
     print(f"fusion parameters written to {out}")
     return 0
 
@@ -219,6 +226,8 @@ def add_parsers(sub) -> None:
                    help="how the EKF treats the network's time-correlated errors (default: inflation)")
     p.add_argument("--torque", action="store_true",
                    help="also fuse the pads' torque as a measurement of the angle (fusion.torque; EKF and smoother)")
+    add_json(p, "process-noise candidates (the fitted parameters in its config)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_model_fit_fusion)
     p = model.add_parser("import-paper", help="convert the paper's RegressionLSTM state_dict into a checkpoint")
     p.add_argument("state_dict", type=Path)
