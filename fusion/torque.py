@@ -43,12 +43,6 @@ def pad_torque(tactile: np.ndarray) -> np.ndarray:
     return t[..., _GTZ[0]] - t[..., _GTZ[1]]
 
 
-def torque_ratio(alpha_rad: float, phi0_rad: float) -> tuple[float, float]:
-    """cos(φ0 + α)/cos φ0 and its derivative in α (per rad): the measurement model and its Jacobian."""
-    c = math.cos(phi0_rad)
-    return math.cos(phi0_rad + alpha_rad) / c, -math.sin(phi0_rad + alpha_rad) / c
-
-
 @dataclasses.dataclass(frozen=True)
 class TorqueNoise:
     """The ratio's error (ratio units): std σ₀ at rest, growing by σ₁ per rad/s of speed; ``share``

@@ -20,7 +20,7 @@ from fusion.noise import fit_ratio_noise
 from fusion.sim import select_objects, simulate_trial
 from fusion.sim.protocols import TrialSpec
 from fusion.state_space import EkfConfig, StateSpace
-from fusion.torque import TorqueNoise, TorqueReference, measured_ratios, pad_torque, torque_ratio
+from fusion.torque import TorqueNoise, TorqueReference, measured_ratios, pad_torque
 
 REFERENCE = 15
 
@@ -33,13 +33,20 @@ def angle_goal_trials():
     return [simulate_trial(s).trial for s in specs]
 
 
-def test_ratio_and_its_derivative():
+def test_the_ratio_row_is_the_ratio_and_its_derivative():
+    """The state space's torque row: h = cos(φ0 + α)/cos φ0 + b_τ, its α entry h's derivative
+    (central differences), and the residual z − h at the state."""
     for alpha, phi0 in [(0.3, 0.2), (1.0, -0.5), (0.0, 0.0)]:
-        value, slope = torque_ratio(alpha, phi0)
-        assert value == pytest.approx(math.cos(phi0 + alpha) / math.cos(phi0))
+        space = StateSpace(PivotModel(_bundled_params().prior, augmented=True), EkfConfig(torque=FOLD_NOISE),
+                           phi0_rad=phi0)
+        x = np.zeros(space.dim)
+        x[0], x[space.offset] = alpha, 0.02
+        assert space.predicted_ratio(alpha, 0.02) == pytest.approx(math.cos(phi0 + alpha) / math.cos(phi0) + 0.02)
         step = 1e-6
-        numeric = (torque_ratio(alpha + step, phi0)[0] - torque_ratio(alpha - step, phi0)[0]) / (2 * step)
-        assert slope == pytest.approx(numeric, rel=1e-6, abs=1e-9)
+        numeric = (space.predicted_ratio(alpha + step, 0.02) - space.predicted_ratio(alpha - step, 0.02)) / (2 * step)
+        rows = space.torque(x, np.array(0.9))
+        assert rows.h[0, 0] == pytest.approx(numeric, rel=1e-6, abs=1e-9) and rows.h[0, space.offset] == 1.0
+        assert rows.residual[0] == pytest.approx(0.9 - space.predicted_ratio(alpha, 0.02))
 
 
 def test_measured_ratio_follows_the_gravity_torque_of_the_simulated_pivot(angle_goal_trials):
