@@ -116,7 +116,8 @@ def fit(network: Estimator, seqs: Sequence[TrialSequence], *, correlation: Corre
     scale (and with ``torque`` the ratio's σ₁, the fitted one or one of ``TORQUE_SPEED_SIGMAS``):
     of ``NOISE_SCALES``, the one whose EKF has the lowest α MAE over DR and SS on (up to
     ``NOISE_SCALE_TRIALS`` of) the trials, among those whose NEES stays inside its 95 % bound on
-    at least ``MIN_NEES_IN_BOUNDS`` of the steps (the smallest scale if none does) — the NEES of the
+    at least ``MIN_NEES_IN_BOUNDS`` of the steps (the smallest scale if none does; ties to a wider
+    σ₁, :func:`choose_candidate`) — the NEES of the
     filter's own covariance: the process noise is the model's, and the disagreement floor is for what
     the model does not explain, not a margin for a prior that is too sure of itself. ``progress``
     wraps the candidates as they are scored (a progress bar's signature: items, description)."""
@@ -156,18 +157,40 @@ def _choose_noise_scale(params: FusionParams, seqs: Sequence[TrialSequence], pre
     candidates = [dataclasses.replace(params, prior=dataclasses.replace(params.prior, noise_scale=scale),
                                       ekf=dataclasses.replace(params.ekf, torque=t))
                   for t in torques for scale in NOISE_SCALES]
-    rows, best, best_error = [], 0, float("inf")
-    for i, candidate in enumerate(progress(candidates, "noise candidates")):
+    rows = []
+    for candidate in progress(candidates, "noise candidates"):
         row = score([run_fused(candidate, s, p, floor=False) for s, p in zip(seqs, preds)], seqs, estimator="ekf",
                     split="fit")[0]
-        error = row["alpha_mae_deg_DR"] + row["alpha_mae_deg_SS"]
-        if row["nees_in_bounds"] >= MIN_NEES_IN_BOUNDS and error < best_error:
-            best, best_error = i, error
         rows.append({"noise_scale": candidate.prior.noise_scale,
                      "torque_sigma_per_rad_s": None if candidate.ekf.torque is None
                      else candidate.ekf.torque.sigma_per_rad_s,
                      **{k: row[k] for k in ("alpha_mae_deg_DR", "alpha_mae_deg_SS", "nees_in_bounds")}})
+    best = choose_candidate(rows)
     return FusionFit(candidates[best], tuple({**row, "chosen": i == best} for i, row in enumerate(rows)))
+
+
+# how close to the best α DR + SS a candidate with a larger torque σ₁ may be and still win
+# (relative): the scales' spread at one σ₁ is about this, so closer is not a difference
+SIGMA_TIE = 0.01
+
+
+def choose_candidate(rows: Sequence[dict[str, Any]]) -> int:
+    """Index of the process-noise candidate to use, of :class:`FusionFit`-style rows: among those whose
+    NEES share passes ``MIN_NEES_IN_BOUNDS`` (the first row if none does), the lowest α DR + SS —
+    except that a larger torque σ₁ within ``SIGMA_TIE`` of it wins (then its own best scale). The
+    ratio's error is correlated along a slide, which a per-frame score does not see, so trusting it
+    more must earn more than a tie: a σ₁ of 0.4 chosen by 0.01° cost the closed loop 0.5° TE."""
+    def error(i: int) -> float:
+        return rows[i]["alpha_mae_deg_DR"] + rows[i]["alpha_mae_deg_SS"]
+
+    def sigma(i: int) -> float:
+        return rows[i]["torque_sigma_per_rad_s"] or 0.0
+
+    passing = [i for i, r in enumerate(rows) if r["nees_in_bounds"] >= MIN_NEES_IN_BOUNDS] or [0]
+    best_error = min(error(i) for i in passing)
+    near = [i for i in passing if error(i) <= (1.0 + SIGMA_TIE) * best_error]
+    widest = max(sigma(i) for i in near)
+    return min((i for i in near if sigma(i) == widest), key=error)
 
 
 def _filter(params: FusionParams, phi0_rad: float, fallback: PriorFallback | None = PriorFallback(),

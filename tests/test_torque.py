@@ -13,7 +13,7 @@ from fusion.data.trial import Protocol
 from fusion.dynamics import PivotModel, grip_force
 from fusion.ekf import PivotEkf, PriorFallback
 from fusion.estimate import Estimate
-from fusion.fused import FusionParams, run_fused
+from fusion.fused import FusionParams, choose_candidate, run_fused
 from fusion.learned import load
 from fusion.learned.checkpoint import default_model_path
 from fusion.noise import fit_ratio_noise
@@ -116,6 +116,22 @@ def test_a_reference_whose_frames_were_not_still_is_its_first_frame():
     assert all(math.isnan(fell.ratio(t)) for t in (100.0, 70.0, 65.0))  # frame 0 is 28 % above their mean
     assert fell.moved and fell.ratio(50.0) == pytest.approx(0.5)  # against the mean it would read 0.64
     assert TorqueNoise(sigma_rest=0.05, sigma_per_rad_s=0.0, rho=0.9, share=0.5).still_tolerance == pytest.approx(0.15)
+
+
+def test_fit_fusion_takes_the_lowest_error_unless_a_wider_ratio_noise_ties_it():
+    """Of the candidates whose NEES passes, the lowest α DR + SS; a larger σ₁ within 1 % of it wins
+    (with its own best scale); failing candidates never win, and with none passing the first does."""
+    def row(scale, sigma, dr, ss, nees=0.95):
+        return {"noise_scale": scale, "torque_sigma_per_rad_s": sigma, "alpha_mae_deg_DR": dr,
+                "alpha_mae_deg_SS": ss, "nees_in_bounds": nees}
+
+    rows = [row(8, 0.4, 5.0, 7.60), row(16, 0.4, 5.0, 7.60 - 0.003), row(8, 0.8, 5.0, 7.70), row(16, 0.8, 5.0, 7.65),
+            row(16, 0.1, 4.0, 7.0, nees=0.8)]
+    assert choose_candidate(rows) == 3  # 12.65 is within 1 % of 12.597; 12.70 too, but not its σ₁'s best
+    rows[3]["alpha_mae_deg_SS"] = rows[2]["alpha_mae_deg_SS"] = 7.80  # 12.80: 1.6 % worse
+    assert choose_candidate(rows) == 1
+    assert choose_candidate([row(1, None, 5.0, 9.0, nees=0.5), row(2, None, 4.0, 8.0, nees=0.6)]) == 0
+    assert choose_candidate([row(1, None, 5.0, 9.0), row(2, None, 4.0, 8.0)]) == 1
 
 
 def test_noise_fit_recovers_known_parameters():
