@@ -40,11 +40,18 @@ from fusion.data.trial import Trial
 RK_STEPS = 2  # RK4 sub-steps per 60 Hz sample
 MOVING_RAD_S = math.radians(5.0)  # identification fits samples faster than this
 _GFZ = [global_index(0, "gfZ"), global_index(1, "gfZ")]
+_FRICTION = [global_index(0, "friction_est"), global_index(1, "friction_est")]
 
 
 def grip_force(tactile: np.ndarray) -> np.ndarray:
     """Measured per-jaw grip force (N) from tactile frames (..., 142): the two pads' gfZ, averaged."""
     return np.asarray(tactile)[..., _GFZ].mean(axis=-1)
+
+
+def pad_friction_estimate(tactile: np.ndarray) -> np.ndarray:
+    """The pads' friction estimates (..., 2; dimensionless), which the sensor updates only when
+    incipient slip shows: a change from one frame to the next says the grip is at its limit or slipping."""
+    return np.asarray(tactile)[..., _FRICTION]
 
 
 @dataclasses.dataclass(frozen=True)

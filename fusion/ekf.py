@@ -3,9 +3,11 @@ dynamics prior, in filterpy's ExtendedKalmanFilter, one step per 60 Hz frame.
 
 The model — state, transition, every measurement and its noise — is :mod:`fusion.state_space`'s,
 which the smoother solves too. Per step: predict with the prior, then update with the network,
-gated on the normalised innovation squared (NIS); a zero-velocity pseudo-measurement while the
-grip holds the object; the pads' torque ratio, gated on its own NIS and linearised on the ratio's
-branch (:meth:`~fusion.state_space.StateSpace.torque_linearisation_angle`: past a fold of
+gated on the normalised innovation squared (NIS); while the grip holds the object still
+(:class:`GripMonitor`), a zero-velocity pseudo-measurement, α and ω without the prior's process
+noise (only the zero-velocity update's), and no covariance matching by the prior-fit test (a
+disagreement then is the source's); the pads' torque ratio, gated on its own NIS and linearised
+on the ratio's branch (:meth:`~fusion.state_space.StateSpace.torque_linearisation_angle`: past a fold of
 cos(φ0 + α) where only that side explains it) and iterated where one step overshoots what its
 linearisation can say (an iterated EKF update); then the soft constraints (ω ≥ 0, α in [0, π],
 the torque offset within 3σ) where violated, which move the mean and leave the covariance (applied
@@ -69,6 +71,7 @@ CONSTRAINT_SLACK_SIGMAS = 3.0  # a bound broken by more than this many of its σ
 RELINEARISE_SIGMAS = 3.0  # a ratio update whose linear row misses by more at its result is iterated
 MAX_RELINEARISATIONS = 20
 ITERATE_TOLERANCE = 1e-9  # the state's change (rad, rad/s, ...) below which an iterate has converged
+GRIP_FORCE_TOLERANCE = 0.05  # of the starting grip force: below, a loosening; above, its noise (±0.1 N at 3–7 N)
 
 
 class _PriorEkf(ExtendedKalmanFilter):
@@ -79,9 +82,10 @@ class _PriorEkf(ExtendedKalmanFilter):
         super().__init__(dim_x=space.dim, dim_z=2)
         self.space = space
         self.u = np.zeros(2)
+        self.held = False  # the grip holds the object this step (:class:`GripMonitor`)
 
     def predict_x(self, u=0) -> None:
-        x_next, self.F = self.space.transition(self.x.ravel(), self.u)
+        x_next, self.F = self.space.transition(self.x.ravel(), self.u, self.held)
         self.x = x_next.reshape(-1, 1)
 
 
@@ -91,20 +95,33 @@ def _normalised(y: np.ndarray, s: np.ndarray) -> float:
 
 
 class GripMonitor:
-    """Is the grip holding the object still? The command is at or above its starting position and
-    the measured grip force at least the starting one (which held the object), for ``hold_samples``."""
+    """Does the grip hold the object still? While the command is at or above its starting position,
+    the measured grip force within ``GRIP_FORCE_TOLERANCE`` of the starting one (which held the
+    object) or above it, and the pads' friction estimates as they were a frame before: the sensor
+    updates them only while incipient slip shows (at rest, a grasp near its limit shows it too:
+    12 % of the unseen objects' starting holds, which are left unheld). A frame that says nothing
+    new — friction not known, or the driver's repeat of the last frame (the same force and
+    friction to the bit) — keeps the last frame's verdict on slip."""
 
-    def __init__(self, hold_samples: int) -> None:
-        self.hold_samples = hold_samples
+    def __init__(self) -> None:
         self._start: tuple[float, float] | None = None
-        self._run = 0
+        self._last: tuple[float, np.ndarray] | None = None  # the last frame's force and friction estimates
+        self._slipping = False
 
-    def update(self, *, gripper_cmd: float, normal_n: float) -> bool:
+    def update(self, *, gripper_cmd: float, normal_n: float, friction: np.ndarray | None = None) -> bool:
+        """One frame's verdict; ``friction``: the pads' friction estimates
+        (:func:`fusion.dynamics.pad_friction_estimate`; None or NaN: not known this frame). The first
+        frame sets the start and is not held: held means still since the frame before."""
+        if friction is not None and np.isfinite(friction).all():
+            friction = np.array(friction, dtype=float)
+            if self._last is not None and normal_n != self._last[0]:  # a new frame, not a repeat
+                self._slipping = bool(np.any(friction != self._last[1]))
+            self._last = (normal_n, friction)
         if self._start is None:
             self._start = (gripper_cmd, normal_n)
+            return False
         cmd0, n0 = self._start
-        self._run = self._run + 1 if gripper_cmd >= cmd0 and normal_n >= n0 else 0
-        return self._run >= self.hold_samples
+        return gripper_cmd >= cmd0 and normal_n >= n0 * (1.0 - GRIP_FORCE_TOLERANCE) and not self._slipping
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,48 +190,52 @@ class PivotEkf:
         self.kf.x = self.space.initial_mean().reshape(-1, 1)
         self.kf.P = self.space.initial_covariance()
         self._sigma = None  # the network's last finite σ̂ (rad, rad/s)
-        self._hold = GripMonitor(config.hold_samples)
+        self._hold = GripMonitor()
         self._reference = TorqueReference(phi0_rad, config.hold_samples,
                                           math.inf if config.torque is None else config.torque.still_tolerance)
         self._first = True
         self._q_pending = True  # Q not yet set
+        self._still: bool | None = None  # whether Q is the held object's (no α, ω noise)
         self._fit = None if fallback is None else PriorFitMonitor(fallback)  # on the network's innovations
         self._torque_fit = None if fallback is None else PriorFitMonitor(fallback)  # on the torque ratio's
         self._floor = DisagreementFloor() if floor else None
 
     def step(self, network: Estimate | None, *, normal_n: float, gripper_cmd: float,
-             torque_nmm: float = float("nan")) -> Estimate:
+             torque_nmm: float = float("nan"), friction: np.ndarray | None = None) -> Estimate:
         """One frame: predict (except on the first), update with the network's estimate of it,
         constrain. The update uses the components the network measured (finite mean and variance:
         an α-only network updates α alone); none (``network`` None, a dropped frame) makes it a
         predict-only step. ``torque_nmm``: the pads' torque (:func:`fusion.torque.pad_torque`), for
-        the gravity-torque update when configured. Returns the prior's whole state [α, ω(, κ, β)]
-        and its covariance (α's with the disagreement floor), with the step's NIS (NaN if no
-        update) and the network estimate."""
+        the gravity-torque update when configured; ``friction``: the pads' friction estimates
+        (:class:`GripMonitor`: a frame where they change is not held; None: not known). Returns the
+        prior's whole state [α, ω(, κ, β)] and its covariance (α's with the disagreement floor),
+        with the step's NIS (NaN if no update) and the network estimate."""
         self.kf.u = np.array([normal_n, self.phi0])
         z, var = (np.full(2, np.nan), np.full(2, np.nan)) if network is None else (network.mean[:2], network.cov.diagonal()[:2])
         measured = np.isfinite(z) & np.isfinite(var)
         if measured.any():
             sigma = np.sqrt(var)
             self._sigma = np.where(measured, sigma, np.nan if self._sigma is None else self._sigma)
+        holding = self._hold.update(gripper_cmd=gripper_cmd, normal_n=normal_n, friction=friction)
         if self._first:
             self.kf.P = self.space.initial_covariance(self._known_sigma())
         else:
-            if self.space.bias or self._q_pending:  # Q depends on σ̂ only through the error states
+            if self.space.bias or self._q_pending or holding != self._still:  # σ̂ matters only to error states
                 known = self._known_sigma()
-                self.kf.Q = np.diag(self.space.process_variance(np.zeros(2) if known is None else known))
-                self._q_pending = False
+                self.kf.Q = np.diag(self.space.process_variance(np.zeros(2) if known is None else known, holding))
+                self._q_pending, self._still = False, holding
+            self.kf.held = holding
             self.kf.predict()
         self._first = False
         rows = self.space.network(self._x(), z, var)
         ratio = self._reference.ratio(torque_nmm)
-        if self._fit is not None:
+        if self._fit is not None and not holding:  # held, the object is still: a disagreement is the source's
             self._match_covariance(rows, var, ratio)
         nis, gated = self._update_gated(rows, self.space.network_gates)
-        if self._hold.update(gripper_cmd=gripper_cmd, normal_n=normal_n):
+        if holding:
             self._update(self.space.zero_velocity(self._x(), np.array(True)))
         torque = self._torque(ratio)
-        if self._torque_fit is not None and torque.active.any():
+        if self._torque_fit is not None and torque.active.any() and not holding:
             self._match_torque_covariance(torque)
         if torque.active.any():  # the prior kept for an iterated update (:meth:`_iterate_torque`)
             prior = self._x().copy(), self.kf.P.copy()

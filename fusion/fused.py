@@ -19,7 +19,7 @@ import numpy as np
 from calibration.recalibrate import Recalibration, RecalibrationMap
 from fusion.data.channels import N_CHANNELS
 from fusion.data.sequences import TrialSequence
-from fusion.dynamics import PivotModel, PivotRecord, PriorParams, grip_force, identify
+from fusion.dynamics import PivotModel, PivotRecord, PriorParams, grip_force, identify, pad_friction_estimate
 from fusion.ekf import PivotEkf, PriorFallback
 from fusion.estimate import Estimate
 from fusion.learned.checkpoint import CheckpointInfo
@@ -214,8 +214,9 @@ def run_fused(params: FusionParams, seq: TrialSequence, net: Estimate, *,
     net = net.mapped(params.network_map)
     if envelope:
         net = params.withheld(net, frames)
-    return Estimate.stack([ekf.step(net.at(t), normal_n=n, gripper_cmd=c, torque_nmm=tq)
-                           for t, (n, c, tq) in enumerate(zip(grip_force(frames), seq.gripper_cmd, pad_torque(frames)))])
+    inputs = zip(grip_force(frames), seq.gripper_cmd, pad_torque(frames), pad_friction_estimate(frames))
+    return Estimate.stack([ekf.step(net.at(t), normal_n=n, gripper_cmd=c, torque_nmm=tq, friction=f)
+                           for t, (n, c, tq, f) in enumerate(inputs)])
 
 
 class FusedEstimator:
@@ -243,5 +244,5 @@ class FusedEstimator:
         self._last_force = float(grip_force(frame))
         measured = self._params.withheld(net, frame)
         fused = self.ekf.step(measured, normal_n=self._last_force, gripper_cmd=gripper_cmd,
-                              torque_nmm=float(pad_torque(frame)))
+                              torque_nmm=float(pad_torque(frame)), friction=pad_friction_estimate(frame))
         return fused if measured is net else dataclasses.replace(fused, network=net)  # what the network said

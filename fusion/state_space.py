@@ -33,7 +33,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.stats import chi2
 
-from fusion.data.timing import SAMPLE_RATE_HZ
+from fusion.data.timing import DT_S, SAMPLE_RATE_HZ
 from fusion.dynamics import PivotModel
 from fusion.torque import TorqueNoise
 
@@ -93,7 +93,7 @@ class EkfConfig:
     bias_share: tuple[float, float] = (0.0, 0.0)
     gate_nis: float = gate_threshold(2)
     zero_velocity_sigma_deg_s: float = 0.5
-    hold_samples: int = 15
+    hold_samples: int = 15  # the starting hold's frames that set the torque's reference (fusion.torque)
     torque: TorqueNoise | None = None  # the gravity-torque measurement's noise (None: not used)
 
 
@@ -189,11 +189,16 @@ class StateSpace:
             p[self.offset, self.offset] = self.config.torque.offset_variance
         return p
 
-    def process_variance(self, network_sigma: np.ndarray) -> np.ndarray:
+    def process_variance(self, network_sigma: np.ndarray, still: np.ndarray | bool = False) -> np.ndarray:
         """The diagonal of Q per sample (..., dim) given the network's last σ̂ (..., 2): the prior's
-        noise, the error states' (1 − ρ²)·share·σ̂², the torque offset's step."""
+        noise, the error states' (1 − ρ²)·share·σ̂², the torque offset's step. Where ``still``
+        (...,: the grip holds the object, :class:`fusion.ekf.GripMonitor`) α and ω move by no more
+        than the zero-velocity update allows (its σ for ω, that over a sample for α), not by the
+        prior's error: the object has not moved since the last sample."""
         sigma = np.asarray(network_sigma, dtype=float)
-        q = np.broadcast_to(np.diag(self.model.process_noise()), (*sigma.shape[:-1], self.model.n))
+        q = np.diag(self.model.process_noise()) * np.ones((*sigma.shape[:-1], self.model.n))
+        held = math.radians(self.config.zero_velocity_sigma_deg_s) ** 2 * np.array([DT_S**2, 1.0])
+        q[..., :2] = np.where(np.asarray(still)[..., None], held, q[..., :2])
         parts = [q]
         if self.bias:
             rho, share = np.asarray(self.config.bias_rho), np.asarray(self.config.bias_share)
@@ -202,13 +207,19 @@ class StateSpace:
             parts.append(np.full((*sigma.shape[:-1], 1), self.config.torque.offset_step_variance))
         return np.concatenate(parts, axis=-1)
 
-    def transition(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def transition(self, x: np.ndarray, u: np.ndarray, held: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """(x_{k+1}, F) from x (dim,) and u = [N, φ0]: the clipped mean, the unclipped Jacobian, in
-        one casadi call (the unclipped step and its Jacobian; the clip in numpy, as the prior's)."""
+        one casadi call (the unclipped step and its Jacobian; the clip in numpy, as the prior's).
+        ``held`` (the grip holds the object): friction's branch of the clip, mean and Jacobian — the
+        object stays, and says nothing of the gains that an unclipped ω < 0 would."""
         n = self.model.n
         free, f_free = self.unclipped.step_jacobian(x[:n], u)
         if self.model.params.falls_only:
             free[0], free[1] = max(free[0], x[0]), max(free[1], 0.0)
+            if held:
+                free[0], free[1] = x[0], 0.0
+                f_free = f_free.copy()
+                f_free[0], f_free[1] = np.eye(1, n), 0.0
         f = np.zeros((self.dim, self.dim))
         f[:n, :n] = f_free
         f[n:, n:] = np.diag(self.rho)
@@ -219,16 +230,19 @@ class StateSpace:
         n = self.model.n
         return np.r_[self.model.step(x[:n], u), self.rho * x[n:]]
 
-    def transition_each(self, x: np.ndarray, u: np.ndarray,
-                        stuck: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def transition_each(self, x: np.ndarray, u: np.ndarray, stuck: np.ndarray | None = None,
+                        held: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The falls-only step from each of T states (T, dim) with its input (T, 2), and its exact
         Jacobian on a branch of the clip: ``stuck`` (T, 2) says where the clip holds α (column 0:
-        α_{k+1} = α_k) and ω (column 1: ω_{k+1} = 0); None: where it does at x. Returns (x_{k+1},
-        F, stuck). One casadi call (the unclipped step and its Jacobian); the branch in numpy."""
+        α_{k+1} = α_k) and ω (column 1: ω_{k+1} = 0); None: where it does at x, and on every step
+        ``held`` (T,) marks (the grip holds the object: friction's branch, whatever x says). Returns
+        (x_{k+1}, F, stuck). One casadi call (the unclipped step and its Jacobian); the branch in numpy."""
         n = self.model.n
         free, f_free = self.unclipped.step_jacobian_each(x[:, :n], u)
         if stuck is None:
             stuck = np.stack([free[:, 0] < x[:, 0], free[:, 1] < 0.0], axis=1) & self.model.params.falls_only
+            if held is not None:
+                stuck |= np.asarray(held, bool)[:, None] & self.model.params.falls_only
         x_next = np.concatenate([free, self.rho * x[:, n:]], axis=1)
         f = np.zeros((len(x), self.dim, self.dim))
         f[:, :n, :n] = f_free

@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 from fusion.data.sequences import TrialSequence
-from fusion.dynamics import PivotModel, grip_force
+from fusion.dynamics import PivotModel, grip_force, pad_friction_estimate
 from fusion.ekf import GripMonitor
 from fusion.estimate import Estimate
 from fusion.fused import FusionParams
@@ -95,13 +95,15 @@ class TrialProblem:
         self.inputs = np.stack([force, np.full(self.steps, seq.phi0_rad)], axis=1)
         self.z = np.asarray(net.mean[:, :2], dtype=float)
         self.variance = np.asarray(net.cov.diagonal(axis1=1, axis2=2)[:, :2], dtype=float)
-        hold = GripMonitor(params.ekf.hold_samples)
-        self.holding = np.array([hold.update(gripper_cmd=c, normal_n=n) for c, n in zip(seq.gripper_cmd, force)])
+        hold = GripMonitor()
+        self.holding = np.array([hold.update(gripper_cmd=c, normal_n=n, friction=f)
+                                 for c, n, f in zip(seq.gripper_cmd, force, pad_friction_estimate(frames))])
         self.ratio = (measured_ratios(frames, seq.phi0_rad, params.ekf.hold_samples, params.ekf.torque.still_tolerance)
                       if params.ekf.torque is not None
                       else np.full(self.steps, np.nan))
         sigma = _last_known(np.sqrt(np.where(np.isfinite(self.z), self.variance, np.nan)))
-        self.process_sigma = np.sqrt(np.maximum(self.space.process_variance(np.nan_to_num(sigma)), MIN_VARIANCE))
+        self.process_sigma = np.sqrt(np.maximum(self.space.process_variance(np.nan_to_num(sigma), self.holding),
+                                                MIN_VARIANCE))
         p0 = self.space.initial_covariance(np.nan_to_num(sigma[0]) if np.isfinite(sigma[0]).any() else None)
         self.prior_sigma = np.sqrt(np.maximum(p0.diagonal(), MIN_VARIANCE))
 
@@ -153,7 +155,8 @@ class TrialProblem:
         if length > 1:
             q = self.process_sigma[start + 1:start + length]
             predicted, f, stuck[1:] = self.space.transition_each(x[:-1], self.inputs[start:start + length - 1],
-                                                                None if choices is None else choices.stuck[1:])
+                                                                None if choices is None else choices.stuck[1:],
+                                                                self.holding[start + 1:start + length])
             a_prev[1:] = -f / q[:, :, None]
             a_cur[1:] = np.eye(dim) / q[:, :, None]
             b[1:] = -(x[1:] - predicted) / q

@@ -4,6 +4,7 @@ measured R inflation, the prior-fit fallback, and the streaming fused estimator 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import numpy as np
@@ -12,15 +13,19 @@ import torch
 from filterpy.kalman import KalmanFilter
 from scipy.stats import chi2
 
-from fusion.data.channels import N_CHANNELS
+from fusion.data.channels import N_CHANNELS, global_index
 from fusion.data.sequences import TrialSequence
-from fusion.dynamics import PivotModel, PriorParams
+from fusion.data.trial import Protocol
+from fusion.dynamics import PivotModel, PriorParams, grip_force, pad_friction_estimate
 from fusion.ekf import GripMonitor, PivotEkf, PriorFallback, PriorFitMonitor
 from fusion.estimate import Estimate
 from fusion.fused import FusedEstimator, FusionParams, run_fused
 from fusion.learned import ModelConfig, ModelKind, build, predict
 from fusion.learned.evaluate import NEES_BOUND_95
 from fusion.noise import measure_bias, measure_inflation
+from fusion.sim import select_objects, simulate_trial
+from fusion.sim.protocols import TrialSpec
+from fusion.smoother import run_smoothed
 from fusion.state_space import (
     ALPHA_VARIANCE_BOUND,
     Correlation,
@@ -192,11 +197,56 @@ def test_zero_velocity_update_while_the_grip_holds():
     assert abs(a.omega_deg_s) < 1.0 < abs(b.omega_deg_s)
 
 
-def test_grip_monitor_needs_the_starting_grip_for_long_enough():
-    mon = GripMonitor(hold_samples=3)
-    assert [mon.update(gripper_cmd=100, normal_n=5.0) for _ in range(4)] == [False, False, True, True]
+def test_grip_monitor_holds_while_the_starting_grip_does_and_no_slip_shows():
+    mon = GripMonitor()
+    assert [mon.update(gripper_cmd=100, normal_n=n) for n in (5.0, 4.9, 5.1)] == [False, True, True]  # force noise
     assert not mon.update(gripper_cmd=99, normal_n=5.0)  # opened
-    assert [mon.update(gripper_cmd=255, normal_n=n) for n in (4.0, 5.0, 6.0, 7.0)] == [False, False, False, True]
+    assert [mon.update(gripper_cmd=255, normal_n=n) for n in (4.0, 5.0, 6.0)] == [False, True, True]  # loose, re-closed
+    slipping = GripMonitor()
+    frames = [(5.0, [0.0, 0.0]), (5.01, [0.0, 0.0]),  # held
+              (4.99, [0.0, 0.7]), (4.99, [0.0, 0.7]), (5.02, [np.nan] * 2), (5.0, [0.0, 0.75]),  # incipient slip
+              (5.01, [0.0, 0.75])]  # held again
+    verdicts = [slipping.update(gripper_cmd=100, normal_n=n, friction=np.array(f)) for n, f in frames]
+    assert verdicts == [False, True, False, False, False, False, True]  # a repeat or a dropped frame says nothing new
+
+
+def test_the_grip_monitor_never_holds_a_moving_object_in_simulated_pivots():
+    """Against the simulator's truth, both protocols, objects light and heavy: every frame the
+    monitor calls held is of an object turning slower than 1 °/s, and the starting holds are held."""
+    specs = [TrialSpec(obj=o, protocol=p, approach_deg=a, perturb_deg=0.0, taped=False, seed=i, goal_deg=45.0)
+             for i, (o, p, a) in enumerate(itertools.product(select_objects("shampoo,magnet,spray2"),
+                                                             (Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL), (-30.0, 30.0)))]
+    held_frames = 0
+    for spec in specs:
+        seq = TrialSequence.from_trial(simulate_trial(spec).trial, spec.obj.name)
+        frames, monitor = seq.frames.astype(np.float64), GripMonitor()
+        held = np.array([monitor.update(gripper_cmd=c, normal_n=n, friction=f) for c, n, f in
+                         zip(seq.gripper_cmd, grip_force(frames), pad_friction_estimate(frames))])
+        assert np.abs(seq.omega_true_deg_s[held]).max() < 1.0, spec
+        held_frames += held.sum()
+    assert held_frames > 10 * len(specs)
+
+
+def test_a_network_drifting_while_the_grip_holds_moves_neither_fusion():
+    """In the starting hold the object is still (ω = 0 measured, α and ω without the prior's
+    noise): a network drifting away moves neither the EKF's α nor the smoother's; let go, it does."""
+    n = 60
+    drift = np.r_[np.linspace(0.0, 10.0, 30), np.full(n - 30, 10.0)]
+    frames = np.zeros((n, N_CHANNELS), np.float32)
+    frames[:, global_index(0, "gfZ")] = frames[:, global_index(1, "gfZ")] = 5.0
+    seq = TrialSequence(name="t", object_name="x", shape="box", frames=frames, alpha_deg=np.zeros(n),
+                        omega_deg_s=np.zeros(n), gripper_cmd=np.r_[np.full(30, 200.0), np.full(n - 30, 190.0)],
+                        phi0_rad=0.3)
+    net = Estimate.from_degrees(alpha_deg=drift, omega_deg_s=np.gradient(drift) * 60.0, alpha_std_deg=np.ones(n),
+                                omega_std_deg_s=np.full(n, 10.0))
+    params = FusionParams(prior=PriorParams(kappa=40.0, beta=3.0, damping=2.0, kappa_std=10.0, beta_std=1.0,
+                                            sigma_alpha=3e-3, sigma_omega=0.2, sigma_kappa_step=0.5,
+                                            sigma_beta_step=0.1), ekf=EkfConfig(r_inflation=(4.0, 2.0)))
+    opening = dataclasses.replace(seq, gripper_cmd=200.0 - np.arange(n))
+    for run in (run_fused, run_smoothed):
+        held, loose = run(params, seq, net), run(params, opening, net)
+        assert np.abs(held.alpha_deg[:30]).max() < 0.5 < 3.0 < loose.alpha_deg[29]
+        assert held.alpha_deg[-1] > 3.0
 
 
 def test_measured_inflation_of_an_ar1_error():

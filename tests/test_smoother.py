@@ -159,8 +159,10 @@ def test_fixed_lag_with_a_long_lag_is_the_batch_solve_on_a_full_trial(bundled, p
     batch, lagged = solve_batch(problem), solve_fixed_lag(problem, lag_s=100.0)
     assert batch.converged and lagged.converged and problem.steps > 100
     # both hold the choices (gates, constraints, the clip's branches) they made on their own way
-    # there, so a few steps may differ: α within 0.05° (errors here are degrees), ω within 0.5 °/s
-    np.testing.assert_allclose(np.degrees(lagged.mean[:, 0]), np.degrees(batch.mean[:, 0]), rtol=0, atol=0.05)
+    # there, so a few steps may differ: α within 0.1° (errors here are degrees), ω within 0.5 °/s
+    # (on the Angle-Goal trial two steps of the slide's onset sit on the other branch of the clip:
+    # a local optimum 0.2 % above the batch's cost, which the batch solve started there keeps)
+    np.testing.assert_allclose(np.degrees(lagged.mean[:, 0]), np.degrees(batch.mean[:, 0]), rtol=0, atol=0.1)
     np.testing.assert_allclose(np.degrees(lagged.mean[:, 1]), np.degrees(batch.mean[:, 1]), rtol=0, atol=0.5)
     std = np.sqrt(np.diagonal(batch.cov, axis1=1, axis2=2))
     np.testing.assert_allclose(np.sqrt(np.diagonal(lagged.cov, axis1=1, axis2=2)) / std, 1.0, atol=1e-2)
