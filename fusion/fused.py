@@ -111,8 +111,8 @@ def fit(network: Estimator, seqs: Sequence[TrialSequence], *, correlation: Corre
     the gravity-torque measurement too (:func:`fit_torque_noise`), and the trials' frames as the
     network's input envelope (:class:`~fusion.learned.envelope.InputEnvelope`): beyond it the
     ratio is what places the object, and without the torque the prior alone would (out of range
-    it is the more wrong: a torque-free fusion with an envelope was within 1.25× of the network on
-    44 % of the out-of-range objects, worst 3.46×, against 53 %, 2.45× without). Then the process-noise
+    it is the more wrong: a torque-free fusion with an envelope did worse there than one without,
+    when it was measured). Then the process-noise
     scale (and with ``torque`` the ratio's σ₁, the fitted one or one of ``TORQUE_SPEED_SIGMAS``):
     of ``NOISE_SCALES``, the one whose EKF has the lowest α MAE over DR and SS on (up to
     ``NOISE_SCALE_TRIALS`` of) the trials, among those whose NEES stays inside its 95 % bound on
