@@ -54,7 +54,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
 from fusion.data.timing import SAMPLE_RATE_HZ
-from fusion.dynamics import PivotModel
+from fusion.dynamics import PivotModel, grip_force, pad_friction_estimate
 from fusion.estimate import Estimate
 from fusion.state_space import (
     AGREEMENT_WINDOW_S,
@@ -122,6 +122,14 @@ class GripMonitor:
             return False
         cmd0, n0 = self._start
         return gripper_cmd >= cmd0 and normal_n >= n0 * (1.0 - GRIP_FORCE_TOLERANCE) and not self._slipping
+
+
+def held_frames(gripper_cmd: np.ndarray, tactile: np.ndarray) -> np.ndarray:
+    """:class:`GripMonitor`'s verdict on each frame of a whole trial (T,; bool), from its gripper
+    commands (T,) and tactile frames (T, 142), as the filter reaches them one by one."""
+    monitor = GripMonitor()
+    return np.array([monitor.update(gripper_cmd=c, normal_n=n, friction=f)
+                     for c, n, f in zip(gripper_cmd, grip_force(tactile), pad_friction_estimate(tactile))], dtype=bool)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -23,8 +23,8 @@ import math
 import numpy as np
 
 from fusion.data.sequences import TrialSequence
-from fusion.dynamics import PivotModel, grip_force, pad_friction_estimate
-from fusion.ekf import GripMonitor
+from fusion.dynamics import PivotModel, grip_force
+from fusion.ekf import held_frames
 from fusion.estimate import Estimate
 from fusion.fused import FusionParams
 from fusion.state_space import MIN_VARIANCE, DisagreementFloor, Rows, StateSpace
@@ -95,9 +95,7 @@ class TrialProblem:
         self.inputs = np.stack([force, np.full(self.steps, seq.phi0_rad)], axis=1)
         self.z = np.asarray(net.mean[:, :2], dtype=float)
         self.variance = np.asarray(net.cov.diagonal(axis1=1, axis2=2)[:, :2], dtype=float)
-        hold = GripMonitor()
-        self.holding = np.array([hold.update(gripper_cmd=c, normal_n=n, friction=f)
-                                 for c, n, f in zip(seq.gripper_cmd, force, pad_friction_estimate(frames))])
+        self.holding = held_frames(seq.gripper_cmd, frames)
         self.ratio = (measured_ratios(frames, seq.phi0_rad, params.ekf.hold_samples, params.ekf.torque.still_tolerance)
                       if params.ekf.torque is not None
                       else np.full(self.steps, np.nan))

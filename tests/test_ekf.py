@@ -16,8 +16,8 @@ from scipy.stats import chi2
 from fusion.data.channels import N_CHANNELS, global_index
 from fusion.data.sequences import TrialSequence
 from fusion.data.trial import Protocol
-from fusion.dynamics import PivotModel, PriorParams, grip_force, pad_friction_estimate
-from fusion.ekf import GripMonitor, PivotEkf, PriorFallback, PriorFitMonitor
+from fusion.dynamics import PivotModel, PriorParams
+from fusion.ekf import GripMonitor, PivotEkf, PriorFallback, PriorFitMonitor, held_frames
 from fusion.estimate import Estimate
 from fusion.fused import FusedEstimator, FusionParams, run_fused
 from fusion.learned import ModelConfig, ModelKind, build, predict
@@ -216,15 +216,13 @@ def test_the_grip_monitor_never_holds_a_moving_object_in_simulated_pivots():
     specs = [TrialSpec(obj=o, protocol=p, approach_deg=a, perturb_deg=0.0, taped=False, seed=i, goal_deg=45.0)
              for i, (o, p, a) in enumerate(itertools.product(select_objects("shampoo,magnet,spray2"),
                                                              (Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL), (-30.0, 30.0)))]
-    held_frames = 0
+    n_held = 0
     for spec in specs:
         seq = TrialSequence.from_trial(simulate_trial(spec).trial, spec.obj.name)
-        frames, monitor = seq.frames.astype(np.float64), GripMonitor()
-        held = np.array([monitor.update(gripper_cmd=c, normal_n=n, friction=f) for c, n, f in
-                         zip(seq.gripper_cmd, grip_force(frames), pad_friction_estimate(frames))])
+        held = held_frames(seq.gripper_cmd, seq.frames.astype(np.float64))
         assert np.abs(seq.omega_true_deg_s[held]).max() < 1.0, spec
-        held_frames += held.sum()
-    assert held_frames > 10 * len(specs)
+        n_held += held.sum()
+    assert n_held > 10 * len(specs)
 
 
 def test_a_network_drifting_while_the_grip_holds_moves_neither_fusion():
