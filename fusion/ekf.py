@@ -327,11 +327,13 @@ class PivotEkf:
         self.kf.P = 0.5 * (self.kf.P + self.kf.P.T)
 
     def _torque(self, ratio: float) -> Rows:
-        """The torque ratio's row at the current state, linearised on the ratio's branch."""
+        """The torque ratio's row at the current state, on the branch the measured ratio itself says
+        (b_τ's spread is in σ₀): a state left short of the fold pushes b_τ to its bound, and the
+        ratio less that would be explained on the state's side and keep it there."""
         x = self._x()
         if self.space.offset is None or not math.isfinite(ratio):
             return self.space.torque(x, np.array(ratio))
-        at = self.space.torque_linearisation_angle(x[0], ratio - x[self.space.offset])
+        at = self.space.torque_linearisation_angle(x[0], ratio)
         return self.space.torque(x, np.array(ratio), at_alpha=at)
 
     def _nis(self, rows: Rows) -> float:

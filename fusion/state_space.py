@@ -300,7 +300,7 @@ class StateSpace:
         return np.cos(self.phi0 + alpha) / math.cos(self.phi0) + offset
 
     def torque_linearisation_angle(self, alpha: float, ratio: float) -> float:
-        """Where the filter linearises the ratio (less its offset) for a state at ``alpha`` (rad): at
+        """Where the filter linearises the measured ratio for a state at ``alpha`` (rad): at
         ``alpha``, unless every angle in [0, π] that explains the ratio (exactly, or an end of the
         range to within 3σ of the ratio's error at rest) lies beyond a fold of the ratio from it —
         then at the nearest such angle. The folds are the ratio's maximum 1/cos φ0 at α = −φ0 and

@@ -256,6 +256,27 @@ def test_a_state_short_of_the_fold_is_moved_past_it_by_a_ratio_only_the_far_side
     assert est.alpha_deg == pytest.approx(60.0, abs=3.0)
 
 
+def test_the_ratio_side_is_judged_on_the_measured_ratio_not_on_the_offset_the_state_took_up():
+    """Traced in the control grid (toothpaste from −30°, φ0 ≈ −17°, the object at 61° while the
+    network lagged near 20°): the state stayed at α = 0 with its offset b_τ at its −3σ bound, and the
+    measured ratio less that offset was within 3σ of the ratio at 0, so the side was "not known" and
+    the state's kept, for good. Judged on the ratio itself (the offset's spread is in σ₀), only the far
+    side explains it, and the filter follows the ratio there."""
+    params = _bundled_params()
+    params = dataclasses.replace(params, ekf=dataclasses.replace(params.ekf, torque=FOLD_NOISE))
+    ekf = PivotEkf(PivotModel(params.prior, augmented=True), params.ekf, phi0_rad=FOLD_PHI0, fallback=None)
+    _held_still(ekf, Estimate.from_degrees(alpha_deg=0.0, omega_deg_s=0.0, alpha_std_deg=1.0, omega_std_deg_s=1.0))
+    space = ekf.space
+    bound = 3.0 * math.sqrt(FOLD_NOISE.offset_variance)
+    ratio = math.cos(FOLD_PHI0 + math.radians(60.0)) / math.cos(FOLD_PHI0)
+    assert abs(ratio + bound - 1.0) <= 3.0 * FOLD_NOISE.sigma_rest < abs(ratio - 1.0)  # the case: explained only with b_τ
+    ekf.kf.x[space.offset] = -bound  # the offset already took up what it could
+    ekf.kf.P[0, 0] = math.radians(30.0) ** 2
+    for _ in range(30):
+        est = ekf.step(None, normal_n=5.0, gripper_cmd=0.0, torque_nmm=100.0 * ratio)
+    assert est.alpha_deg == pytest.approx(60.0, abs=5.0)
+
+
 @pytest.mark.parametrize(("state_deg", "ratio_at_deg", "expected_deg"), [
     (175.0, 100.0, 100.0),  # past the minimum at 160° (φ0 = 20°): only the near side's 100° explains it
     (150.0, 100.0, 150.0),  # on 100°'s own branch: linearised where the state is
