@@ -30,7 +30,7 @@ from fusion.sim import SimConfig, sampled_trials, select_objects, simulate_trial
 from fusion.sim.closed_loop import simulate_closed_loop
 from fusion.sim.objects import ObjectSpec, Shape
 from fusion.sim.tactile import TactileSensorModel
-from fusion.studies.control import ControlSetup, control_specs, run_pair, score
+from fusion.studies.control import ControlSetup, control_specs, run_pair, score, score_by_approach
 from fusion.studies.parallel import Backend
 
 PIPELINE = ClosePipeline(dead_time_s=0.5, force_rate_n_s=4.0, close_to_rest_s=0.8)
@@ -271,6 +271,20 @@ def test_closed_loop_smoke_on_one_object(setup, estimator, policy):
         assert row["n_forecasts"] == 1 and [row["cov50"], row["cov80"], row["cov95"]] == inside.tolist()
     else:
         assert out.forecast is None and "n_forecasts" not in row
+
+
+def test_the_trials_are_also_scored_per_approach(setup):
+    specs = control_specs(select_objects("toothpaste"), goals=[40.0], approaches=[30.0, -30.0], repeats=2, seed=5)
+    runs = run_pair(setup, specs, estimator=EstimatorKind.ORACLE, policy=PolicyKind.PAPER)
+    rows = score_by_approach(runs, estimator="oracle", policy="paper")
+    assert [r["approach_deg"] for r in rows] == [-30.0, 30.0]
+    for row in rows:
+        mine = [o for s, o in zip(specs, runs) if s.approach_deg == row["approach_deg"]]
+        overall = score(mine, estimator="oracle", policy="paper")[0]
+        assert row["n_trials"] == len(mine) == 2
+        assert {k: row[k] for k in ("te_deg_mean", "te_deg_std", "fr", "overshoot")} == pytest.approx(
+            {k: overall[k] for k in ("te_deg_mean", "te_deg_std", "fr", "overshoot")})
+        assert row["te_deg_mean"] == pytest.approx(np.mean([o.te_deg for o in mine if not o.failed]))
 
 
 def test_a_fast_controlled_fall_past_the_fold_is_followed_by_the_fused_estimate(setup):

@@ -83,7 +83,7 @@ def _unseen_grid(args: argparse.Namespace, *, approaches=None):
 
 def cmd_bench_control(args: argparse.Namespace) -> int:
     from fusion.cli.control import FORECAST_COLUMNS, SUMMARY_COLUMNS, _run_pairs
-    from fusion.studies.control import DEFAULT_PAIRS, PAPER_FINE_TUNED_LSTM, with_paper
+    from fusion.studies.control import DEFAULT_PAIRS, PAPER_FINE_TUNED_LSTM, score_by_approach, with_paper
 
     setup, path, names, specs = _unseen_grid(args, approaches=(0.0,) if args.quick else None)
     calibrated = sorted(setup.forecasts.maps) if setup.forecasts is not None else []
@@ -109,10 +109,17 @@ def cmd_bench_control(args: argparse.Namespace) -> int:
     print(f"(the paper's fine-tuned LSTM: TE {PAPER_FINE_TUNED_LSTM[0]} ± {PAPER_FINE_TUNED_LSTM[1]}°)")
     print()
     print(format_table([r for r in rows if r["object"] != "all"], SUMMARY_COLUMNS))
+    by_approach = []
+    for name, runs in outcomes.items():  # keyed "estimator/policy"
+        estimator, policy = name.split("/")
+        by_approach += score_by_approach(runs, estimator=estimator, policy=policy)
+    print("\nper approach (from below the horizontal the torque ratio passes its fold):")
+    print(format_table(by_approach, ["estimator", "policy", "approach_deg", *SUMMARY_COLUMNS[3:]]))
     print(f"{time.perf_counter() - start:.0f} s")
     if args.json:
         write_results(args.json, "bench_control", {"model": str(path), "objects": names, "quick": args.quick,
-                                                   "repeats": args.repeats, "seed": args.seed}, rows)
+                                                   "repeats": args.repeats, "seed": args.seed,
+                                                   "by_approach": by_approach}, rows)
     if args.plot:
         from fusion.studies.plotting import plot_forecast_reliability
 
@@ -226,7 +233,7 @@ def add_parsers(sub, bench) -> None:
     p = bench.add_parser("control", help="closed-loop TE and FR of every estimator × policy pair on unseen objects",
                          description="The paper's control experiment (approach −30/0/30°, goals 30/45/60°) on the "
                                      "objects the model never saw, every pair on the same trials, with the paper's "
-                                     "figures beside.")
+                                     "figures beside; per object and per approach too.")
     p.add_argument("--quick", action="store_true", help="approach 0° only (a third of the trials)")
     _add_unseen_grid(p, plot="the rest forecast's reliability (PIT histogram, coverage against level) per risk-aware "
                              "pair")

@@ -159,24 +159,38 @@ def score(outcomes: Sequence[ClosedLoopOutcome], *, estimator: str, policy: str)
     groups: dict[str, list[ClosedLoopOutcome]] = {ALL: list(outcomes)}
     for o in outcomes:
         groups.setdefault(o.outcome.trial.meta.object_name, []).append(o)
-    rows = []
-    for name in [ALL, *sorted(k for k in groups if k != ALL)]:
-        group = groups[name]
-        kept = [o for o in group if not o.failed]
-        te = np.array([o.te_deg for o in kept])
-        rows.append({"estimator": estimator, "policy": policy, "object": name, "goal_deg": ALL, "n_trials": len(group),
-                     "te_deg_mean": float(te.mean()) if len(te) else float("nan"),
-                     "te_deg_std": float(te.std()) if len(te) else float("nan"),
-                     "fr": float(np.mean([o.failed for o in group])),
-                     "overshoot": float(np.mean([o.overshot for o in kept])) if kept else float("nan"),
-                     "creeps_mean": float(np.mean([o.creeps for o in group])),
-                     "brakes_mean": float(np.mean([o.brakes for o in group]))})
+    rows = [{"estimator": estimator, "policy": policy, "object": name, "goal_deg": ALL, **_summary(groups[name])}
+            for name in [ALL, *sorted(k for k in groups if k != ALL)]]
     rows[0].update(_forecast_scores(outcomes))
     ticks_ms = 1000.0 * np.concatenate([o.tick_s for o in outcomes])
     if len(ticks_ms):
         rows[0].update(tick_ms_p50=float(np.percentile(ticks_ms, 50)), tick_ms_p99=float(np.percentile(ticks_ms, 99)),
                        missed_ticks=int(sum(o.missed_ticks for o in outcomes)))
     return rows
+
+
+def score_by_approach(outcomes: Sequence[ClosedLoopOutcome], *, estimator: str,
+                      policy: str) -> list[dict[str, Any]]:
+    """Rows {estimator, policy, approach_deg, n_trials, te_deg_mean, …} as :func:`score`'s, one per
+    approach the trials started from (deg, ascending): from below the horizontal the torque ratio
+    passes its fold, so the approach is where a fused controller's error differs most."""
+    groups: dict[float, list[ClosedLoopOutcome]] = {}
+    for o in outcomes:
+        groups.setdefault(o.outcome.trial.meta.approach_deg, []).append(o)
+    return [{"estimator": estimator, "policy": policy, "approach_deg": a, **_summary(groups[a])} for a in sorted(groups)]
+
+
+def _summary(group: Sequence[ClosedLoopOutcome]) -> dict[str, Any]:
+    """A group's n_trials, TE mean / std over the trials that did not fail (deg), FR, overshoot
+    share of those, creeps and brakes a trial."""
+    kept = [o for o in group if not o.failed]
+    te = np.array([o.te_deg for o in kept])
+    return {"n_trials": len(group), "te_deg_mean": float(te.mean()) if len(te) else float("nan"),
+            "te_deg_std": float(te.std()) if len(te) else float("nan"),
+            "fr": float(np.mean([o.failed for o in group])),
+            "overshoot": float(np.mean([o.overshot for o in kept])) if kept else float("nan"),
+            "creeps_mean": float(np.mean([o.creeps for o in group])),
+            "brakes_mean": float(np.mean([o.brakes for o in group]))}
 
 
 def with_paper(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
