@@ -11,6 +11,7 @@ maps σ̂ before the filter builds R from it.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
@@ -24,10 +25,10 @@ from fusion.ekf import PivotEkf, PriorFallback
 from fusion.estimate import Estimate
 from fusion.learned.checkpoint import CheckpointInfo
 from fusion.learned.envelope import InputEnvelope
-from fusion.learned.evaluate import score
+from fusion.learned.evaluate import score, section_errors
 from fusion.learned.models import Estimator
 from fusion.learned.sensor import StreamingSensor, predict
-from fusion.noise import fit_ratio_noise, measure_bias, measure_inflation
+from fusion.noise import fit_ratio_noise, measure_bias, measure_fast_inflation, measure_inflation
 from fusion.state_space import Correlation, EkfConfig
 from fusion.torque import TorqueNoise, measured_ratios, pad_torque
 
@@ -64,7 +65,7 @@ class FusionParams:
 
     def to_json_dict(self) -> dict[str, Any]:
         ekf = {**dataclasses.asdict(self.ekf), "correlation": self.ekf.correlation.value}
-        ekf.update({k: list(ekf[k]) for k in _PAIRS})
+        ekf.update({k: list(ekf[k]) for k in _PAIRS if ekf[k] is not None})
         ekf["torque"] = None if self.ekf.torque is None else self.ekf.torque.to_json_dict()
         out = {"prior": self.prior.to_json_dict(), "ekf": ekf, "augmented": self.augmented}
         if self.input_envelope is not None:
@@ -74,14 +75,14 @@ class FusionParams:
     @classmethod
     def from_json_dict(cls, d: dict[str, Any]) -> FusionParams:
         ekf = {**d["ekf"], "correlation": Correlation(d["ekf"]["correlation"])}
-        ekf.update({k: tuple(ekf[k]) for k in _PAIRS})
+        ekf.update({k: tuple(ekf[k]) for k in _PAIRS if ekf.get(k) is not None})
         ekf["torque"] = None if ekf.get("torque") is None else TorqueNoise.from_json_dict(ekf["torque"])
         envelope = None if d.get("input_envelope") is None else InputEnvelope.from_json_dict(d["input_envelope"])
         return cls(prior=PriorParams.from_json_dict(d["prior"]), ekf=EkfConfig(**ekf), augmented=d["augmented"],
                    input_envelope=envelope)
 
 
-_PAIRS = ("r_inflation", "bias_rho", "bias_share")
+_PAIRS = ("r_inflation", "r_inflation_fast", "bias_rho", "bias_share")
 
 
 NOISE_SCALES = (1.0, 2.0, 4.0, 8.0, 16.0)
@@ -97,8 +98,9 @@ MIN_NEES_IN_BOUNDS = 0.9
 class FusionFit:
     """What :func:`fit` found: the fusion's parameters, and every process-noise candidate it scored
     on the fit trials, one row each — ``noise_scale``, ``torque_sigma_per_rad_s`` (None without the
-    torque), the EKF's α MAE in DR and SS (deg) and its NEES share in bound, and ``chosen``: how
-    close the choice was, which the parameters alone do not say."""
+    torque), the EKF's α MAE in DR and SS (deg) and its NEES share in bound, their paired gap to
+    the lowest (``gap_deg``, ``gap_se_deg``: :func:`paired_gaps`) and ``chosen``: how close the
+    choice was, which the parameters alone do not say."""
 
     params: FusionParams
     candidates: tuple[dict[str, Any], ...]
@@ -106,8 +108,9 @@ class FusionFit:
 
 def fit(network: Estimator, seqs: Sequence[TrialSequence], *, correlation: Correlation = Correlation.INFLATION,
         torque: bool = False, progress: Callable[[Sequence, str], Iterable] = lambda items, desc: items) -> FusionFit:
-    """Identify the prior and measure the network's error correlation on (training) trials; both
-    treatments' numbers are stored, ``correlation`` picks the EKF's. With ``torque``, the noise of
+    """Identify the prior and measure the network's error correlation on (training) trials (the
+    inflation over whole trials and over their fast runs, :func:`fusion.noise.measure_fast_inflation`);
+    both treatments' numbers are stored, ``correlation`` picks the EKF's. With ``torque``, the noise of
     the gravity-torque measurement too (:func:`fit_torque_noise`), and the trials' frames as the
     network's input envelope (:class:`~fusion.learned.envelope.InputEnvelope`): beyond it the
     ratio is what places the object, and without the torque the prior alone would (out of range
@@ -116,22 +119,25 @@ def fit(network: Estimator, seqs: Sequence[TrialSequence], *, correlation: Corre
     scale (and with ``torque`` the ratio's σ₁, the fitted one or one of ``TORQUE_SPEED_SIGMAS``):
     of ``NOISE_SCALES``, the one whose EKF has the lowest α MAE over DR and SS on (up to
     ``NOISE_SCALE_TRIALS`` of) the trials, among those whose NEES stays inside its 95 % bound on
-    at least ``MIN_NEES_IN_BOUNDS`` of the steps (the smallest scale if none does; ties to a wider
-    σ₁, :func:`choose_candidate`) — the NEES of the
+    at least ``MIN_NEES_IN_BOUNDS`` of the steps (the smallest scale if none does; ties, within
+    the trials' standard error, to the widest: :func:`choose_candidate`) — the NEES of the
     filter's own covariance: the process noise is the model's, and the disagreement floor is for what
     the model does not explain, not a margin for a prior that is too sure of itself. ``progress``
     wraps the candidates as they are scored (a progress bar's signature: items, description)."""
     prior = identify([PivotRecord.from_sequence(s) for s in seqs])
     preds = [predict(network, s) for s in seqs]
-    inflation, rho, share = [], [], []
+    inflation, fast, rho, share = [], [], [], []
     for mean, std, label in (("alpha_deg", "alpha_std_deg", "alpha_deg"), ("omega_deg_s", "omega_std_deg_s", "omega_deg_s")):
         errors = [getattr(p, mean) - getattr(s, label) for p, s in zip(preds, seqs)]
         sigmas = [getattr(p, std) for p in preds]
         inflation.append(max(1.0, measure_inflation(errors, sigmas)))
+        fast.append(measure_fast_inflation(errors, sigmas, [s.omega_deg_s for s in seqs]))
         r, sh = measure_bias(errors, sigmas)
         rho.append(r)
         share.append(sh)
-    ekf = EkfConfig(correlation=correlation, r_inflation=tuple(inflation), bias_rho=tuple(rho), bias_share=tuple(share))
+    fast_pair = None if None in fast else tuple(max(1.0, f) for f in fast)
+    ekf = EkfConfig(correlation=correlation, r_inflation=tuple(inflation), r_inflation_fast=fast_pair,
+                    bias_rho=tuple(rho), bias_share=tuple(share))
     if torque:
         ekf = dataclasses.replace(ekf, torque=fit_torque_noise(seqs, ekf.hold_samples))
     envelope = None
@@ -157,40 +163,58 @@ def _choose_noise_scale(params: FusionParams, seqs: Sequence[TrialSequence], pre
     candidates = [dataclasses.replace(params, prior=dataclasses.replace(params.prior, noise_scale=scale),
                                       ekf=dataclasses.replace(params.ekf, torque=t))
                   for t in torques for scale in NOISE_SCALES]
-    rows = []
+    rows, per_trial = [], []
     for candidate in progress(candidates, "noise candidates"):
-        row = score([run_fused(candidate, s, p, floor=False) for s, p in zip(seqs, preds)], seqs, estimator="ekf",
-                    split="fit")[0]
+        fused = [run_fused(candidate, s, p, floor=False) for s, p in zip(seqs, preds)]
+        row = score(fused, seqs, estimator="ekf", split="fit")[0]
+        errors = [section_errors(f, s) for f, s in zip(fused, seqs)]
+        per_trial.append(np.array([e["alpha_mae_deg_DR"] + e["alpha_mae_deg_SS"] for e in errors]))
         rows.append({"noise_scale": candidate.prior.noise_scale,
                      "torque_sigma_per_rad_s": None if candidate.ekf.torque is None
                      else candidate.ekf.torque.sigma_per_rad_s,
                      **{k: row[k] for k in ("alpha_mae_deg_DR", "alpha_mae_deg_SS", "nees_in_bounds")}})
-    best = choose_candidate(rows)
-    return FusionFit(candidates[best], tuple({**row, "chosen": i == best} for i, row in enumerate(rows)))
+    best = choose_candidate(rows, per_trial)
+    gaps = paired_gaps(rows, per_trial)
+    return FusionFit(candidates[best], tuple({**row, "gap_deg": g, "gap_se_deg": se, "chosen": i == best}
+                                             for i, (row, (g, se)) in enumerate(zip(rows, gaps))))
 
 
-# how close to the best α DR + SS a candidate with a larger torque σ₁ may be and still win
-# (relative): the scales' spread at one σ₁ is about this, so closer is not a difference
-SIGMA_TIE = 0.01
+# a wider candidate (torque σ₁, then process-noise scale) wins unless the lowest α DR + SS beats it
+# by more than this many standard errors of their paired per-trial difference: closer is not a difference
+TIE_STANDARD_ERRORS = 2.0
 
 
-def choose_candidate(rows: Sequence[dict[str, Any]]) -> int:
-    """Index of the process-noise candidate to use, of :class:`FusionFit`-style rows: among those whose
-    NEES share passes ``MIN_NEES_IN_BOUNDS`` (the first row if none does), the lowest α DR + SS —
-    except that a larger torque σ₁ within ``SIGMA_TIE`` of it wins (then its own best scale). The
-    ratio's error is correlated along a slide, which a per-frame score does not see, so trusting it
-    more must earn more than a tie: a σ₁ of 0.4 chosen by 0.01° cost the closed loop 0.5° TE."""
-    def error(i: int) -> float:
-        return rows[i]["alpha_mae_deg_DR"] + rows[i]["alpha_mae_deg_SS"]
+def _passing(rows: Sequence[dict[str, Any]]) -> list[int]:
+    return [i for i, r in enumerate(rows) if r["nees_in_bounds"] >= MIN_NEES_IN_BOUNDS] or [0]
 
-    def sigma(i: int) -> float:
-        return rows[i]["torque_sigma_per_rad_s"] or 0.0
 
-    passing = [i for i, r in enumerate(rows) if r["nees_in_bounds"] >= MIN_NEES_IN_BOUNDS] or [0]
-    best_error = min(error(i) for i in passing)
-    near = [i for i in passing if error(i) <= (1.0 + SIGMA_TIE) * best_error]
-    widest = max(sigma(i) for i in near)
-    return min((i for i in near if sigma(i) == widest), key=error)
+def paired_gaps(rows: Sequence[dict[str, Any]], per_trial: Sequence[np.ndarray]) -> list[tuple[float, float]]:
+    """Each candidate's α DR + SS (deg) above the lowest of those whose NEES passes, per trial
+    (``per_trial``: each candidate's, over the same trials; NaN where a trial lacks a section):
+    the mean gap and its standard error (NaN with fewer than two trials to pair)."""
+    best = min(_passing(rows), key=lambda i: rows[i]["alpha_mae_deg_DR"] + rows[i]["alpha_mae_deg_SS"])
+    gaps = []
+    for errors in per_trial:
+        d = np.asarray(errors) - np.asarray(per_trial[best])
+        d = d[np.isfinite(d)]
+        gaps.append((float(np.mean(d)) if len(d) else math.nan,
+                     float(np.std(d, ddof=1) / math.sqrt(len(d))) if len(d) > 1 else math.nan))
+    return gaps
+
+
+def choose_candidate(rows: Sequence[dict[str, Any]], per_trial: Sequence[np.ndarray]) -> int:
+    """Index of the process-noise candidate to use, of :class:`FusionFit`-style rows and their
+    per-trial α DR + SS (:func:`paired_gaps`): among those whose NEES share passes
+    ``MIN_NEES_IN_BOUNDS`` (the first row if none does) and whose gap to the lowest α DR + SS is
+    within ``TIE_STANDARD_ERRORS`` standard errors (which the fit trials cannot tell from chance),
+    the widest: the largest torque σ₁, then the largest scale. The fit trials are the network's
+    own and in range, where a confident prior and ratio cost little; out of range the one too sure
+    of itself is what fails (``pivot bench out-of-range``: the README has the figures), and the
+    ratio's error is correlated along a slide, which a per-frame score does not see (a σ₁ of 0.4
+    chosen by 0.01° once cost the closed loop 0.5° TE)."""
+    gaps = paired_gaps(rows, per_trial)
+    near = [i for i in _passing(rows) if gaps[i][0] == 0.0 or gaps[i][0] <= TIE_STANDARD_ERRORS * gaps[i][1]]
+    return max(near, key=lambda i: (rows[i]["torque_sigma_per_rad_s"] or 0.0, rows[i]["noise_scale"]))
 
 
 def _filter(params: FusionParams, phi0_rad: float, fallback: PriorFallback | None = PriorFallback(),

@@ -1,5 +1,6 @@
 """The error models the fusions are given, measured on training trials rather than guessed: how
-long the network's errors stay correlated (an R inflation, or an AR(1) error state's ρ and share),
+long the network's errors stay correlated (an R inflation, at every speed and while the object
+turns fast, or an AR(1) error state's ρ and share),
 and the gravity-torque ratio's noise σ(ω) = √(σ₀² + (σ₁·ω)²) with its offset's ρ and share."""
 
 from __future__ import annotations
@@ -9,9 +10,11 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from fusion.state_space import FAST_SPEED_DEG_S
 from fusion.torque import TorqueNoise
 
 MAX_INFLATION_LAG = 120
+MIN_FAST_FRAMES = 3  # a fast run shorter than this carries no lag worth measuring
 BIAS_FIT_LAG = 10
 MAX_BIAS_RHO = 0.999
 MAX_BIAS_SHARE = 0.95
@@ -53,6 +56,24 @@ def measure_inflation(errors: Sequence[np.ndarray], sigmas: Sequence[np.ndarray]
             break
         total += 2.0 * rho
     return total
+
+
+def measure_fast_inflation(errors: Sequence[np.ndarray], sigmas: Sequence[np.ndarray],
+                           omegas_deg_s: Sequence[np.ndarray], speed_deg_s: float = FAST_SPEED_DEG_S) -> float | None:
+    """:func:`measure_inflation` over the runs of consecutive frames where the labelled |ω| (deg/s)
+    exceeds ``speed_deg_s``, each run its own series; None where no run is long enough. Still,
+    the network's error is one slowly drifting offset; in a fall it follows the sliding contact,
+    and a fall's frames are nearer to independent (on the bundled model's training trials, an
+    inflation of about an eighth of the overall one; ``pivot model fit-fusion`` prints both): one
+    inflation for every frame would leave a fast fall to the prior."""
+    runs_e, runs_s = [], []
+    for e, s, w in zip(errors, sigmas, omegas_deg_s):
+        edges = np.flatnonzero(np.diff(np.r_[0, (np.abs(np.asarray(w)) > speed_deg_s).astype(int), 0]))
+        for a, b in zip(edges[::2], edges[1::2]):
+            if b - a >= MIN_FAST_FRAMES:
+                runs_e.append(np.asarray(e)[a:b])
+                runs_s.append(np.asarray(s)[a:b])
+    return measure_inflation(runs_e, runs_s) if runs_e else None
 
 
 def fit_ratio_noise(ratios: Sequence[np.ndarray], alphas_rad: Sequence[np.ndarray], omegas_rad_s: Sequence[np.ndarray],

@@ -38,6 +38,7 @@ from fusion.dynamics import PivotModel
 from fusion.torque import TorqueNoise
 
 GATE_PROBABILITY = 0.9999
+FAST_SPEED_DEG_S = 60.0  # above this |ω| the network's R takes its fast inflation (EkfConfig.r_inflation_fast)
 CONSTRAINT_SIGMA_RAD_S = math.radians(1.0)
 ALPHA_CONSTRAINT_SIGMA_RAD = 0.1 * CONSTRAINT_SIGMA_RAD_S
 # The torque offset b_τ (the sensors' tare and drift) stays within this many of its stationary σ.
@@ -84,11 +85,15 @@ class Correlation(enum.Enum):
 class EkfConfig:
     """The measurement model's settings, which both fusions use (the name is the checkpoint's key).
     ``r_inflation`` multiplies the network's variances of α and ω (≥ 1) in the INFLATION
-    treatment; ``bias_rho`` (per-sample correlation) and ``bias_share`` (share of σ̂² that is
-    correlated) define the BIAS treatment's error states."""
+    treatment, and ``r_inflation_fast`` instead of it while the state turns faster than
+    ``fast_speed_deg_s`` (None: ``r_inflation`` at every speed; :func:`fusion.noise.measure_fast_inflation`);
+    ``bias_rho`` (per-sample correlation) and ``bias_share`` (share of σ̂² that is correlated)
+    define the BIAS treatment's error states."""
 
     correlation: Correlation = Correlation.INFLATION
     r_inflation: tuple[float, float] = (1.0, 1.0)
+    r_inflation_fast: tuple[float, float] | None = None
+    fast_speed_deg_s: float = FAST_SPEED_DEG_S
     bias_rho: tuple[float, float] = (0.0, 0.0)
     bias_share: tuple[float, float] = (0.0, 0.0)
     gate_nis: float = gate_threshold(2)
@@ -255,18 +260,24 @@ class StateSpace:
 
     # --- the measurements -------------------------------------------------------------------
 
-    def network_variance(self, variance: np.ndarray) -> np.ndarray:
-        """R's diagonal (..., 2) from the network's σ̂² (..., 2): times the measured integrated
-        autocorrelation (INFLATION), or its white share (BIAS; the rest is the error states')."""
+    def network_variance(self, variance: np.ndarray, omega: np.ndarray) -> np.ndarray:
+        """R's diagonal (..., 2) from the network's σ̂² (..., 2) at states turning at ``omega``
+        (..., rad/s): times the measured integrated autocorrelation, the fast one above
+        ``fast_speed_deg_s`` (INFLATION), or its white share (BIAS; the rest is the error states')."""
         if self.bias:
             return (1.0 - np.asarray(self.config.bias_share)) * variance
-        return variance * np.asarray(self.config.r_inflation)
+        inflation = np.asarray(self.config.r_inflation)
+        if self.config.r_inflation_fast is not None:
+            fast = np.abs(np.asarray(omega)) > math.radians(self.config.fast_speed_deg_s)
+            inflation = np.where(fast[..., None], np.asarray(self.config.r_inflation_fast), inflation)
+        return variance * inflation
 
     def network(self, x: np.ndarray, z: np.ndarray, variance: np.ndarray) -> Rows:
-        """The network's (α̂, ω̂) (..., 2) with its σ̂² (..., 2); a component is measured where both are finite."""
+        """The network's (α̂, ω̂) (..., 2) with its σ̂² (..., 2), R at the state's own speed; a
+        component is measured where both are finite."""
         active = np.isfinite(z) & np.isfinite(variance)
         residual = np.where(active, z, 0.0) - x @ self.h_network.T
-        r = np.where(active, self.network_variance(np.where(active, variance, 1.0)), 1.0)
+        r = np.where(active, self.network_variance(np.where(active, variance, 1.0), x[..., 1]), 1.0)
         return Rows(np.broadcast_to(self.h_network, (*z.shape, self.dim)), residual, r, active)
 
     def zero_velocity(self, x: np.ndarray, holding: np.ndarray) -> Rows:

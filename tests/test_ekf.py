@@ -22,12 +22,13 @@ from fusion.estimate import Estimate
 from fusion.fused import FusedEstimator, FusionParams, run_fused
 from fusion.learned import ModelConfig, ModelKind, build, predict
 from fusion.learned.evaluate import NEES_BOUND_95
-from fusion.noise import measure_bias, measure_inflation
+from fusion.noise import measure_bias, measure_fast_inflation, measure_inflation
 from fusion.sim import select_objects, simulate_trial
 from fusion.sim.protocols import TrialSpec
 from fusion.smoother import run_smoothed
 from fusion.state_space import (
     ALPHA_VARIANCE_BOUND,
+    FAST_SPEED_DEG_S,
     Correlation,
     DisagreementFloor,
     EkfConfig,
@@ -260,6 +261,52 @@ def test_measured_inflation_of_an_ar1_error():
     assert measure_inflation(errors, sigmas) == pytest.approx((1 + rho) / (1 - rho), rel=0.1)
     white = [rng.normal(size=400) for _ in range(50)]
     assert measure_inflation(white, [np.ones(400)] * 50) == pytest.approx(1.0, abs=0.1)
+
+
+def _ar1(rng: np.random.Generator, rho: float, n: int) -> np.ndarray:
+    """n samples of a unit-variance AR(1) with coefficient ρ."""
+    e = np.zeros(n)
+    e[0] = rng.normal()
+    for k in range(1, n):
+        e[k] = rho * e[k - 1] + rng.normal(0.0, math.sqrt(1 - rho**2))
+    return e
+
+
+def test_fast_inflation_is_measured_on_the_fast_runs_alone():
+    """Trials that sit still with a slowly drifting error (AR(1), ρ = 0.99) and then turn fast with
+    an error of ρ = 0.5: over the fast runs, the integrated autocorrelation is (1 + ρ)/(1 − ρ) = 3,
+    where over whole trials it is the still part's; a trial that never turns fast adds no run."""
+    rng = np.random.default_rng(8)
+    errors, omegas = [], []
+    for _ in range(40):
+        errors.append(np.r_[_ar1(rng, 0.99, 300), _ar1(rng, 0.5, 300)])
+        omegas.append(np.r_[np.zeros(300), np.full(300, FAST_SPEED_DEG_S + 1.0)])
+    sigmas = [np.ones(600)] * 40
+    assert measure_fast_inflation(errors, sigmas, omegas) == pytest.approx(3.0, rel=0.1)
+    assert measure_inflation(errors, sigmas) > 30.0
+    assert measure_fast_inflation(errors, sigmas, [-w for w in omegas]) == pytest.approx(3.0, rel=0.1)  # |ω|
+    slow = [np.full(600, FAST_SPEED_DEG_S)] * 40  # at the threshold is not above it
+    assert measure_fast_inflation(errors, sigmas, slow) is None
+
+
+def test_the_network_r_takes_the_fast_inflation_at_the_states_own_speed():
+    """R = σ̂²·r_inflation_fast where the state's |ω| exceeds fast_speed_deg_s, σ̂²·r_inflation
+    elsewhere; without a fast inflation, r_inflation at every speed. The JSON round trip keeps
+    it, and a header written before it existed reads as None."""
+    config = EkfConfig(r_inflation=(100.0, 30.0), r_inflation_fast=(10.0, 15.0), fast_speed_deg_s=60.0)
+    variance = np.array([[0.01, 0.04]] * 4)
+    x = np.zeros((4, 2))
+    x[:, 1] = np.radians([0.0, 59.0, 61.0, -61.0])
+    expected = variance * np.array([[100.0, 30.0], [100.0, 30.0], [10.0, 15.0], [10.0, 15.0]])
+    space = StateSpace(PivotModel(LINEAR), config, phi0_rad=0.3)
+    np.testing.assert_allclose(space.network(x, np.zeros((4, 2)), variance).variance, expected)
+    plain = StateSpace(PivotModel(LINEAR), dataclasses.replace(config, r_inflation_fast=None), phi0_rad=0.3)
+    np.testing.assert_allclose(plain.network(x, np.zeros((4, 2)), variance).variance, variance * [100.0, 30.0])
+    params = FusionParams(prior=LINEAR, ekf=config, augmented=False)
+    assert FusionParams.from_json_dict(params.to_json_dict()).ekf == config
+    old = params.to_json_dict()
+    del old["ekf"]["r_inflation_fast"]
+    assert FusionParams.from_json_dict(old).ekf.r_inflation_fast is None
 
 
 def test_streaming_fused_estimator_equals_the_logged_trial_run():

@@ -13,7 +13,7 @@ from fusion.data.trial import Protocol
 from fusion.dynamics import PivotModel, grip_force
 from fusion.ekf import PivotEkf, PriorFallback
 from fusion.estimate import Estimate
-from fusion.fused import FusionParams, choose_candidate, run_fused
+from fusion.fused import FusionParams, choose_candidate, paired_gaps, run_fused
 from fusion.learned import load
 from fusion.learned.checkpoint import default_model_path
 from fusion.noise import fit_ratio_noise
@@ -119,19 +119,37 @@ def test_a_reference_whose_frames_were_not_still_is_its_first_frame():
 
 
 def test_fit_fusion_takes_the_lowest_error_unless_a_wider_ratio_noise_ties_it():
-    """Of the candidates whose NEES passes, the lowest α DR + SS; a larger σ₁ within 1 % of it wins
-    (with its own best scale); failing candidates never win, and with none passing the first does."""
-    def row(scale, sigma, dr, ss, nees=0.95):
-        return {"noise_scale": scale, "torque_sigma_per_rad_s": sigma, "alpha_mae_deg_DR": dr,
-                "alpha_mae_deg_SS": ss, "nees_in_bounds": nees}
+    """Of the candidates whose NEES passes, the lowest α DR + SS — unless a wider one (larger σ₁,
+    then larger scale) has a paired per-trial gap to it within two standard errors; failing
+    candidates never win, and with none passing the first does. The gaps are checked against a
+    direct paired computation."""
+    rng = np.random.default_rng(2)
+    base = rng.uniform(8.0, 16.0, 40)  # per-trial α DR + SS of the lowest candidate
+    noise = rng.normal(0.0, 1.0, 40)
+    noise -= noise.mean()  # a paired difference of exactly the mean asked for, spread sd(noise)
+    se = noise.std(ddof=1) / math.sqrt(40)
 
-    rows = [row(8, 0.4, 5.0, 7.60), row(16, 0.4, 5.0, 7.60 - 0.003), row(8, 0.8, 5.0, 7.70), row(16, 0.8, 5.0, 7.65),
-            row(16, 0.1, 4.0, 7.0, nees=0.8)]
-    assert choose_candidate(rows) == 3  # 12.65 is within 1 % of 12.597; 12.70 too, but not its σ₁'s best
-    rows[3]["alpha_mae_deg_SS"] = rows[2]["alpha_mae_deg_SS"] = 7.80  # 12.80: 1.6 % worse
-    assert choose_candidate(rows) == 1
-    assert choose_candidate([row(1, None, 5.0, 9.0, nees=0.5), row(2, None, 4.0, 8.0, nees=0.6)]) == 0
-    assert choose_candidate([row(1, None, 5.0, 9.0), row(2, None, 4.0, 8.0)]) == 1
+    def candidate(scale, sigma, gap, nees=0.95):
+        errors = base + gap + (noise if gap else 0.0)
+        return ({"noise_scale": scale, "torque_sigma_per_rad_s": sigma, "alpha_mae_deg_DR": float(errors.mean()),
+                 "alpha_mae_deg_SS": 0.0, "nees_in_bounds": nees}, errors)
+
+    def choose(*cands):
+        rows, per_trial = zip(*cands)
+        return choose_candidate(rows, per_trial)
+
+    lowest, failing = candidate(8, 0.4, 0.0), candidate(16, 0.1, -5.0, nees=0.8)
+    tie, tie_worse = candidate(8, 0.8, 1.5 * se), candidate(16, 0.8, 1.9 * se)
+    assert choose(lowest, candidate(16, 0.4, 0.3 * se), tie, tie_worse, failing) == 3  # widest σ₁, then scale
+    assert choose(lowest, candidate(16, 0.4, 0.3 * se), failing) == 1  # the same σ₁, a larger scale
+    assert choose(lowest, candidate(16, 0.8, 2.5 * se), candidate(16, 0.4, 2.1 * se), failing) == 0  # differences
+    rows, per_trial = zip(lowest, tie, failing)
+    gaps = paired_gaps(rows, per_trial)
+    assert gaps[0] == (0.0, 0.0)
+    assert gaps[1] == pytest.approx((1.5 * se, se))
+    assert gaps[2][0] == pytest.approx(-5.0)  # against the lowest that passes
+    assert choose(candidate(1, None, 0.0, nees=0.5), candidate(2, None, -1.0, nees=0.6)) == 0
+    assert choose(candidate(1, None, 1.0), candidate(2, None, 0.0)) == 1
 
 
 def test_noise_fit_recovers_known_parameters():

@@ -117,7 +117,7 @@ def cmd_model_fit_fusion(args: argparse.Namespace) -> int:
     import json
 
     from fusion.data.sequences import load_sequences
-    from fusion.fused import SIGMA_TIE, fit
+    from fusion.fused import TIE_STANDARD_ERRORS, fit
     from fusion.learned import load, save
     from fusion.state_space import Correlation
 
@@ -148,7 +148,8 @@ def cmd_model_fit_fusion(args: argparse.Namespace) -> int:
         shown["input_envelope"] = f"each channel's range over the {len(seqs)} trials, widened by the network's input σ"
     print(json.dumps(shown, indent=2))
     print("the process-noise candidates on the fit trials (the lowest α DR + SS whose NEES stays in bound;"
-          f" a wider torque σ₁ within {SIGMA_TIE:.0%} of it wins):")
+          f" the widest, larger torque σ₁ then larger scale, whose paired per-trial gap to it is within"
+          f" {TIE_STANDARD_ERRORS:g} standard errors wins):")
     print(format_table(found.candidates))
     if args.json:
         write_results(args.json, "fit-fusion", {"model": str(args.model), "data": str(args.data), "split": args.split,
