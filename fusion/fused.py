@@ -122,8 +122,11 @@ def fit(network: Estimator, seqs: Sequence[TrialSequence], *, correlation: Corre
     at least ``MIN_NEES_IN_BOUNDS`` of the steps (the smallest scale if none does; ties, within
     the trials' standard error, to the widest: :func:`choose_candidate`) — the NEES of the
     filter's own covariance: the process noise is the model's, and the disagreement floor is for what
-    the model does not explain, not a margin for a prior that is too sure of itself. ``progress``
-    wraps the candidates as they are scored (a progress bar's signature: items, description)."""
+    the model does not explain, not a margin for a prior that is too sure of itself. The choice is
+    then scored without the fast inflation too, and that wins if it ties or does better (on the
+    bundled model's trials the torque-free fusion did better without it, the torque's with it).
+    ``progress`` wraps the candidates as they are scored (a progress bar's signature: items,
+    description)."""
     prior = identify([PivotRecord.from_sequence(s) for s in seqs])
     preds = [predict(network, s) for s in seqs]
     inflation, fast, rho, share = [], [], [], []
@@ -164,7 +167,8 @@ def _choose_noise_scale(params: FusionParams, seqs: Sequence[TrialSequence], pre
                                       ekf=dataclasses.replace(params.ekf, torque=t))
                   for t in torques for scale in NOISE_SCALES]
     rows, per_trial = [], []
-    for candidate in progress(candidates, "noise candidates"):
+
+    def add(candidate: FusionParams) -> None:
         fused = [run_fused(candidate, s, p, floor=False) for s, p in zip(seqs, preds)]
         row = score(fused, seqs, estimator="ekf", split="fit")[0]
         errors = [section_errors(f, s) for f, s in zip(fused, seqs)]
@@ -172,15 +176,24 @@ def _choose_noise_scale(params: FusionParams, seqs: Sequence[TrialSequence], pre
         rows.append({"noise_scale": candidate.prior.noise_scale,
                      "torque_sigma_per_rad_s": None if candidate.ekf.torque is None
                      else candidate.ekf.torque.sigma_per_rad_s,
+                     "fast_inflation": candidate.ekf.r_inflation_fast is not None,
                      **{k: row[k] for k in ("alpha_mae_deg_DR", "alpha_mae_deg_SS", "nees_in_bounds")}})
+
+    for candidate in progress(candidates, "noise candidates"):
+        add(candidate)
+    if params.ekf.r_inflation_fast is not None:  # the choice, scored with one inflation at every speed too
+        chosen = candidates[choose_candidate(rows, per_trial)]
+        candidates.append(dataclasses.replace(chosen, ekf=dataclasses.replace(chosen.ekf, r_inflation_fast=None)))
+        add(candidates[-1])
     best = choose_candidate(rows, per_trial)
     gaps = paired_gaps(rows, per_trial)
     return FusionFit(candidates[best], tuple({**row, "gap_deg": g, "gap_se_deg": se, "chosen": i == best}
                                              for i, (row, (g, se)) in enumerate(zip(rows, gaps))))
 
 
-# a wider candidate (torque σ₁, then process-noise scale) wins unless the lowest α DR + SS beats it
-# by more than this many standard errors of their paired per-trial difference: closer is not a difference
+# a wider candidate (torque σ₁, then process-noise scale, then no fast inflation) wins unless the
+# lowest α DR + SS beats it by more than this many standard errors of their paired per-trial
+# difference: closer is not a difference
 TIE_STANDARD_ERRORS = 2.0
 
 
@@ -207,14 +220,16 @@ def choose_candidate(rows: Sequence[dict[str, Any]], per_trial: Sequence[np.ndar
     per-trial α DR + SS (:func:`paired_gaps`): among those whose NEES share passes
     ``MIN_NEES_IN_BOUNDS`` (the first row if none does) and whose gap to the lowest α DR + SS is
     within ``TIE_STANDARD_ERRORS`` standard errors (which the fit trials cannot tell from chance),
-    the widest: the largest torque σ₁, then the largest scale. The fit trials are the network's
-    own and in range, where a confident prior and ratio cost little; out of range the one too sure
-    of itself is what fails (``pivot bench out-of-range``: the README has the figures), and the
-    ratio's error is correlated along a slide, which a per-frame score does not see (a σ₁ of 0.4
-    chosen by 0.01° once cost the closed loop 0.5° TE)."""
+    the widest: the largest torque σ₁, then the largest scale, then one without the fast
+    inflation (row key ``fast_inflation`` False: the network's R inflated as much at every speed).
+    The fit trials are the network's own and in range, where a confident prior and ratio cost
+    little; out of range the one too sure of itself is what fails (``pivot bench out-of-range``:
+    the README has the figures), and the ratio's error is correlated along a slide, which a
+    per-frame score does not see (a σ₁ of 0.4 chosen by 0.01° once cost the closed loop 0.5° TE)."""
     gaps = paired_gaps(rows, per_trial)
     near = [i for i in _passing(rows) if gaps[i][0] == 0.0 or gaps[i][0] <= TIE_STANDARD_ERRORS * gaps[i][1]]
-    return max(near, key=lambda i: (rows[i]["torque_sigma_per_rad_s"] or 0.0, rows[i]["noise_scale"]))
+    return max(near, key=lambda i: (rows[i]["torque_sigma_per_rad_s"] or 0.0, rows[i]["noise_scale"],
+                                    not rows[i].get("fast_inflation", False)))
 
 
 def _filter(params: FusionParams, phi0_rad: float, fallback: PriorFallback | None = PriorFallback(),

@@ -69,11 +69,18 @@ def test_fit_fusion_then_evaluate_network_and_ekf_side_by_side(data, tmp_path, c
     fitted = FusionParams.from_checkpoint(load(model)[1])
     assert fitted.input_envelope is None  # no torque: the network on every frame
     candidates = json.loads((tmp_path / "fit.json").read_text())["rows"]
-    assert [c["noise_scale"] for c in candidates] == list(NOISE_SCALES)  # one per scale, no torque σ₁ to choose
+    # one per scale (no torque σ₁ to choose), then, where a fast inflation was measured, the choice without it
+    scales, extra = candidates[:len(NOISE_SCALES)], candidates[len(NOISE_SCALES):]
+    assert [c["noise_scale"] for c in scales] == list(NOISE_SCALES)
+    assert len(extra) <= 1 and all(not c["fast_inflation"] for c in extra)
+    assert len({c["fast_inflation"] for c in scales}) == 1
     passing = [c for c in candidates if c["nees_in_bounds"] >= MIN_NEES_IN_BOUNDS] or candidates[:1]
     best = min(passing, key=lambda c: c["alpha_mae_deg_DR"] + c["alpha_mae_deg_SS"])
-    assert [c["chosen"] for c in candidates] == [c is best for c in candidates]
-    assert fitted.prior.noise_scale == best["noise_scale"]
+    assert best["gap_deg"] == 0.0
+    (chosen,) = [c for c in candidates if c["chosen"]]
+    assert chosen in passing and (chosen is best or chosen["gap_deg"] <= 2.0 * chosen["gap_se_deg"])
+    assert fitted.prior.noise_scale == chosen["noise_scale"]
+    assert (fitted.ekf.r_inflation_fast is not None) == chosen["fast_inflation"]
     assert main(["evaluate", "--model", str(model), "--data", str(data), "--fuse", "none,ekf",
                  "--json", str(tmp_path / "f.json")]) == 0
     rows = json.loads((tmp_path / "f.json").read_text())["rows"]

@@ -120,7 +120,7 @@ def test_a_reference_whose_frames_were_not_still_is_its_first_frame():
 
 def test_fit_fusion_takes_the_lowest_error_unless_a_wider_ratio_noise_ties_it():
     """Of the candidates whose NEES passes, the lowest α DR + SS — unless a wider one (larger σ₁,
-    then larger scale) has a paired per-trial gap to it within two standard errors; failing
+    then larger scale, then no fast inflation) has a paired per-trial gap to it within two standard errors; failing
     candidates never win, and with none passing the first does. The gaps are checked against a
     direct paired computation."""
     rng = np.random.default_rng(2)
@@ -143,6 +143,11 @@ def test_fit_fusion_takes_the_lowest_error_unless_a_wider_ratio_noise_ties_it():
     assert choose(lowest, candidate(16, 0.4, 0.3 * se), tie, tie_worse, failing) == 3  # widest σ₁, then scale
     assert choose(lowest, candidate(16, 0.4, 0.3 * se), failing) == 1  # the same σ₁, a larger scale
     assert choose(lowest, candidate(16, 0.8, 2.5 * se), candidate(16, 0.4, 2.1 * se), failing) == 0  # differences
+    with_fast = {**lowest[0], "fast_inflation": True}
+    without = candidate(8, 0.4, 1.0 * se)
+    assert choose((with_fast, lowest[1]), ({**without[0], "fast_inflation": False}, without[1])) == 1  # a tie: wider R
+    without = candidate(8, 0.4, 2.5 * se)
+    assert choose((with_fast, lowest[1]), ({**without[0], "fast_inflation": False}, without[1])) == 0
     rows, per_trial = zip(lowest, tie, failing)
     gaps = paired_gaps(rows, per_trial)
     assert gaps[0] == (0.0, 0.0)

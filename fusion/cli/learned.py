@@ -148,8 +148,9 @@ def cmd_model_fit_fusion(args: argparse.Namespace) -> int:
         shown["input_envelope"] = f"each channel's range over the {len(seqs)} trials, widened by the network's input σ"
     print(json.dumps(shown, indent=2))
     print("the process-noise candidates on the fit trials (the lowest α DR + SS whose NEES stays in bound;"
-          f" the widest, larger torque σ₁ then larger scale, whose paired per-trial gap to it is within"
-          f" {TIE_STANDARD_ERRORS:g} standard errors wins):")
+          f" the widest — larger torque σ₁, larger scale, then no fast inflation — whose paired per-trial gap"
+          f" to it is within {TIE_STANDARD_ERRORS:g} standard errors wins; the last row is the choice without"
+          " the fast inflation, where one was measured):")
     print(format_table(found.candidates))
     if args.json:
         write_results(args.json, "fit-fusion", {"model": str(args.model), "data": str(args.data), "split": args.split,
