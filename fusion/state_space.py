@@ -177,6 +177,11 @@ class StateSpace:
         self.h_network = np.eye(2, self.dim)
         if self.bias:
             self.h_network[:, model.n:model.n + 2] = np.eye(2)  # z = [α, ω] + b + v
+        # the network's R factors (network_variance, each step): per component, slow and fast
+        self._r_factor = (1.0 - np.asarray(config.bias_share)) if self.bias else np.asarray(config.r_inflation)
+        self._r_factor_fast = (None if self.bias or config.r_inflation_fast is None
+                               else np.asarray(config.r_inflation_fast))
+        self._fast_rad_s = math.radians(config.fast_speed_deg_s)
 
     # --- the prior and the transition -------------------------------------------------------
 
@@ -264,13 +269,10 @@ class StateSpace:
         """R's diagonal (..., 2) from the network's σ̂² (..., 2) at states turning at ``omega``
         (..., rad/s): times the measured integrated autocorrelation, the fast one above
         ``fast_speed_deg_s`` (INFLATION), or its white share (BIAS; the rest is the error states')."""
-        if self.bias:
-            return (1.0 - np.asarray(self.config.bias_share)) * variance
-        inflation = np.asarray(self.config.r_inflation)
-        if self.config.r_inflation_fast is not None:
-            fast = np.abs(np.asarray(omega)) > math.radians(self.config.fast_speed_deg_s)
-            inflation = np.where(fast[..., None], np.asarray(self.config.r_inflation_fast), inflation)
-        return variance * inflation
+        if self._r_factor_fast is None:
+            return variance * self._r_factor
+        fast = np.abs(np.asarray(omega)) > self._fast_rad_s
+        return variance * np.where(fast[..., None], self._r_factor_fast, self._r_factor)
 
     def network(self, x: np.ndarray, z: np.ndarray, variance: np.ndarray) -> Rows:
         """The network's (α̂, ω̂) (..., 2) with its σ̂² (..., 2), R at the state's own speed; a
