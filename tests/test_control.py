@@ -30,7 +30,7 @@ from fusion.sim import SimConfig, sampled_trials, select_objects, simulate_trial
 from fusion.sim.closed_loop import simulate_closed_loop
 from fusion.sim.objects import ObjectSpec, Shape
 from fusion.sim.tactile import TactileSensorModel
-from fusion.studies.control import ControlSetup, control_specs, run_pair, score, score_by_approach
+from fusion.studies.control import FORECAST_QUANTILES, ControlSetup, control_specs, run_pair, score, score_by_approach
 from fusion.studies.parallel import Backend
 
 PIPELINE = ClosePipeline(dead_time_s=0.5, force_rate_n_s=4.0, close_to_rest_s=0.8)
@@ -346,6 +346,23 @@ def test_pivot_control_cli(tmp_path, capsys):
     assert {(r["estimator"], r["policy"]) for r in rows} == {("oracle", "paper"), ("oracle", "risk-aware")}
     assert all(r["fr"] == 0.0 for r in rows)
     assert plot.stat().st_size > 0 and len(list((tmp_path / "trials").glob("*.parquet"))) == 2
+    # one record a trial, which the summary rows and the saved trial files agree with
+    trials = {t["pair"]: t for t in json.loads(out.read_text())["trials"]}
+    assert sorted(trials) == ["oracle/paper", "oracle/risk-aware"]
+    for name, t in trials.items():
+        saved = read_trial(tmp_path / "trials" / f"{name.replace('/', '_')}_000.parquet").meta
+        assert (t["seed"], t["goal_deg"], t["approach_deg"]) == (saved.seed, saved.goal_deg, saved.approach_deg)
+        assert t["te_deg"] == pytest.approx(abs(t["rest_deg"] - 35.0))
+        row = next(r for r in rows if f"{r['estimator']}/{r['policy']}" == name and r["object"] == "all")
+        assert row["te_deg_mean"] == pytest.approx(t["te_deg"])
+    assert "forecast_mean_deg" not in trials["oracle/paper"]  # the paper's rule forecasts nothing
+    forecast = trials["oracle/risk-aware"]
+    quantiles = [forecast[f"forecast_q{round(100 * level):02d}_deg"] for level in FORECAST_QUANTILES]
+    assert quantiles == sorted(quantiles)
+    # the pit is the same distribution's CDF at the rest: it falls between the quantiles around the rest
+    below = [level for level, q in zip(FORECAST_QUANTILES, quantiles) if q <= forecast["rest_deg"]]
+    above = [level for level, q in zip(FORECAST_QUANTILES, quantiles) if q > forecast["rest_deg"]]
+    assert max(below, default=0.0) <= forecast["pit"] <= min(above, default=1.0)
     assert main(["control", "--sim", "--goal", "35", "--estimator", "camera"]) == 2
     assert "choose from oracle, lstm, mlp, fused" in capsys.readouterr().err
 

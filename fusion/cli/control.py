@@ -29,6 +29,8 @@ GOAL_RANGE_DEG = (0.0, 180.0)
 SUMMARY_COLUMNS = ["estimator", "policy", "object", "n_trials", "te_deg_mean", "te_deg_std", "fr", "overshoot",
                    "creeps_mean"]
 FORECAST_COLUMNS = ["n_forecasts", "pit_area", "cov50", "cov80", "cov95"]
+TRIAL_COLUMNS = ["pair", "object", "seed", "approach_deg", "goal_deg", "rest_deg", "te_deg", "failed", "creeps", "reason",
+                 "forecast_mean_deg", "forecast_std_deg", "pit"]  # the printed per-trial table (--json: every field)
 
 
 def _choices(enum_cls, text: str) -> list:
@@ -148,7 +150,7 @@ def cmd_control(args: argparse.Namespace) -> int:
     from fusion.control.estimators import EstimatorKind
     from fusion.control.loop import PolicyKind
     from fusion.sim.objects import load_objects, select_objects
-    from fusion.studies.control import control_specs
+    from fusion.studies.control import control_specs, trial_records
     from fusion.studies.plotting import plot_closed_loop
 
     estimators, policies = _choices(EstimatorKind, args.estimator), _choices(PolicyKind, args.policy)
@@ -184,13 +186,8 @@ def cmd_control(args: argparse.Namespace) -> int:
             print(f"interrupted: the {len(saver.entries)} finished trial(s) are kept in {args.save_trials}",
                   file=sys.stderr)
         raise
-    trial_rows = [{"pair": name, "object": o.outcome.trial.meta.object_name, "seed": o.outcome.trial.meta.seed,
-                   "goal_deg": o.goal_deg, "rest_deg": o.rest_deg, "te_deg": o.te_deg, "failed": o.failed,
-                   "creeps": o.creeps, "reason": o.reason or "-",
-                   **({"forecast_deg": f"{o.forecast.mean_deg:.1f} ± {o.forecast.std_deg:.1f}",
-                       "pit": o.forecast.pit(o.rest_deg)} if o.forecast is not None else {})}
-                  for name, runs in outcomes.items() for o in runs]
-    print(format_table(trial_rows))
+    trials = trial_records(outcomes)
+    print(format_table(trials, TRIAL_COLUMNS))
     print()
     print(format_table([r for r in rows if r["object"] == "all"],
                        SUMMARY_COLUMNS + (["tick_ms_p50", "tick_ms_p99", "missed_ticks"] if args.hil else [])))
@@ -200,7 +197,7 @@ def cmd_control(args: argparse.Namespace) -> int:
     if args.plot:
         print(f"plot written to {plot_closed_loop(firsts, args.plot)}")
     if args.json:
-        write_results(args.json, "control", config, rows)
+        write_results(args.json, "control", config, rows, trials)
     faulted = [o for runs in outcomes.values() for o in runs if o.stopped_by is not None]
     if faulted:  # a fault, unlike a missed goal, says the rig (or its stand-in) did not work: the exit code says so
         print(f"{len(faulted)} trial(s) ended by a watchdog ({', '.join(sorted({o.stopped_by for o in faulted}))}); "

@@ -83,7 +83,13 @@ def _unseen_grid(args: argparse.Namespace, *, approaches=None):
 
 def cmd_bench_control(args: argparse.Namespace) -> int:
     from fusion.cli.control import FORECAST_COLUMNS, SUMMARY_COLUMNS, _run_pairs
-    from fusion.studies.control import DEFAULT_PAIRS, PAPER_FINE_TUNED_LSTM, score_by_approach, with_paper
+    from fusion.studies.control import (
+        DEFAULT_PAIRS,
+        PAPER_FINE_TUNED_LSTM,
+        score_by_approach,
+        trial_records,
+        with_paper,
+    )
 
     setup, path, names, specs = _unseen_grid(args, approaches=(0.0,) if args.quick else None)
     calibrated = sorted(setup.forecasts.maps) if setup.forecasts is not None else []
@@ -119,7 +125,7 @@ def cmd_bench_control(args: argparse.Namespace) -> int:
     if args.json:
         write_results(args.json, "bench_control", {"model": str(path), "objects": names, "quick": args.quick,
                                                    "repeats": args.repeats, "seed": args.seed,
-                                                   "by_approach": by_approach}, rows)
+                                                   "by_approach": by_approach}, rows, trial_records(outcomes))
     if args.plot:
         from fusion.studies.plotting import plot_forecast_reliability
 

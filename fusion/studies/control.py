@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -28,6 +28,7 @@ from fusion.sim.protocols import TrialSpec
 from fusion.studies.parallel import Backend
 
 FORECAST_LEVELS = (0.5, 0.8, 0.95)  # central intervals whose coverage of the realised rest is scored
+FORECAST_QUANTILES = (0.05, 0.1, 0.2, 0.5, 0.8, 0.9, 0.95)  # a trial record's close-frame forecast quantiles
 APPROACHES_DEG = (-30.0, 0.0, 30.0)
 GOALS_DEG = (30.0, 45.0, 60.0)
 ALL = "all"
@@ -178,6 +179,30 @@ def score_by_approach(outcomes: Sequence[ClosedLoopOutcome], *, estimator: str,
     for o in outcomes:
         groups.setdefault(o.outcome.trial.meta.approach_deg, []).append(o)
     return [{"estimator": estimator, "policy": policy, "approach_deg": a, **_summary(groups[a])} for a in sorted(groups)]
+
+
+def trial_records(outcomes: Mapping[str, Sequence[ClosedLoopOutcome]]) -> list[dict[str, Any]]:
+    """One flat record per closed-loop trial, pair by pair (``outcomes`` keyed "estimator/policy"):
+    pair, object, seed, approach_deg, phi0_deg, goal_deg, rest_deg (the truth), te_deg, failed,
+    reason, overshot, creeps, brakes; where the policy forecast the rest, that forecast at its last
+    close — forecast_mean_deg, forecast_std_deg, forecast_qNN_deg (the calibrated quantiles at
+    :data:`FORECAST_QUANTILES`) and the realised rest's pit — so a forecast can be rescored or
+    recalibrated from the JSON alone."""
+    records = []
+    for name, runs in outcomes.items():
+        for o in runs:
+            meta = o.outcome.trial.meta
+            record = {"pair": name, "object": meta.object_name, "seed": meta.seed, "approach_deg": meta.approach_deg,
+                      "phi0_deg": meta.phi0_deg, "goal_deg": o.goal_deg, "rest_deg": o.rest_deg, "te_deg": o.te_deg,
+                      "failed": o.failed, "reason": o.reason or "-", "overshot": o.overshot, "creeps": o.creeps,
+                      "brakes": o.brakes}
+            if o.forecast is not None:
+                record.update(forecast_mean_deg=o.forecast.mean_deg, forecast_std_deg=o.forecast.std_deg,
+                              **{f"forecast_q{round(100 * q):02d}_deg": o.forecast.quantile(q)
+                                 for q in FORECAST_QUANTILES},
+                              pit=o.forecast.pit(o.rest_deg))
+            records.append(record)
+    return records
 
 
 def _summary(group: Sequence[ClosedLoopOutcome]) -> dict[str, Any]:

@@ -1,7 +1,8 @@
 """The results JSON every measuring command writes, and the plain-text table it prints.
 
 Shape (DESIGN.md, "Results JSON"): ``{"kind", "version": 1, "config": {...}, "rows": [...]}``,
-one flat row per measured combination, units in the key names.
+one flat row per measured combination, units in the key names; a command that runs trials whose
+records a script may want (the closed loop's) adds ``"trials": [...]``, one flat record a trial.
 """
 
 from __future__ import annotations
@@ -15,13 +16,16 @@ from typing import Any
 RESULTS_VERSION = 1
 
 
-def results_document(kind: str, config: dict[str, Any], rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    return {"kind": kind, "version": RESULTS_VERSION, "config": config, "rows": list(rows)}
+def results_document(kind: str, config: dict[str, Any], rows: Sequence[dict[str, Any]],
+                     trials: Sequence[dict[str, Any]] | None = None) -> dict[str, Any]:
+    document = {"kind": kind, "version": RESULTS_VERSION, "config": config, "rows": list(rows)}
+    return document if trials is None else {**document, "trials": list(trials)}
 
 
-def write_results(path: Path, kind: str, config: dict[str, Any], rows: Sequence[dict[str, Any]]) -> None:
+def write_results(path: Path, kind: str, config: dict[str, Any], rows: Sequence[dict[str, Any]],
+                  trials: Sequence[dict[str, Any]] | None = None) -> None:
     """Write the results document; '-' writes to standard output."""
-    text = json.dumps(results_document(kind, config, rows), indent=2, default=_jsonable)
+    text = json.dumps(results_document(kind, config, rows, trials), indent=2, default=_jsonable)
     if str(path) == "-":
         print(text)
     else:
