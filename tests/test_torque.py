@@ -96,6 +96,35 @@ def test_in_a_fast_fall_the_pads_carry_the_friction_torque_and_keep_its_shear_af
     assert 1.5 < relax_s < 3.0  # ... relaxing at the simulator's 2 s
 
 
+def test_a_residue_that_carries_no_torque_leaves_the_ratio_at_the_gravity_torque_after_the_stop():
+    """``tactile.residue_carries_torque = false``: the shear locked in when the slip ends is internal
+    stress — the pillars still show it, but the pads' net torque at rest is gravity's, as statics
+    asks of an object that does not move. The same fast fall as above, three ways: the default, the
+    internal residue, and none (relaxed within a frame): the second after the stop."""
+    from fusion.data.channels import pillar_index
+    from fusion.data.timing import DT_S
+    from fusion.sim.config import SimConfig
+
+    spec = TrialSpec(obj=select_objects("toothpaste")[0], protocol=Protocol.ROTATE_TO_STOP, approach_deg=30.0,
+                     perturb_deg=0.0, taped=False, seed=2)
+    tactile = SimConfig().tactile
+    configs = [SimConfig(), SimConfig(tactile=dataclasses.replace(tactile, residue_carries_torque=False)),
+               SimConfig(tactile=dataclasses.replace(tactile, residue_relax_s=1e-9))]
+    default, internal, none = (simulate_trial(spec, config).trial for config in configs)
+    np.testing.assert_array_equal(default.alpha_true_deg, internal.alpha_true_deg)  # the same motion
+    phi0 = math.radians(default.meta.phi0_deg)
+    stop = np.flatnonzero(np.radians(default.omega_true_deg_s) > 0.5)[-1] + 2
+    after = slice(stop, stop + round(1.0 / DT_S))
+    gravity = np.cos(phi0 + np.radians(default.alpha_true_deg)) / math.cos(phi0)
+    error = [np.median(np.abs(measured_ratios(t.tactile, phi0, REFERENCE) - gravity)[after])
+             for t in (default, internal, none)]
+    assert error[0] > 0.15  # the default: the residue is in the net torque
+    assert error[1] < 0.05 and error[2] < 0.05  # the net torque is gravity's, to the sensor's noise
+    shear = [pillar_index(s, p, f) for s in range(2) for p in range(9) for f in ("fX", "fY")]
+    locked = np.abs(internal.tactile[after, shear] - none.tactile[after, shear]).max()
+    assert locked > 0.05  # N (the noise, the same draws in all three, is 0.015): the locked shear is in the pillars
+
+
 def test_reference_refuses_what_it_cannot_divide_by():
     assert math.isnan(TorqueReference(math.radians(85.0), 2).ratio(10.0))  # nearly vertical: no reference
     tiny = TorqueReference(0.0, 2)

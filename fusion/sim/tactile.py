@@ -77,6 +77,9 @@ class TactileConfig:
     chatter_omega_rad_s: float = 4.0
     chatter_pole: float = 0.6
     residue_relax_s: float = 2.0
+    # the residue adds to the pads' net torque (True), or is internal stress that carries none, so that at rest
+    # the net torque is gravity's (False; the pillars still show it)
+    residue_carries_torque: bool = True
     friction_lag_s: float = 0.25
     friction_noise: float = 0.08
     grip_safety_factor: float = 1.3
@@ -257,7 +260,12 @@ class TactileStream:
         chatter *= np.sqrt(1.0 - cfg.chatter_pole**2) * chatter_amp[:, None]
         torsion = share * rec.torque_nm * 1000.0  # N·mm carried by this pad
         magnitude = torsion[:, None] * weight * (1.0 + chatter)
-        magnitude += self._residue(s, magnitude, rec.slipping)
+        residue = self._residue(s, magnitude, rec.slipping)
+        if not cfg.residue_carries_torque:  # less the elastic field (∝ w·r) that carries its torque
+            stiff = (w * r**2).sum(axis=1)
+            share_of_torque = np.divide(residue @ r, stiff, out=np.zeros(n), where=stiff > 0)
+            residue -= share_of_torque[:, None] * w * r
+        magnitude += residue
         tangential = magnitude[:, :, None] * _TANGENT[None, :, :]  # (n, 9, 2), sensor-0 frame
         tangential += share * rec.load_n[:, None, :] * w[:, :, None]
         if mirrored:  # sensor 1 faces the other way: its x axis (and so its torque sign) flips
