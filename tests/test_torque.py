@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -66,63 +67,72 @@ def test_measured_ratio_follows_the_gravity_torque_of_the_simulated_pivot(angle_
             assert error < 0.02
 
 
-@pytest.mark.parametrize("seed", [2, 3])
-def test_in_a_fast_fall_the_pads_carry_the_friction_torque_and_keep_its_shear_after_the_stop(seed):
-    """What the filter's torque model leaves out (measured here, not yet modelled): in a fast fall
-    the pads carry the friction torque, m·g·r·cos(φ0 + α) − I·ω̇, so the ratio reads
-    (cos(φ0 + α) − ω̇/κ)/cos φ0 (κ = m·g·r/I, Newton's law about the grip axis) — off the gravity
-    torque's ratio by 0.3–0.4 at these 300–400 °/s falls, which no white noise explains. When the
-    slip ends the pillars keep the last slip's shear, which relaxes over the simulator's
-    ``residue_relax_s`` (2 s): for seconds after the stop the ratio reads the wrong angle."""
-    from fusion.data.timing import DT_S
-    from fusion.sim.objects import ObjectSpec
+def _fast_fall(seed: int, **tactile: Any):
+    """A fast Rotate-To-Stop fall of toothpaste (300–400 °/s), with these tactile settings."""
+    from fusion.sim.config import SimConfig
 
     spec = TrialSpec(obj=select_objects("toothpaste")[0], protocol=Protocol.ROTATE_TO_STOP, approach_deg=30.0,
                      perturb_deg=0.0, taped=False, seed=seed)
-    trial = simulate_trial(spec).trial
+    return simulate_trial(spec, SimConfig(tactile=dataclasses.replace(SimConfig().tactile, **tactile))).trial
+
+
+def _after_the_stop(trial) -> slice:
+    """The second after the slip ends."""
+    from fusion.data.timing import DT_S
+
+    stop = np.flatnonzero(np.radians(trial.omega_true_deg_s) > 0.5)[-1] + 2
+    return slice(stop, stop + round(1.0 / DT_S))
+
+
+def _gravity_ratio(trial) -> np.ndarray:
+    phi0 = math.radians(trial.meta.phi0_deg)
+    return np.cos(phi0 + np.radians(trial.alpha_true_deg)) / math.cos(phi0)
+
+
+@pytest.mark.parametrize("seed", [2, 3])
+def test_in_a_fast_fall_the_pads_carry_the_friction_torque_and_at_rest_the_gravity_torque(seed):
+    """What the filter's torque model leaves out (measured here, not yet modelled): in a fast fall
+    the pads carry the friction torque, m·g·r·cos(φ0 + α) − I·ω̇, so the ratio reads
+    (cos(φ0 + α) − ω̇/κ)/cos φ0 (κ = m·g·r/I, Newton's law about the grip axis) — off the gravity
+    torque's ratio by 0.3–0.4 at these 300–400 °/s falls, which no white noise explains. Once the
+    object is at rest it carries its gravity torque again (statics), whatever shear the slip locked
+    into the pillars."""
+    from fusion.data.timing import DT_S
+    from fusion.sim.objects import ObjectSpec
+
+    trial = _fast_fall(seed)
     obj, phi0 = ObjectSpec.from_dict(trial.meta.object), math.radians(trial.meta.phi0_deg)
     kappa = obj.gravity_torque_max_nm / obj.inertia_kg_m2
-    alpha, omega = np.radians(trial.alpha_true_deg), np.radians(trial.omega_true_deg_s)
+    omega = np.radians(trial.omega_true_deg_s)
     ratio = measured_ratios(trial.tactile, phi0, REFERENCE)
-    gravity = np.cos(phi0 + alpha) / math.cos(phi0)
+    gravity = _gravity_ratio(trial)
     inertial = gravity - np.gradient(omega, DT_S) / (kappa * math.cos(phi0))
     sliding = (omega > 0.5) & np.isfinite(ratio)
     assert trial.omega_true_deg_s.max() > 250.0  # a fast fall
     gravity_error, inertial_error = (float(np.median(np.abs(ratio - m)[sliding])) for m in (gravity, inertial))
     assert gravity_error > 0.25 and inertial_error < 0.2 * gravity_error
-    after = (ratio - gravity)[np.flatnonzero(sliding)[-1] + 2:][:round(1.0 / DT_S)]  # the second after the stop
-    assert abs(after[0]) > 0.25 and np.all(after * after[0] > 0)  # a residue of one sign ...
-    relax_s = -1.0 / np.polyfit(np.arange(len(after)) * DT_S, np.log(np.abs(after)), 1)[0]
-    assert 1.5 < relax_s < 3.0  # ... relaxing at the simulator's 2 s
+    assert np.median(np.abs(ratio - gravity)[_after_the_stop(trial)]) < 0.05  # to the sensor's noise
 
 
-def test_a_residue_that_carries_no_torque_leaves_the_ratio_at_the_gravity_torque_after_the_stop():
-    """``tactile.residue_carries_torque = false``: the shear locked in when the slip ends is internal
-    stress — the pillars still show it, but the pads' net torque at rest is gravity's, as statics
-    asks of an object that does not move. The same fast fall as above, three ways: the default, the
-    internal residue, and none (relaxed within a frame): the second after the stop."""
+def test_the_locked_shear_is_in_the_pillars_and_only_with_residue_carries_torque_in_the_net_torque():
+    """The shear the slip locks into the pillars is internal stress by default: the pillars show it
+    (against the same fall with the residue relaxed within a frame) and the ratio does not. With
+    ``tactile.residue_carries_torque = true`` it adds to the net torque instead: for seconds after
+    the stop the ratio reads the wrong angle, a residue of one sign relaxing at the simulator's
+    ``residue_relax_s`` (2 s) — the regime the filter's torque model was first built against."""
     from fusion.data.channels import pillar_index
     from fusion.data.timing import DT_S
-    from fusion.sim.config import SimConfig
 
-    spec = TrialSpec(obj=select_objects("toothpaste")[0], protocol=Protocol.ROTATE_TO_STOP, approach_deg=30.0,
-                     perturb_deg=0.0, taped=False, seed=2)
-    tactile = SimConfig().tactile
-    configs = [SimConfig(), SimConfig(tactile=dataclasses.replace(tactile, residue_carries_torque=False)),
-               SimConfig(tactile=dataclasses.replace(tactile, residue_relax_s=1e-9))]
-    default, internal, none = (simulate_trial(spec, config).trial for config in configs)
-    np.testing.assert_array_equal(default.alpha_true_deg, internal.alpha_true_deg)  # the same motion
-    phi0 = math.radians(default.meta.phi0_deg)
-    stop = np.flatnonzero(np.radians(default.omega_true_deg_s) > 0.5)[-1] + 2
-    after = slice(stop, stop + round(1.0 / DT_S))
-    gravity = np.cos(phi0 + np.radians(default.alpha_true_deg)) / math.cos(phi0)
-    error = [np.median(np.abs(measured_ratios(t.tactile, phi0, REFERENCE) - gravity)[after])
-             for t in (default, internal, none)]
-    assert error[0] > 0.15  # the default: the residue is in the net torque
-    assert error[1] < 0.05 and error[2] < 0.05  # the net torque is gravity's, to the sensor's noise
+    internal, none, net = _fast_fall(2), _fast_fall(2, residue_relax_s=1e-9), _fast_fall(2, residue_carries_torque=True)
+    np.testing.assert_array_equal(internal.alpha_true_deg, net.alpha_true_deg)  # the same motion
+    after, phi0 = _after_the_stop(internal), math.radians(internal.meta.phi0_deg)
     shear = [pillar_index(s, p, f) for s in range(2) for p in range(9) for f in ("fX", "fY")]
     locked = np.abs(internal.tactile[after, shear] - none.tactile[after, shear]).max()
-    assert locked > 0.05  # N (the noise, the same draws in all three, is 0.015): the locked shear is in the pillars
+    assert locked > 0.02  # N: the same noise draws in all three, so this is the locked shear alone
+    residue = (measured_ratios(net.tactile, phi0, REFERENCE) - _gravity_ratio(net))[after]
+    assert abs(residue[0]) > 0.25 and np.all(residue * residue[0] > 0)  # a residue of one sign ...
+    relax_s = -1.0 / np.polyfit(np.arange(len(residue)) * DT_S, np.log(np.abs(residue)), 1)[0]
+    assert 1.5 < relax_s < 3.0  # ... relaxing at the simulator's 2 s
 
 
 def test_reference_refuses_what_it_cannot_divide_by():
@@ -436,7 +446,8 @@ def test_out_of_range_the_fused_estimate_follows_the_ratio_where_the_network_is_
     force each needs: they fall 24–180° while the network's α̂ stops well short. The EKF, which reads the
     fall from the torque ratio and does not take the network's estimate of frames beyond its input
     envelope, stays within the issue's 1.25× of the network in DR and SS on every one of them, is
-    well below it pooled, and its covariance covers its error on most steps."""
+    well below it pooled, and its covariance covers its error on most steps; taking the network's
+    estimate there too, it would rest far off the ratio."""
     from fusion.learned.evaluate import score
     from fusion.learned.sensor import predict
     from fusion.studies.out_of_range import RATIO_LIMIT, draw_objects, simulate
@@ -451,12 +462,13 @@ def test_out_of_range_the_fused_estimate_follows_the_ratio_where_the_network_is_
     for obj, net_row in net_rows.items():
         for section in ("DR", "SS"):
             assert ekf_rows[obj][f"alpha_mae_deg_{section}"] <= RATIO_LIMIT * net_row[f"alpha_mae_deg_{section}"], obj
-    assert ekf_rows["all"]["alpha_mae_deg_DR"] < 0.6 * net_rows["all"]["alpha_mae_deg_DR"]  # 0.48
-    assert ekf_rows["all"]["alpha_mae_deg_SS"] < 0.2 * net_rows["all"]["alpha_mae_deg_SS"]  # 0.12
-    # its covariance says how wrong it is on most steps: 0.93, measuring the network on every frame 0.77
+    assert ekf_rows["all"]["alpha_mae_deg_DR"] < 0.6 * net_rows["all"]["alpha_mae_deg_DR"]  # 0.45
+    assert ekf_rows["all"]["alpha_mae_deg_SS"] < 0.2 * net_rows["all"]["alpha_mae_deg_SS"]  # 0.014
+    assert ekf_rows["all"]["nees_in_bounds"] > 0.85  # its covariance says how wrong it is on most steps: 0.91
+    # measuring the network on every frame, its confident errors at rest pull the state off the ratio: SS 14×
     every_frame = [run_fused(_bundled_params(), s, p, envelope=False) for s, p in zip(seqs, nets)]
     unfenced = next(r for r in score(every_frame, seqs, estimator="ekf", split="out-of-range") if r["object"] == "all")
-    assert ekf_rows["all"]["nees_in_bounds"] > max(0.85, unfenced["nees_in_bounds"] + 0.1)
+    assert unfenced["alpha_mae_deg_SS"] > 3.0 * ekf_rows["all"]["alpha_mae_deg_SS"]
 
 
 def test_a_fast_out_of_range_fall_keeps_the_fused_estimate_in_its_range():

@@ -7,7 +7,8 @@ pillars only touch under a firm grip). Tangential load: the translational load s
 force, plus the torsional field the transmitted torque needs — tangential to circles about the
 contact centre, elastic (∝ r) while stuck, saturating at the friction limit (∝ fZ) as slip sets in,
 with stick-slip chatter that grows with ω and a locked-in residue after a slip that relaxes
-slowly. Sensor noise: white per channel, per-trial tare bias, slow drift, repeated frames.
+slowly (internal stress: it carries no net torque, so an object at rest carries its gravity
+torque). Sensor noise: white per channel, per-trial tare bias, slow drift, repeated frames.
 
 Sensor frames: x, y in the pad plane, z the normal into the object. Sensor 1 faces sensor 0, so its
 x axis is mirrored. Forces N, displacements mm, torques N·mm.
@@ -77,9 +78,9 @@ class TactileConfig:
     chatter_omega_rad_s: float = 4.0
     chatter_pole: float = 0.6
     residue_relax_s: float = 2.0
-    # the residue adds to the pads' net torque (True), or is internal stress that carries none, so that at rest
-    # the net torque is gravity's (False; the pillars still show it)
-    residue_carries_torque: bool = True
+    # the residue is internal stress that carries no net torque, so that at rest the pads' net torque is gravity's
+    # (False; the pillars still show it), or adds to it (True: a net torque statics does not allow)
+    residue_carries_torque: bool = False
     friction_lag_s: float = 0.25
     friction_noise: float = 0.08
     grip_safety_factor: float = 1.3
