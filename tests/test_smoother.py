@@ -197,8 +197,8 @@ def test_the_fast_path_is_the_custom_factor_graph(bundled):
 
 @pytest.mark.xfail(strict=True, reason="issue 16 is open: the clipped problem is not convex in which steps stick "
                                        "and different starts find different local optima (measured here: the EKF's "
-                                       "and the fixed-lag starts within 0.006°, the perturbed ones up to 0.07° apart "
-                                       "on Rotate-To-Stop and 1.9° on Angle-Goal, at a 2.7 % higher cost)")
+                                       "and the fixed-lag starts within 0.009°, the perturbed ones up to 0.53° apart "
+                                       "on Rotate-To-Stop; on Angle-Goal every start 0.8–1.2°, at costs 1–7 % higher)")
 @pytest.mark.parametrize("protocol", [Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL])
 def test_every_start_reaches_the_same_optimum(bundled, protocol):
     """The network's trajectory, the EKF's, the fixed-lag smoother's and two perturbed starts: the
