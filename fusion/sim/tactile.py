@@ -253,7 +253,8 @@ class TactileStream:
         total = fz.sum(axis=1, keepdims=True)
         w = np.divide(fz, total, out=np.zeros_like(fz), where=total > 0)
         r = PILLAR_R_MM
-        elastic = w * r / np.maximum((w * r**2).sum(axis=1, keepdims=True), 1e-12)
+        stiffness = (w * r**2).sum(axis=1)  # of the elastic field ∝ w·r: its torque per unit of it
+        elastic = w * r / np.maximum(stiffness, 1e-12)[:, None]
         saturated = w / np.maximum((w * r).sum(axis=1, keepdims=True), 1e-12)
         weight = (1.0 - blend[:, None]) * elastic + blend[:, None] * saturated  # (n, 9), 1/mm
         chatter, self._chatter_state[s] = lfilter(*self._chatter_filter, self._chatter_rng[s].standard_normal((n, N_PILLARS)),
@@ -263,8 +264,7 @@ class TactileStream:
         magnitude = torsion[:, None] * weight * (1.0 + chatter)
         residue = self._residue(s, magnitude, rec.slipping)
         if not cfg.residue_carries_torque:  # less the elastic field (∝ w·r) that carries its torque
-            stiff = (w * r**2).sum(axis=1)
-            share_of_torque = np.divide(residue @ r, stiff, out=np.zeros(n), where=stiff > 0)
+            share_of_torque = np.divide(residue @ r, stiffness, out=np.zeros(n), where=stiffness > 0)
             residue -= share_of_torque[:, None] * w * r
         magnitude += residue
         tangential = magnitude[:, :, None] * _TANGENT[None, :, :]  # (n, 9, 2), sensor-0 frame
