@@ -6,16 +6,22 @@ State x = [α, ω] (rad, rad/s), optionally augmented with the object's unknown 
 Inputs u = [N, φ0]: the measured grip force (the tactile gfZ of both pads, averaged, N) and the
 initial tilt of the long axis below horizontal, known from the arm (rad).
 
-    α̇ = ω,   ω̇ = κ·cos(φ0 + α) − N·(β + γ·(1 − exp(−ω/ω_c))) − c·ω
+    α̇ = ω,   ω̇ = κ·cos(φ0 + α) − d·N·(β + γ·(1 − exp(−d·ω/ω_c))) − c·ω
     (κ, β constant: random walks when augmented)
 
-Friction is a deceleration proportional to the grip force: a constant part β·N, which with
-ω ≥ 0 enforced by the estimator (the object only falls) holds the object still while
-κ·cos φ < β·N (stiction) and brakes it while sliding, and a part that strengthens with the
-sliding speed and saturates (γ, ω_c), as pad rubber does. Not the true stick-slip law, but the
-few constants a least-squares fit can find. One sample is integrated by casadi's fixed-step RK4 (``simpleRK``);
-then ω is clipped at zero and α kept from decreasing, since friction can stop the object but not
-lift it back (``falls_only``; off only for the linear reference model in tests).
+Friction is a deceleration proportional to the grip force against the direction of motion d
+(the sign of ω; at rest, the side gravity pulls to): a constant part β·N, which holds the object
+still while |κ·cos φ| < β·N (stiction) and brakes it while sliding, and a part that strengthens
+with the sliding speed and saturates (γ, ω_c), as pad rubber does. Not the true stick-slip law,
+but the few constants a least-squares fit can find. One sample is integrated by casadi's
+fixed-step RK4 (``simpleRK``) with d held at its value at the sample's start; then ω is kept from
+crossing zero and α from turning back against d, since friction can stop the object but not push
+it back (``friction_stops``; off only for the linear reference model in tests).
+
+``swings``: d follows the motion, so an object that falls past the vertical (cos φ < 0) slows,
+stops, and swings back when gravity beats static friction: fast Rotate-To-Stop falls do, by up to
+94° (56 of the 299 held-out trials of the bundled data set). Without it d = +1: the object only
+falls (ω ≥ 0), the model of checkpoints fitted before it. :func:`identify` fits the swinging model.
 The constants come from :func:`identify` on labelled training trials, not from code.
 """
 
@@ -75,35 +81,60 @@ class PriorParams:
     gamma: float = 0.0  # speed-strengthening friction, rad/s² per newton at saturation
     omega_c: float = 1.0  # its saturation speed, rad/s
     noise_scale: float = 1.0  # variance multiplier on the one-step residuals: model error over many steps
-    falls_only: bool = True  # friction stops the object but never reverses it: ω ≥ 0, α non-decreasing
+    friction_stops: bool = True  # friction stops the object but never pushes it back (the step's clip)
+    swings: bool = False  # friction opposes the motion either way: past the vertical the object can swing back
 
     def to_json_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_json_dict(cls, d: dict[str, Any]) -> PriorParams:
+        d = dict(d)
+        if "falls_only" in d:  # checkpoints fitted before ``swings``: the clip's old name
+            d["friction_stops"] = d.pop("falls_only")
         return cls(**d)
 
 
-def _strengthening(omega, omega_c: float):
-    """The speed-strengthening friction's shape 1 − exp(−ω/ω_c), zero at rest (numpy or casadi)."""
-    lib = ca if isinstance(omega, (ca.SX, ca.MX)) else np
-    return 1.0 - lib.exp(-lib.fmax(omega, 0.0) / omega_c)
+def _strengthening(speed, omega_c: float):
+    """The speed-strengthening friction's shape 1 − exp(−v/ω_c) at the speed v along the motion,
+    zero at rest (numpy or casadi)."""
+    lib = ca if isinstance(speed, (ca.SX, ca.MX)) else np
+    return 1.0 - lib.exp(-lib.fmax(speed, 0.0) / omega_c)
+
+
+def _direction(x, u, kappa, swings: bool):
+    """The direction friction acts against at state x, input u (casadi or numpy, state on the last
+    axis): +1 falling, −1 swinging back, at rest the side gravity pulls to; always +1 unless ``swings``."""
+    if isinstance(x, (ca.SX, ca.MX)):
+        if not swings:
+            return 1.0
+        return ca.if_else(x[1] > 0, 1.0, ca.if_else(x[1] < 0, -1.0, ca.sign(kappa * ca.cos(u[1] + x[0]))))
+    x, u = np.asarray(x), np.asarray(u)
+    if not swings:
+        return np.ones(x.shape[:-1])
+    gravity = np.sign(kappa * np.cos(u[..., 1] + x[..., 0]))
+    return np.where(x[..., 1] > 0, 1.0, np.where(x[..., 1] < 0, -1.0, gravity))
 
 
 @lru_cache(maxsize=8)
 def _functions(augmented: bool, kappa: float, beta: float, damping: float, gamma: float,
-               omega_c: float, falls_only: bool) -> tuple[ca.Function, ca.Function, ca.Function]:
+               omega_c: float, friction_stops: bool, swings: bool) -> tuple[ca.Function, ca.Function, ca.Function]:
     n = 4 if augmented else 2
     x, u = ca.SX.sym("x", n), ca.SX.sym("u", 2)
+    d = ca.SX.sym("d")  # the direction friction acts against, fixed over a sample
     k, b = (x[2], x[3]) if augmented else (kappa, beta)
-    accel = k * ca.cos(u[1] + x[0]) - u[0] * (b + gamma * _strengthening(x[1], omega_c)) - damping * x[1]
-    ode = ca.Function("pivot_ode", [x, u], [ca.vertcat(x[1], accel, *([0, 0] if augmented else []))])
+    accel_along = (k * ca.cos(u[1] + x[0]) - d * u[0] * (b + gamma * _strengthening(d * x[1], omega_c))
+                   - damping * x[1])
+    ode = ca.Function("pivot_ode", [x, ca.vertcat(u, d)],
+                      [ca.vertcat(x[1], accel_along, *([0, 0] if augmented else []))])
+    accel = ca.substitute(accel_along, d, _direction(x, u, k, swings))
     # casadi's fixed-step RK4 as one SX expression: mapped over a trial it is a few µs a step
     xs, us = ca.SX.sym("x", n), ca.SX.sym("u", 2)
-    x_next = ca.simpleRK(ode, RK_STEPS, 4)(xs, us, DT_S)
-    if falls_only:  # within a sample at rest, RK4 would let friction pull the object back
-        x_next = ca.vertcat(ca.fmax(x_next[0], xs[0]), ca.fmax(x_next[1], 0.0), x_next[2:])
+    ds = _direction(xs, us, xs[2] if augmented else kappa, swings)
+    x_next = ca.simpleRK(ode, RK_STEPS, 4)(xs, ca.vertcat(us, ds), DT_S)
+    if friction_stops:  # within a sample that comes to rest, RK4 would let friction push the object back
+        x_next = ca.vertcat(xs[0] + ds * ca.fmax(ds * (x_next[0] - xs[0]), 0.0), ds * ca.fmax(ds * x_next[1], 0.0),
+                            x_next[2:])
     step = ca.Function("pivot_step", [xs, us], [x_next], ["x", "u"], ["x_next"])
     jac = ca.Function("pivot_step_jac", [xs, us], [x_next, ca.jacobian(x_next, xs)], ["x", "u"], ["x_next", "F"])
     accel_jac = ca.Function("pivot_accel_jac", [x, u], [accel, ca.jacobian(accel, x)], ["x", "u"], ["accel", "H"])
@@ -181,7 +212,7 @@ class PivotModel:
         self.augmented = augmented
         self.n = 4 if augmented else 2
         self._step, self._jac, self._accel = _functions(augmented, params.kappa, params.beta, params.damping, params.gamma,
-                                           params.omega_c, params.falls_only)
+                                                        params.omega_c, params.friction_stops, params.swings)
         for key, function in (("step", self._step), ("step_jacobian", self._jac), ("acceleration_jacobian", self._accel)):
             self._call(key, lambda f=function: f)  # built now, not in the first frame that steps
 
@@ -205,6 +236,12 @@ class PivotModel:
         if self.augmented:
             p += [self.params.kappa_std**2, self.params.beta_std**2]
         return np.diag(p)
+
+    def direction(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The direction friction acts against (...,: ±1) at states x (..., n) and inputs u (..., 2):
+        the sign of ω, at rest the side gravity pulls to; +1 unless the prior ``swings``."""
+        x = np.asarray(x, dtype=float)
+        return _direction(x, u, x[..., 2] if self.augmented else self.params.kappa, self.params.swings)
 
     def process_noise(self) -> np.ndarray:
         """Q per sample."""
@@ -258,7 +295,7 @@ class PivotModel:
     def simulate(self, x0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """States (T, n) after each of T steps driven by ``inputs`` (T, 2), in one casadi call.
 
-        Only the prior's own ω ≥ 0 applies (no measurement, no other constraint): what the
+        Only the prior's own clip applies (no measurement, no other constraint): what the
         controller's forward prediction uses.
         """
         inputs = np.asarray(inputs, dtype=float)
@@ -305,8 +342,9 @@ OMEGA_C_GRID_RAD_S = (0.5, 1.0, 2.0, 4.0, 8.0)  # candidate saturation speeds of
 def identify(records: Sequence[PivotRecord]) -> PriorParams:
     """Fit the prior's constants to labelled trials by least squares.
 
-    Per trial, while the object slides, (ω_{k+1} − ω_k)/dt ≈ κ·cos(φ0 + α) − N·(β + γ·s(ω)) − c·ω
-    at the step's midpoint (s the strengthening shape) gives κ, β, γ, c; the prior takes their
+    Per trial, while the object slides one way, (ω_{k+1} − ω_k)/dt ≈ κ·cos(φ0 + α) − d·N·(β + γ·s(d·ω)) − c·ω
+    at the step's midpoint (d the direction, s the strengthening shape) gives κ, β, γ, c; the prior
+    (which ``swings``: friction opposes the motion both ways) takes their
     medians and the gains' spread. ω_c is the candidate of ``OMEGA_C_GRID_RAD_S`` whose median
     model predicts the labels' next step best. Process noise: the spread of that model's
     one-step residuals against the labels; the gains' random walk: their spread over a typical
@@ -324,15 +362,17 @@ def _fit_for(records: Sequence[PivotRecord], omega_c: float) -> tuple[PriorParam
     """The median per-trial fit for one saturation speed, and its one-step residuals (T, 2)."""
     fits = []
     for rec in records:
-        # Forward differences against midpoint values, while the object slides (ω > 0 at both ends).
+        # Forward differences against midpoint values, while the object slides one way (|ω| above
+        # MOVING_RAD_S at both ends, the same sign).
         w, a = rec.omega_rad_s, rec.alpha_rad
-        moving = (w[:-1] > MOVING_RAD_S) & (w[1:] > MOVING_RAD_S)
+        moving = (np.abs(w[:-1]) > MOVING_RAD_S) & (np.abs(w[1:]) > MOVING_RAD_S) & (w[:-1] * w[1:] > 0)
         if moving.sum() < 10:
             continue
         accel = np.diff(w)[moving] / DT_S
         a_mid, w_mid = (0.5 * (v[:-1] + v[1:])[moving] for v in (a, w))
-        n = rec.normal_n[:-1][moving]
-        design = np.stack([np.cos(rec.phi0_rad + a_mid), -n, -n * _strengthening(w_mid, omega_c), -w_mid], axis=1)
+        along = np.sign(w_mid) * rec.normal_n[:-1][moving]
+        design = np.stack([np.cos(rec.phi0_rad + a_mid), -along, -along * _strengthening(np.abs(w_mid), omega_c),
+                           -w_mid], axis=1)
         fits.append(np.linalg.lstsq(design, accel, rcond=None)[0])
     if len(fits) < 3:
         raise ValueError(f"identification needs at least 3 trials in which the object moves, got {len(fits)}")
@@ -341,7 +381,7 @@ def _fit_for(records: Sequence[PivotRecord], omega_c: float) -> tuple[PriorParam
     draft = PriorParams(kappa=float(kappa), beta=float(beta), damping=float(max(damping, 0.0)),
                         kappa_std=float(fits[:, 0].std()), beta_std=float(fits[:, 1].std()),
                         sigma_alpha=0.0, sigma_omega=0.0, sigma_kappa_step=0.0, sigma_beta_step=0.0,
-                        n_trials=len(fits), gamma=float(max(gamma, 0.0)), omega_c=omega_c)
+                        n_trials=len(fits), gamma=float(max(gamma, 0.0)), omega_c=omega_c, swings=True)
     model = PivotModel(draft)
     residuals = []
     for rec in records:

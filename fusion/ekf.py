@@ -9,10 +9,10 @@ noise (only the zero-velocity update's), and no covariance matching by the prior
 disagreement then is the source's); the pads' torque ratio, gated on its own NIS and linearised
 on the ratio's branch (:meth:`~fusion.state_space.StateSpace.torque_linearisation_angle`: past a fold of
 cos(φ0 + α) where only that side explains it) and iterated where one step overshoots what its
-linearisation can say (an iterated EKF update); then the soft constraints (ω ≥ 0, α in [0, π],
-the torque offset within 3σ) where violated, which move the mean and leave the covariance (applied
-together where, applied in turn, they undo each other). The estimate's α variance is at most
-(π/2)², the most an angle in [0, π] can have, whatever the filter's own P. The
+linearisation can say (an iterated EKF update); then the soft constraints (ω ≥ 0 where the prior only
+falls, α in [0, π], the torque offset within 3σ) where violated, which move the mean and leave the
+covariance (applied together where, applied in turn, they undo each other). The estimate's α
+variance is at most (π/2)², the most an angle in [0, π] can have, whatever the filter's own P. The
 network's errors are strongly correlated in time; two treatments, both measured on training trials
 rather than guessed:
 
@@ -360,15 +360,15 @@ class PivotEkf:
             self._apply(rows.h[rows.active], rows.residual[rows.active], np.diag(rows.variance[rows.active]))
 
     def _constrain(self) -> None:
-        """The soft constraints, ω ≥ 0 first, each checked at the state the one before left. They
-        move the mean, not the covariance: a bound the prior or a measurement pushed the state past
-        says where the object cannot be, not how sure the filter is of where it is (a bound taken as
-        a measurement of σ 0.006° left the filter certain, and gating every measurement after).
-        A later bound can move the state back past an earlier one through their correlation (out of
-        range, the α bound moved b_τ past its bound, whose row moved α back to −1351°); then the
-        bounds still broken by more than ``CONSTRAINT_SLACK_SIGMAS`` of their σ are applied together
-        with those already applied, which hold where they are, until none is (at most one round
-        per bound)."""
+        """The soft constraints (ω ≥ 0 first, where the prior does not swing), each checked at the
+        state the one before left. They move the mean, not the covariance: a bound the prior or a
+        measurement pushed the state past says where the object cannot be, not how sure the filter
+        is of where it is (a bound taken as a measurement of σ 0.006° left the filter certain, and
+        gating every measurement after). A later bound can move the state back past an earlier one
+        through their correlation (out of range, the α bound moved b_τ past its bound, whose row
+        moved α back to −1351°); then the bounds still broken by more than
+        ``CONSTRAINT_SLACK_SIGMAS`` of their σ are applied together with those already applied,
+        which hold where they are, until none is (at most one round per bound)."""
         if not self.space.violated(self._x()).any():
             return
         rows = self.space.constraints(self._x())

@@ -5,7 +5,7 @@ allows online), on gtsam's linear elimination.
 Each iteration: the trial's residuals and Jacobians in one vectorised pass
 (:class:`fusion.trial_problem.TrialProblem`), one ``JacobianFactor`` per step, gtsam's sequential
 QR for the step (:mod:`fusion.linear_solve`). The linearisation's discrete choices (gates,
-violated constraints, the falls-only clip's branch) are made for a few Gauss-Newton iterations,
+violated constraints, the prior's clip's branch) are made for a few Gauss-Newton iterations,
 the first ungated, then held while Gauss-Newton with a line search solves the smooth problem they define
 (:func:`_gauss_newton`). The clipped problem is not convex in which steps stick: from different
 starts the held choices can differ and so can the optimum (measured on 60 of the bundled model's

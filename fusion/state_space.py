@@ -7,13 +7,13 @@ State x = [α, ω(, κ, β)] (the prior's, :mod:`fusion.dynamics`), then two net
 [b_α, b_ω] with ``Correlation.BIAS``, then the torque ratio's offset b_τ when the torque is used.
 All in SI (rad, rad/s, ratio units).
 
-* Transition: the prior's step for its states (ω clipped at 0: the object only falls), each error
+* Transition: the prior's step for its states (clipped where friction stops the object), each error
   state decaying by its ρ. Its Jacobian is the *unclipped* step's: at rest the clip's derivative is
-  zero, which would cut ω and the gains off from every measurement; ω ≥ 0 is a soft constraint.
+  zero, which would cut ω and the gains off from every measurement (soft constraints instead).
 * Measurements (rows z = h·x + v, linearised at a state), all functions of arrays (..., dim):
   the network's α̂, ω̂ (R from its σ̂: :func:`StateSpace.network_variance`), ω = 0 while the grip
   holds, the pads' torque ratio (R grows with the state's own speed), and the soft constraints
-  ω ≥ 0, α ∈ [0, π] and |b_τ| ≤ 3σ as pseudo-measurements where violated.
+  ω ≥ 0 (a prior that only falls), α ∈ [0, π] and |b_τ| ≤ 3σ as pseudo-measurements where violated.
 * Disagreement: how far each source of α (the network, the torque ratio) is from a state against
   how far it should be (:meth:`StateSpace.disagreement`); both fusions add what a window of it
   shows beyond the variances to their estimate's α variance (:class:`DisagreementFloor`).
@@ -160,7 +160,7 @@ class StateSpace:
 
     def __init__(self, model: PivotModel, config: EkfConfig, *, phi0_rad: float) -> None:
         self.model, self.config, self.phi0 = model, config, phi0_rad
-        self.unclipped = PivotModel(dataclasses.replace(model.params, falls_only=False), augmented=model.augmented)
+        self.unclipped = PivotModel(dataclasses.replace(model.params, friction_stops=False), augmented=model.augmented)
         self.bias = config.correlation is Correlation.BIAS
         rho = list(config.bias_rho) if self.bias else []
         self.offset = None if config.torque is None else model.n + len(rho)  # index of b_τ
@@ -221,11 +221,12 @@ class StateSpace:
         """(x_{k+1}, F) from x (dim,) and u = [N, φ0]: the clipped mean, the unclipped Jacobian, in
         one casadi call (the unclipped step and its Jacobian; the clip in numpy, as the prior's).
         ``held`` (the grip holds the object): friction's branch of the clip, mean and Jacobian — the
-        object stays, and says nothing of the gains that an unclipped ω < 0 would."""
+        object stays, and says nothing of the gains that an unclipped reversal would."""
         n = self.model.n
         free, f_free = self.unclipped.step_jacobian(x[:n], u)
-        if self.model.params.falls_only:
-            free[0], free[1] = max(free[0], x[0]), max(free[1], 0.0)
+        if self.model.params.friction_stops:
+            d = float(self.model.direction(x[:n], u))  # the clip keeps ω from crossing zero, α from turning back
+            free[0], free[1] = x[0] + d * max(d * (free[0] - x[0]), 0.0), d * max(d * free[1], 0.0)
             if held:
                 free[0], free[1] = x[0], 0.0
                 f_free = f_free.copy()
@@ -242,17 +243,19 @@ class StateSpace:
 
     def transition_each(self, x: np.ndarray, u: np.ndarray, stuck: np.ndarray | None = None,
                         held: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The falls-only step from each of T states (T, dim) with its input (T, 2), and its exact
+        """The prior's clipped step from each of T states (T, dim) with its input (T, 2), and its exact
         Jacobian on a branch of the clip: ``stuck`` (T, 2) says where the clip holds α (column 0:
-        α_{k+1} = α_k) and ω (column 1: ω_{k+1} = 0); None: where it does at x, and on every step
+        α_{k+1} = α_k) and ω (column 1: ω_{k+1} = 0); None: where it does at x (the unclipped step
+        turns α back against the direction of motion, or ω through zero), and on every step
         ``held`` (T,) marks (the grip holds the object: friction's branch, whatever x says). Returns
         (x_{k+1}, F, stuck). One casadi call (the unclipped step and its Jacobian); the branch in numpy."""
         n = self.model.n
         free, f_free = self.unclipped.step_jacobian_each(x[:, :n], u)
         if stuck is None:
-            stuck = np.stack([free[:, 0] < x[:, 0], free[:, 1] < 0.0], axis=1) & self.model.params.falls_only
+            d = self.model.direction(x[:, :n], u)
+            stuck = np.stack([d * (free[:, 0] - x[:, 0]) < 0.0, d * free[:, 1] < 0.0], axis=1) & self.model.params.friction_stops
             if held is not None:
-                stuck |= np.asarray(held, bool)[:, None] & self.model.params.falls_only
+                stuck |= np.asarray(held, bool)[:, None] & self.model.params.friction_stops
         x_next = np.concatenate([free, self.rho * x[:, n:]], axis=1)
         f = np.zeros((len(x), self.dim, self.dim))
         f[:, :n, :n] = f_free
@@ -374,9 +377,9 @@ class StateSpace:
         return np.stack(gap2, axis=-1), np.stack(variance, axis=-1)
 
     def constraints(self, x: np.ndarray) -> Rows:
-        """The soft constraints ω ≥ 0 (row 0: ω = 0), α ∈ [0, π] (row 1: α at its nearer bound) and,
-        with the torque, |b_τ| ≤ ``OFFSET_BOUND_SIGMAS``·σ (row 2: b_τ at its nearer bound), active
-        where violated."""
+        """The soft constraints ω ≥ 0 (row 0: ω = 0; a prior that does not swing), α ∈ [0, π] (row 1: α
+        at its nearer bound) and, with the torque, |b_τ| ≤ ``OFFSET_BOUND_SIGMAS``·σ (row 2: b_τ at its
+        nearer bound), active where violated."""
         alpha, omega = x[..., 0], x[..., 1]
         h = np.zeros((*alpha.shape, 3, self.dim))
         h[..., 0, 1] = h[..., 1, 0] = 1.0
@@ -393,4 +396,5 @@ class StateSpace:
         """Which of :meth:`constraints`' rows are active at x (..., dim): (..., 3) bool."""
         alpha, omega = x[..., 0], x[..., 1]
         offset = np.zeros_like(alpha) if self.offset is None else x[..., self.offset]
-        return np.stack([omega < 0.0, (alpha < 0.0) | (alpha > math.pi), np.abs(offset) > self.offset_limit], axis=-1)
+        return np.stack([(omega < 0.0) & (not self.model.params.swings), (alpha < 0.0) | (alpha > math.pi),
+                         np.abs(offset) > self.offset_limit], axis=-1)

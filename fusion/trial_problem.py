@@ -5,7 +5,7 @@ numpy for the clip's branches and the rows), whitened, ready for gtsam's linear 
 (:mod:`fusion.linear_solve`).
 
 The cost is Σ‖x_{k+1} − f(x_k)‖²_Q + Σ‖z − h(x)‖²_R over the trial, plus the prior at the start.
-Per step there is one block of rows: the dynamics from the step before (the prior's falls-only
+Per step there is one block of rows: the dynamics from the step before (the prior's clipped
 step, as in the EKF, with the exact Jacobian of the clip's branch it takes) and that frame's
 measurement rows (the network, ω = 0 while the grip holds, the torque ratio with R at the
 state's own speed, the soft constraints where violated). With ``gate`` a measurement whose
@@ -35,7 +35,7 @@ from fusion.torque import measured_ratios
 class ActiveSet:
     """The choices a linearisation makes at a trajectory, which the smoother holds fixed while it
     iterates: which measurement rows apply (L, 7: the gates, the violated constraints), their
-    variances (L, 7: the torque's R at the state's speed), and the falls-only clip's branch per
+    variances (L, 7: the torque's R at the state's speed), and the prior's clip's branch per
     step (L, 2: holding α, ω; see :meth:`fusion.state_space.StateSpace.transition_each`)."""
 
     active: np.ndarray
@@ -115,11 +115,12 @@ class TrialProblem:
         return self.dim + self.measurement_rows(self.initial_guess()[:1], 0, gate=False).h.shape[1]
 
     def initial_guess(self) -> np.ndarray:
-        """(T, dim): the network's α̂ (in [0, π]) and ω̂ (≥ 0), carried over frames without one; the
+        """(T, dim): the network's α̂ (in [0, π]) and ω̂ (≥ 0 where the prior only falls), carried over frames without one; the
         prior's gains; the error states and the offset zero."""
         x = np.tile(self.space.initial_mean(), (self.steps, 1))
         z = np.nan_to_num(_last_known(self.z), nan=0.0)
-        x[:, 0], x[:, 1] = np.clip(z[:, 0], 0.0, math.pi), np.maximum(z[:, 1], 0.0)
+        x[:, 0] = np.clip(z[:, 0], 0.0, math.pi)
+        x[:, 1] = z[:, 1] if self.space.model.params.swings else np.maximum(z[:, 1], 0.0)
         return x
 
     def prior_rows(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

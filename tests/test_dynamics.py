@@ -18,11 +18,13 @@ PARAMS = PriorParams(kappa=60.0, beta=4.0, damping=1.5, kappa_std=10.0, beta_std
 
 
 @pytest.mark.parametrize("augmented", [False, True])
-def test_jacobian_matches_central_differences(augmented):
-    model = PivotModel(PARAMS, augmented=augmented)
+@pytest.mark.parametrize("swings", [False, True])
+def test_jacobian_matches_central_differences(augmented, swings):
+    model = PivotModel(dataclasses.replace(PARAMS, swings=swings), augmented=augmented)
     rng = np.random.default_rng(0)
     for _ in range(5):
-        x = model.initial_state() + np.r_[rng.uniform(0, 1.5), rng.uniform(0, 5), [0.0] * (model.n - 2)]
+        speed = rng.uniform(-5, -0.2) if swings and rng.random() < 0.5 else rng.uniform(0, 5)
+        x = model.initial_state() + np.r_[rng.uniform(0, 1.5), speed, [0.0] * (model.n - 2)]
         if augmented:
             x[2:] += rng.normal(0, [5, 0.5])
         u = np.array([rng.uniform(0, 8), rng.uniform(-0.6, 0.6)])
@@ -33,11 +35,12 @@ def test_jacobian_matches_central_differences(augmented):
         np.testing.assert_allclose(f, numeric, rtol=1e-6, atol=1e-7)
 
 
-@pytest.mark.parametrize("falls_only", [False, True])
-def test_the_compiled_jacobian_over_many_states_is_the_one_step_jacobian(falls_only):
+@pytest.mark.parametrize("friction_stops", [False, True])
+@pytest.mark.parametrize("swings", [False, True])
+def test_the_compiled_jacobian_over_many_states_is_the_one_step_jacobian(friction_stops, swings):
     """The step's Jacobian mapped over a window (the smoother's linearisation, compiled to machine
     code where a C compiler is found) against casadi's virtual machine, one state at a time."""
-    model = PivotModel(dataclasses.replace(PARAMS, falls_only=falls_only), augmented=True)
+    model = PivotModel(dataclasses.replace(PARAMS, friction_stops=friction_stops, swings=swings), augmented=True)
     rng = np.random.default_rng(4)
     xs = np.column_stack([rng.uniform(-0.2, 1.5, 20), rng.uniform(-1, 5, 20), rng.normal(60, 5, 20), rng.normal(4, 1, 20)])
     us = np.column_stack([rng.uniform(0, 8, 20), rng.uniform(-0.6, 0.6, 20)])
@@ -57,6 +60,30 @@ def test_one_step_matches_an_accurate_ode_solution():
 
     ref = solve_ivp(ode, (0.0, DT_S), x0, rtol=1e-12, atol=1e-12).y[:, -1]
     np.testing.assert_allclose(model.step(x0, u), ref, rtol=0, atol=1e-7)
+
+
+def test_a_swinging_prior_swings_back_past_the_vertical_and_friction_holds_it_either_side():
+    """Friction opposes the motion either way (``swings``): one step of a back swing against an
+    accurate solution of ω̇ = κ·cos φ + N·(β + γ·s(|ω|)) − c·ω; released at rest past the vertical
+    where gravity beats static friction the object swings back, where it does not (either side of
+    the vertical) it stays; the falls-only prior stops past the vertical and stays."""
+    params = dataclasses.replace(PARAMS, gamma=3.0, omega_c=1.5, swings=True)
+    model, falls_only = PivotModel(params), PivotModel(dataclasses.replace(params, swings=False))
+    x0, u = np.array([2.0, -3.0]), np.array([2.5, 0.0])  # φ = 115°, swinging back at 172 °/s
+
+    def ode(_t, x):
+        return [x[1], params.kappa * math.cos(u[1] + x[0]) + u[0] * (params.beta + params.gamma * (1 - math.exp(x[1] / 1.5)))
+                - params.damping * x[1]]
+
+    ref = solve_ivp(ode, (0.0, DT_S), x0, rtol=1e-12, atol=1e-12).y[:, -1]
+    np.testing.assert_allclose(model.step(x0, u), ref, rtol=0, atol=1e-7)
+    beyond = np.array([2.0, 0.0])  # κ·|cos φ| = 25 rad/s²
+    weak, strong = 25.0 / params.beta * np.array([0.5, 1.5])  # grip forces whose static friction is below / above it
+    swing = model.simulate(beyond, np.tile([weak, 0.0], (30, 1)))
+    assert swing[:, 1].min() < -0.5 and swing[-1, 0] < beyond[0] - 0.05
+    for start in (beyond, np.array([math.pi - 2.0, 0.0])):  # the same |cos φ| either side
+        np.testing.assert_allclose(model.simulate(start, np.tile([strong, 0.0], (30, 1))), np.tile(start, (30, 1)))
+    np.testing.assert_allclose(falls_only.simulate(beyond, np.tile([weak, 0.0], (30, 1))), np.tile(beyond, (30, 1)))
 
 
 def test_batch_simulation_equals_stepping():
@@ -96,6 +123,27 @@ def test_identification_recovers_known_constants():
     assert fitted.beta == pytest.approx(truth.beta, rel=0.05)
     assert fitted.damping == pytest.approx(truth.damping, rel=0.2, abs=0.3)
     assert fitted.sigma_omega < 0.05  # the model explains its own trajectories
+
+
+def test_identification_recovers_the_constants_of_falls_that_swing_back():
+    """Falls past the vertical that swing back and forth (the grip loose throughout): friction
+    opposes the motion both ways, and the fit gives back the swinging prior's constants."""
+    truth = PriorParams(kappa=50.0, beta=5.0, damping=2.0, kappa_std=0, beta_std=0, sigma_alpha=0, sigma_omega=0,
+                        sigma_kappa_step=0, sigma_beta_step=0, swings=True)
+    rng = np.random.default_rng(5)
+    records = []
+    for _ in range(6):
+        phi0 = rng.uniform(-0.3, 0.3)
+        force = np.full(240, 0.15 * truth.kappa / truth.beta)
+        states = PivotModel(truth).simulate(np.zeros(2), np.stack([force, np.full(240, phi0)], axis=1))
+        states = np.vstack([np.zeros(2), states[:-1]])
+        assert (states[:, 1] < -0.5).any()  # it swings back
+        records.append(PivotRecord(alpha_rad=states[:, 0], omega_rad_s=states[:, 1], normal_n=force, phi0_rad=phi0))
+    fitted = identify(records)
+    assert fitted.swings
+    assert fitted.kappa == pytest.approx(truth.kappa, rel=0.05)
+    assert fitted.beta == pytest.approx(truth.beta, rel=0.05)
+    assert fitted.sigma_omega < 0.05
 
 
 def test_identification_needs_moving_trials():

@@ -38,7 +38,7 @@ from fusion.state_space import (
 from fusion.torque import TorqueNoise
 
 LINEAR = PriorParams(kappa=0.0, beta=0.0, damping=0.8, kappa_std=0, beta_std=0, sigma_alpha=2e-3, sigma_omega=0.05,
-                     sigma_kappa_step=0, sigma_beta_step=0, falls_only=False)
+                     sigma_kappa_step=0, sigma_beta_step=0, friction_stops=False)
 NO_GATE = EkfConfig(gate_nis=1e12)
 
 
@@ -174,7 +174,7 @@ def test_a_slide_the_prior_says_friction_holds_still_reaches_omega_and_the_gains
     holding = PriorParams(kappa=5.0, beta=10.0, damping=0.5, kappa_std=2.0, beta_std=4.0, sigma_alpha=1e-3,
                           sigma_omega=0.02, sigma_kappa_step=0.01, sigma_beta_step=0.01)
     model = PivotModel(holding, augmented=True)
-    free = PivotModel(dataclasses.replace(holding, falls_only=False), augmented=True)
+    free = PivotModel(dataclasses.replace(holding, friction_stops=False), augmented=True)
     ekf = PivotEkf(model, EkfConfig(), phi0_rad=0.0)
     omega = 0.2  # rad/s, while the prior's own gains say the object is held (κ − β·N < 0)
     for k in range(60):

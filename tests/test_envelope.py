@@ -88,7 +88,7 @@ def test_the_ekf_does_not_measure_the_network_beyond_the_envelope(cut_trial):
     assert np.abs(enveloped.alpha_deg - run_fused(bare, seq, net).alpha_deg).max() > 0.1  # it did change something
     estimator = FusedEstimator(network, params, phi0_rad=seq.phi0_rad)
     steps = [estimator.step(frame, gripper_cmd=cmd) for frame, cmd in zip(seq.frames, seq.gripper_cmd)]
-    np.testing.assert_allclose([s.mean for s in steps], enveloped.mean, rtol=0, atol=1e-6)
+    np.testing.assert_allclose([s.mean for s in steps], enveloped.mean, rtol=1e-7, atol=1e-6)  # the gains ~40 rad/s²
     said = np.array([s.network.alpha_deg for s in steps])
     assert np.isfinite(said).all()
     np.testing.assert_allclose(said, net.alpha_deg, rtol=0, atol=1e-3)

@@ -20,6 +20,7 @@ pytest.importorskip("pymodbus", reason="the HIL path needs the rig extra (pymodb
 
 from fusion.cli.main import main  # noqa: E402
 from fusion.control.close_pipeline import ClosePipeline, default_pipeline_path  # noqa: E402
+from fusion.control.risk_aware import RiskAwareParams  # noqa: E402
 from fusion.control.estimators import EstimatorKind  # noqa: E402
 from fusion.control.loop import PolicyKind  # noqa: E402
 from fusion.data import channels  # noqa: E402
@@ -39,6 +40,7 @@ from fusion.studies.control import ControlSetup, control_specs  # noqa: E402
 EXAMPLE = "examples/rig.toml"
 PATIENT = WatchdogConfig(stale_after_s=10.0, max_late_s=10.0)  # real-time tests: the machine's load is not their subject
 SHIFT_FRAMES = 3  # how far the rig loop's commands may drift from the simulated loop's (frames)
+HOVER_DEG_S = 1.5  # … unless both estimates hover this close to the opening threshold ω_min meanwhile
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +90,9 @@ def test_hil_lands_where_the_simulated_loop_does(setup, specs, estimator, policy
     the frame's time, so an opening can come a frame early, and the next one from there; a shift
     can also let the last one-count opening in before the close or not, and with the close path
     0.7 s longer than an opening's that count acts for 0.7 s on a sliding object, so the rests are
-    compared only when the command sequences agree."""
+    compared only when the command sequences agree. An opening waits for the estimate to fall below
+    ω_min: where both loops' estimates hover within ``HOVER_DEG_S`` of it from one's opening to the
+    other's, that hair decides the frame, and the shift can be longer."""
     make = setup.factory(estimator, policy)
     for spec in specs:
         sim, hil = simulate_closed_loop(spec, make), _manual_hil(spec, make, transport=transport)
@@ -96,7 +100,11 @@ def test_hil_lands_where_the_simulated_loop_does(setup, specs, estimator, policy
         (sim_k, sim_cmd), (hil_k, hil_cmd) = (_commands(o.outcome.trial) for o in (sim, hil))
         assert sim_cmd[-1] == hil_cmd[-1] == MAX_COUNT
         if list(sim_cmd) == list(hil_cmd):
-            assert np.abs(hil_k - sim_k).max() <= SHIFT_FRAMES
+            for a, b in zip(sim_k, hil_k):
+                if abs(a - b) > SHIFT_FRAMES:  # each loop's estimate, from the first opening to its own
+                    for o, own in ((sim, a), (hil, b)):
+                        omega = o.outcome.trial.extra["est_omega_deg_s"][min(a, b) - 1:own]
+                        assert np.abs(omega - RiskAwareParams().omega_min_deg_s).max() < HOVER_DEG_S, (a, b)
             assert abs(hil.rest_deg - sim.rest_deg) < 1.0
         else:  # one opening more or fewer just before the close, the rest of the sequence alike
             short, long_ = sorted((list(sim_cmd), list(hil_cmd)), key=len)

@@ -119,7 +119,8 @@ class RestPredictor:
                                                 force_rate_n_s=sigmas[:, n + 1])
         inputs = np.stack([force, np.full_like(force, self.phi0)], axis=-1)
         starts = sigmas[:, :n]
-        starts[:, 1] = np.maximum(starts[:, 1], 0.0)  # the object only falls
+        if not self.model.params.swings:
+            starts[:, 1] = np.maximum(starts[:, 1], 0.0)  # the prior's object only falls
         rest = self.model.simulate_final(starts, inputs)[:, 0]
         mean = float(self.points.Wm @ rest)
         var = float(self.points.Wc @ (rest - mean) ** 2)
