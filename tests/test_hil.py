@@ -20,9 +20,9 @@ pytest.importorskip("pymodbus", reason="the HIL path needs the rig extra (pymodb
 
 from fusion.cli.main import main  # noqa: E402
 from fusion.control.close_pipeline import ClosePipeline, default_pipeline_path  # noqa: E402
-from fusion.control.risk_aware import RiskAwareParams  # noqa: E402
 from fusion.control.estimators import EstimatorKind  # noqa: E402
 from fusion.control.loop import PolicyKind  # noqa: E402
+from fusion.control.risk_aware import RiskAwareParams  # noqa: E402
 from fusion.data import channels  # noqa: E402
 from fusion.data.gripper_counts import MAX_COUNT, CountsScale  # noqa: E402
 from fusion.fused import FusionParams  # noqa: E402
