@@ -19,10 +19,10 @@ crossing zero and α from turning back against d, since friction can stop the ob
 it back (``friction_stops``; off only for the linear reference model in tests).
 
 ``swings``: d follows the motion, so an object that falls past the vertical (cos φ < 0) slows,
-stops, and swings back when gravity beats static friction: fast Rotate-To-Stop falls do, by up to
-94° (56 of the 299 held-out trials of the bundled data set). Without it d = +1: the object only
-falls (ω ≥ 0), the model of checkpoints fitted before it. :func:`identify` fits the swinging model.
-The constants come from :func:`identify` on labelled training trials, not from code.
+stops, and swings back when gravity beats static friction, as the simulator's fast Rotate-To-Stop
+falls do, by tens of degrees. Without it d = +1: the object only falls (ω ≥ 0), the model of
+checkpoints fitted before it. The constants (and ``swings``) come from :func:`identify` on labelled
+training trials, not from code.
 """
 
 from __future__ import annotations
@@ -118,7 +118,7 @@ def _direction(x, u, kappa, swings: bool):
 
 @lru_cache(maxsize=8)
 def _functions(augmented: bool, kappa: float, beta: float, damping: float, gamma: float,
-               omega_c: float, friction_stops: bool, swings: bool) -> tuple[ca.Function, ca.Function, ca.Function]:
+               omega_c: float, friction_stops: bool, swings: bool) -> tuple[ca.Function, ...]:
     n = 4 if augmented else 2
     x, u = ca.SX.sym("x", n), ca.SX.sym("u", 2)
     d = ca.SX.sym("d")  # the direction friction acts against, fixed over a sample
@@ -129,16 +129,20 @@ def _functions(augmented: bool, kappa: float, beta: float, damping: float, gamma
                       [ca.vertcat(x[1], accel_along, *([0, 0] if augmented else []))])
     accel = ca.substitute(accel_along, d, _direction(x, u, k, swings))
     # casadi's fixed-step RK4 as one SX expression: mapped over a trial it is a few µs a step
-    xs, us = ca.SX.sym("x", n), ca.SX.sym("u", 2)
-    ds = _direction(xs, us, xs[2] if augmented else kappa, swings)
-    x_next = ca.simpleRK(ode, RK_STEPS, 4)(xs, ca.vertcat(us, ds), DT_S)
+    xs, us, ds = ca.SX.sym("x", n), ca.SX.sym("u", 2), ca.SX.sym("d")
+    x_along = ca.simpleRK(ode, RK_STEPS, 4)(xs, ca.vertcat(us, ds), DT_S)
     if friction_stops:  # within a sample that comes to rest, RK4 would let friction push the object back
-        x_next = ca.vertcat(xs[0] + ds * ca.fmax(ds * (x_next[0] - xs[0]), 0.0), ds * ca.fmax(ds * x_next[1], 0.0),
-                            x_next[2:])
+        x_along = ca.vertcat(xs[0] + ds * ca.fmax(ds * (x_along[0] - xs[0]), 0.0), ds * ca.fmax(ds * x_along[1], 0.0),
+                             x_along[2:])
+    f_along = ca.jacobian(x_along, xs)
+    # the step along a given direction (the smoother holds it while it iterates), and along the state's own
+    jac_along = ca.Function("pivot_step_jac_along", [xs, us, ds], [x_along, f_along], ["x", "u", "d"], ["x_next", "F"])
+    own = _direction(xs, us, xs[2] if augmented else kappa, swings)
+    x_next, f = (ca.substitute(e, ds, own) for e in (x_along, f_along))
     step = ca.Function("pivot_step", [xs, us], [x_next], ["x", "u"], ["x_next"])
-    jac = ca.Function("pivot_step_jac", [xs, us], [x_next, ca.jacobian(x_next, xs)], ["x", "u"], ["x_next", "F"])
+    jac = ca.Function("pivot_step_jac", [xs, us], [x_next, f], ["x", "u"], ["x_next", "F"])
     accel_jac = ca.Function("pivot_accel_jac", [x, u], [accel, ca.jacobian(accel, x)], ["x", "u"], ["accel", "H"])
-    return step, jac, accel_jac
+    return step, jac, accel_jac, jac_along
 
 
 _COMPILED: dict[tuple, ca.Function] = {}  # this process's compiled functions, by what they were built from
@@ -211,8 +215,8 @@ class PivotModel:
         self.params = params
         self.augmented = augmented
         self.n = 4 if augmented else 2
-        self._step, self._jac, self._accel = _functions(augmented, params.kappa, params.beta, params.damping, params.gamma,
-                                                        params.omega_c, params.friction_stops, params.swings)
+        self._step, self._jac, self._accel, self._jac_along = _functions(augmented, *(getattr(params, f) for f in (
+            "kappa", "beta", "damping", "gamma", "omega_c", "friction_stops", "swings")))
         for key, function in (("step", self._step), ("step_jacobian", self._jac), ("acceleration_jacobian", self._accel)):
             self._call(key, lambda f=function: f)  # built now, not in the first frame that steps
 
@@ -240,8 +244,8 @@ class PivotModel:
     def direction(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The direction friction acts against (...,: ±1) at states x (..., n) and inputs u (..., 2):
         the sign of ω, at rest the side gravity pulls to; +1 unless the prior ``swings``."""
-        x = np.asarray(x, dtype=float)
-        return _direction(x, u, x[..., 2] if self.augmented else self.params.kappa, self.params.swings)
+        return _direction(x := np.asarray(x, dtype=float), u, x[..., 2] if self.augmented else self.params.kappa,
+                          self.params.swings)
 
     def process_noise(self) -> np.ndarray:
         """Q per sample."""
@@ -271,13 +275,18 @@ class PivotModel:
         return self._call(("step_each", t), lambda: self._step.map(t))(np.asarray(states, float).T,
                                                                        np.asarray(inputs, float).T)[0].T
 
-    def step_jacobian_each(self, states: np.ndarray, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def step_jacobian_each(self, states: np.ndarray, inputs: np.ndarray,
+                           directions: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(x_{k+1} (T, n), ∂x_{k+1}/∂x_k (T, n, n)) from each of many states (T, n) with its input
-        (T, 2), in one casadi call."""
-        t = len(states)
-        jac = _compiled((self.params, self.augmented, "step_jacobian"), lambda: self._jac)  # the smoother's hot path
-        x_next, f = self._call(("step_jacobian_each", t), lambda: jac.map(t))(np.asarray(states, float).T,
-                                                                              np.asarray(inputs, float).T)
+        (T, 2), in one casadi call; friction against ``directions`` (T,: ±1, what the smoother holds)
+        where given, else against each state's own (:meth:`direction`)."""
+        t, along = len(states), directions is not None
+        function = self._jac_along if along else self._jac
+        jac = _compiled((self.params, self.augmented, "step_jacobian", along), lambda: function)  # the smoother's hot path
+        args = [np.asarray(states, float).T, np.asarray(inputs, float).T]
+        if along:
+            args.append(np.asarray(directions, float)[None, :])
+        x_next, f = self._call(("step_jacobian_each", t, along), lambda: jac.map(t))(*args)
         return x_next.T, f.reshape(self.n, t, self.n).transpose(1, 0, 2)
 
     def simulate_final(self, x0s: np.ndarray, inputs: np.ndarray) -> np.ndarray:

@@ -35,16 +35,19 @@ from fusion.torque import measured_ratios
 class ActiveSet:
     """The choices a linearisation makes at a trajectory, which the smoother holds fixed while it
     iterates: which measurement rows apply (L, 7: the gates, the violated constraints), their
-    variances (L, 7: the torque's R at the state's speed), and the prior's clip's branch per
-    step (L, 2: holding α, ω; see :meth:`fusion.state_space.StateSpace.transition_each`)."""
+    variances (L, 7: the torque's R at the state's speed), and the prior's branch per step: the
+    clip's (L, 2: holding α, ω) and the direction friction acts against (L,: ±1) (see
+    :meth:`fusion.state_space.StateSpace.transition_each`)."""
 
     active: np.ndarray
     variance: np.ndarray
     stuck: np.ndarray
+    direction: np.ndarray
 
     def same_as(self, other: ActiveSet) -> bool:
         """The same rows and branches (the variances aside)."""
-        return bool(np.array_equal(self.active, other.active) and np.array_equal(self.stuck, other.stuck))
+        return bool(np.array_equal(self.active, other.active) and np.array_equal(self.stuck, other.stuck)
+                    and np.array_equal(self.direction, other.direction))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,16 +149,17 @@ class TrialProblem:
     def linearise(self, x: np.ndarray, start: int = 0, *, gate: bool, choices: ActiveSet | None = None,
                   prior: tuple[np.ndarray, np.ndarray] | None = None) -> Blocks:
         """The whitened rows of steps ``start`` … ``start + len(x) − 1`` at states x (L, dim);
-        ``choices`` fixes the rows, their variances and the clip's branches (else chosen at x);
+        ``choices`` fixes the rows, their variances and the prior's branches (else chosen at x);
         ``prior`` (A, b) on the first state counts in the cost."""
         length, dim = x.shape
         a_prev, a_cur, b = (np.zeros((length, dim, dim)), np.zeros((length, dim, dim)), np.zeros((length, dim)))
         stuck = np.zeros((length, 2), bool)  # of the step into each state (none into the first)
+        direction = np.ones(length)
         if length > 1:
             q = self.process_sigma[start + 1:start + length]
-            predicted, f, stuck[1:] = self.space.transition_each(x[:-1], self.inputs[start:start + length - 1],
-                                                                None if choices is None else choices.stuck[1:],
-                                                                self.holding[start + 1:start + length])
+            predicted, f, stuck[1:], direction[1:] = self.space.transition_each(
+                x[:-1], self.inputs[start:start + length - 1], None if choices is None else choices.stuck[1:],
+                self.holding[start + 1:start + length], None if choices is None else choices.direction[1:])
             a_prev[1:] = -f / q[:, :, None]
             a_cur[1:] = np.eye(dim) / q[:, :, None]
             b[1:] = -(x[1:] - predicted) / q
@@ -167,7 +171,7 @@ class TrialProblem:
         return Blocks(start=start, a_prev=np.concatenate([a_prev, np.zeros_like(a_meas)], axis=1),
                       a_cur=np.concatenate([a_cur, a_meas], axis=1),
                       b=np.concatenate([b, rows.residual * weight], axis=1),
-                      choices=ActiveSet(active=rows.active, variance=rows.variance, stuck=stuck),
+                      choices=ActiveSet(active=rows.active, variance=rows.variance, stuck=stuck, direction=direction),
                       prior_cost=0.0 if prior is None else 0.5 * float(np.sum(prior[1] ** 2)))
 
 

@@ -51,6 +51,23 @@ def test_the_compiled_jacobian_over_many_states_is_the_one_step_jacobian(frictio
         np.testing.assert_allclose(f1, one_f, rtol=1e-13, atol=1e-13)
 
 
+def test_the_step_along_a_held_direction_is_the_step_where_it_is_the_states_own():
+    """What the smoother holds while it iterates: friction's direction given, the step (and its
+    Jacobian) is the state's own where the direction is its own, and the other branch where not."""
+    model = PivotModel(dataclasses.replace(PARAMS, swings=True))
+    xs = np.array([[0.5, 2.0], [2.0, -1.5], [1.2, 0.0], [2.5, 0.0]])
+    us = np.tile([3.0, 0.0], (len(xs), 1))
+    own = model.direction(xs, us)
+    np.testing.assert_array_equal(own, [1.0, -1.0, 1.0, -1.0])  # at rest: the side gravity pulls to
+    auto, f_auto = model.step_jacobian_each(xs, us)
+    along, f_along = model.step_jacobian_each(xs, us, own)
+    np.testing.assert_allclose(along, auto, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(f_along, f_auto, rtol=0, atol=1e-15)
+    free = PivotModel(dataclasses.replace(PARAMS, swings=True, friction_stops=False))  # the unclipped step
+    (one,), (other,) = (free.step_jacobian_each(xs[:1], us[:1], d)[0] for d in (own[:1], -own[:1]))
+    assert other[1] - one[1] == pytest.approx(2 * DT_S * PARAMS.beta * us[0, 0], rel=0.05)  # friction pushing it on
+
+
 def test_one_step_matches_an_accurate_ode_solution():
     model = PivotModel(PARAMS)
     x0, u = np.array([0.2, 3.0]), np.array([2.5, 0.3])
