@@ -10,8 +10,8 @@ the first ungated, then held while Gauss-Newton with a line search solves the sm
 (:func:`_gauss_newton`). The clipped problem is not convex in which steps stick: from different
 starts the held choices can differ and so can the optimum (measured on 60 of the bundled model's
 unseen-object trials, started from the EKF's trajectory instead of the network's: α within 0.1° of
-each other on 58 % of them, median 0.06°, up to 10° where the object swings back up, which the
-falls-only model cannot follow, and the two optima's costs differ by up to 60 %). The marginal
+each other on 22 % of them, median 0.35°, up to 21°, and the two optima's costs differ by up to
+165 %). The marginal
 covariances come from the elimination at the solution, and α's has the sources' disagreement with
 the solution added, as the EKF's has (:class:`~fusion.state_space.DisagreementFloor`, frame by frame along the trial).
 

@@ -153,12 +153,12 @@ def bundled():
 @pytest.mark.parametrize("protocol", [
     pytest.param(Protocol.ROTATE_TO_STOP, marks=pytest.mark.xfail(
         strict=True, reason="issue 16 is open: the clipped problem has local optima; on this trial, whose fall passes "
-                            "the vertical, the fixed-lag smoother holds choices that land 2.3 % above the batch's "
-                            "cost (17.04 against 16.66; α up to 0.44° apart, ω 7.4 °/s)")),
+                            "the vertical, the fixed-lag smoother holds choices that land 2.5 % above the batch's "
+                            "cost (16.79 against 16.37; α up to 0.68° apart, ω 12.6 °/s)")),
     pytest.param(Protocol.ANGLE_GOAL, marks=pytest.mark.xfail(
         strict=True, reason="issue 16 is open: the clipped problem has local optima; on this trial the fixed-lag "
-                            "smoother holds choices that land 1.3 % below the batch's cost (53.40 against 54.11; α up "
-                            "to 0.30° apart, ω 3.8 °/s)")),
+                            "smoother holds choices that land 1.5 % below the batch's cost (53.00 against 53.80; α up "
+                            "to 0.59° apart, ω 6.4 °/s), and the batch solve started there finds 52.25")),
 ])
 def test_fixed_lag_with_a_long_lag_is_the_batch_solve_on_a_full_trial(bundled, protocol):
     """The bundled model (torque and all) on a whole simulated trial of an unseen object."""
@@ -197,9 +197,10 @@ def test_the_fast_path_is_the_custom_factor_graph(bundled):
 
 
 @pytest.mark.xfail(strict=True, reason="issue 16 is open: the clipped problem is not convex in which steps stick "
-                                       "and different starts find different local optima (measured here: the EKF's "
-                                       "and the fixed-lag starts within 0.009°, the perturbed ones up to 0.53° apart "
-                                       "on Rotate-To-Stop; on Angle-Goal every start 0.8–1.2°, at costs 1–7 % higher)")
+                                       "and different starts find different local optima (measured here: the EKF's, "
+                                       "the fixed-lag and two perturbed starts 0.5–5.1° from the network start's "
+                                       "optimum on Rotate-To-Stop, at costs −5 to +8 %; on Angle-Goal 0.4–1.2°, at "
+                                       "costs 2–18 % lower)")
 @pytest.mark.parametrize("protocol", [Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL])
 def test_every_start_reaches_the_same_optimum(bundled, protocol):
     """The network's trajectory, the EKF's, the fixed-lag smoother's and two perturbed starts: the
