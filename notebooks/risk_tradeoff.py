@@ -76,7 +76,7 @@ base = ControlSetup(network=model, params=params, mlp=None, pipeline=pipeline)
 paper = score(run_pair(base, specs, estimator=EstimatorKind.FUSED, policy=PolicyKind.PAPER), estimator="fused",
               policy="paper")[0]
 results = {name: risk_sweep(ControlSetup(network=model, params=params, mlp=None, pipeline=pipeline, forecasts=f),
-                            specs, risks=RISKS)
+                            specs, risks=RISKS)[0]
            for name, f in forecasts.items()}
 print(f"paper rule: TE {paper['te_deg_mean']:.2f}°, FR {paper['fr']:.1%}, overshoot {paper['overshoot']:.1%}")
 for name, rows in results.items():

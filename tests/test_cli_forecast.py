@@ -35,6 +35,13 @@ def test_calibrate_forecast_then_bench_risk_with_it(tmp_path, capsys):
     assert all(0 <= r["overshoot"] <= 1 and r["n_trials"] == 9 for r in result["rows"])
     for r in result["rows"]:  # how far luck alone moves a calibrated controller's rate on this many closes
         assert r["calibrated_chance_within"] == chance_within(round(9 * (1 - r["fr"])), r["overshoot_risk"])
+        # every trial's record, its risk beside it: the row's rates come back from them
+        trials = [t for t in result["trials"] if t["overshoot_risk"] == r["overshoot_risk"]]
+        kept = [t for t in trials if not t["failed"]]
+        assert len(trials) == 9 and all(t["pair"] == "fused/risk-aware" for t in trials)
+        assert sum(t["failed"] for t in trials) / 9 == pytest.approx(r["fr"])
+        assert sum(t["overshot"] for t in kept) / len(kept) == pytest.approx(r["overshoot"])
+        assert np.mean([t["te_deg"] for t in kept]) == pytest.approx(r["te_deg_mean"])
     assert "would overshoot within ±5 points of every risk on" in header
     assert (tmp_path / "risk.png").stat().st_size > 0
 

@@ -142,8 +142,8 @@ def cmd_bench_risk(args: argparse.Namespace) -> int:
     print(f"fused / risk-aware, {forecast} rest forecast, {len(specs)} trials per risk on "
           f"{_scored_objects(args, names)}")
     start = time.perf_counter()
-    rows = risk_sweep(setup, specs, risks=risks, backend=backend(args),
-                      progress=lambda s, desc, n: bars(s, desc, enabled=not args.no_progress, total=n))
+    rows, trials = risk_sweep(setup, specs, risks=risks, backend=backend(args),
+                              progress=lambda s, desc, n: bars(s, desc, enabled=not args.no_progress, total=n))
     for r in rows:
         r["overshoot_minus_risk"] = r["overshoot"] - r["overshoot_risk"]
         # the overshoot rate is over the trials that did not fail; a calibrated controller's lands this close by luck
@@ -157,7 +157,7 @@ def cmd_bench_risk(args: argparse.Namespace) -> int:
     print(f"{time.perf_counter() - start:.0f} s")
     if args.json:
         write_results(args.json, "bench_risk", {"model": str(path), "objects": names, "forecast": forecast,
-                                                "repeats": args.repeats, "seed": args.seed}, rows)
+                                                "repeats": args.repeats, "seed": args.seed}, rows, trials)
     if args.plot:
         from fusion.studies.plotting import plot_risk_tradeoff
 

@@ -34,6 +34,7 @@ from fusion.studies.control import (
     forecast_pairs,
     run_risk_aware,
     score,
+    trial_records,
 )
 from fusion.studies.parallel import Backend
 
@@ -73,16 +74,19 @@ def calibrate_forecasts(setup: ControlSetup, objects: Sequence[ObjectSpec], *, e
 
 def risk_sweep(setup: ControlSetup, specs: Sequence[TrialSpec], *, risks: Sequence[float],
                estimator: EstimatorKind = EstimatorKind.FUSED, backend: Backend = Backend(),
-               progress: Callable[[Iterable, str, int], Iterable] = lambda s, _d, _n: s) -> list[dict[str, Any]]:
+               progress: Callable[[Iterable, str, int], Iterable] = lambda s, _d, _n: s,
+               ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """The risk-aware controller at each overshoot risk on the same trials: one scored ``all`` row
-    per risk (``overshoot_risk`` added), the realised overshoot rate beside the one asked for."""
-    rows = []
+    per risk (``overshoot_risk`` added), the realised overshoot rate beside the one asked for; and
+    every trial's record (:func:`~fusion.studies.control.trial_records`, with its ``overshoot_risk``)."""
+    rows, trials, pair = [], [], f"{estimator.value}/{PolicyKind.RISK_AWARE.value}"
     for risk in risks:
         runs = run_risk_aware(setup, specs, estimator=estimator, backend=backend, overshoot_risk=risk,
                               progress=lambda s, n=f"risk {risk:g}": progress(s, n, len(specs)))
         rows.append({"overshoot_risk": risk, **score(runs, estimator=estimator.value,
                                                      policy=PolicyKind.RISK_AWARE.value)[0]})
-    return rows
+        trials.extend({"overshoot_risk": risk, **r} for r in trial_records({pair: runs}))
+    return rows, trials
 
 
 def chance_within(n: int, risk: float, tolerance: float = RISK_TOLERANCE) -> float:
