@@ -163,6 +163,16 @@ def test_identification_recovers_the_constants_of_falls_that_swing_back():
     assert fitted.sigma_omega < 0.05
 
 
+def test_a_checkpoint_fitted_before_the_swinging_prior_loads_its_falls_only_prior():
+    """Checkpoints store the prior's fields; those written before ``swings`` name the clip
+    ``falls_only`` and have no ``swings``: they load as the prior they were fitted with."""
+    old = {k: v for k, v in PARAMS.to_json_dict().items() if k not in ("friction_stops", "swings")}
+    for clip in (True, False):
+        loaded = PriorParams.from_json_dict({**old, "falls_only": clip})
+        assert loaded == dataclasses.replace(PARAMS, friction_stops=clip, swings=False)
+    assert PriorParams.from_json_dict(dataclasses.replace(PARAMS, swings=True).to_json_dict()).swings
+
+
 def test_identification_needs_moving_trials():
     still = PivotRecord(alpha_rad=np.zeros(100), omega_rad_s=np.zeros(100), normal_n=np.ones(100), phi0_rad=0.0)
     with pytest.raises(ValueError, match="at least 3 trials"):
