@@ -282,7 +282,7 @@ class PivotModel:
         where given, else against each state's own (:meth:`direction`)."""
         t, along = len(states), directions is not None
         function = self._jac_along if along else self._jac
-        jac = _compiled((self.params, self.augmented, "step_jacobian", along), lambda: function)  # the smoother's hot path
+        jac = _compiled((self.params, self.augmented, "step_jacobian", along), lambda: function)  # smoother's hot path
         args = [np.asarray(states, float).T, np.asarray(inputs, float).T]
         if along:
             args.append(np.asarray(directions, float)[None, :])
@@ -351,8 +351,8 @@ OMEGA_C_GRID_RAD_S = (0.5, 1.0, 2.0, 4.0, 8.0)  # candidate saturation speeds of
 def identify(records: Sequence[PivotRecord]) -> PriorParams:
     """Fit the prior's constants to labelled trials by least squares.
 
-    Per trial, while the object slides one way, (ω_{k+1} − ω_k)/dt ≈ κ·cos(φ0 + α) − d·N·(β + γ·s(d·ω)) − c·ω
-    at the step's midpoint (d the direction, s the strengthening shape) gives κ, β, γ, c; the prior
+    Per trial, while the object slides one way,
+    (ω_{k+1} − ω_k)/dt ≈ κ·cos(φ0 + α) − d·N·(β + γ·s(d·ω)) − c·ω at the step's midpoint (d the direction, s the strengthening shape) gives κ, β, γ, c; the prior
     (which ``swings``: friction opposes the motion both ways) takes their
     medians and the gains' spread. ω_c is the candidate of ``OMEGA_C_GRID_RAD_S`` whose median
     model predicts the labels' next step best. Process noise: the spread of that model's

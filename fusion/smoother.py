@@ -7,13 +7,13 @@ Each iteration: the trial's residuals and Jacobians in one vectorised pass
 QR for the step (:mod:`fusion.linear_solve`). The linearisation's discrete choices (gates,
 violated constraints, the prior's clip's branch) are made for a few Gauss-Newton iterations,
 the first ungated, then held while Gauss-Newton with a line search solves the smooth problem they define
-(:func:`_gauss_newton`). The clipped problem is not convex in which steps stick: from different
-starts the held choices can differ and so can the optimum (measured on 60 of the bundled model's
-unseen-object trials, started from the EKF's trajectory instead of the network's: α within 0.1° of
-each other on 22 % of them, median 0.35°, up to 21°, and the two optima's costs differ by up to
-165 %). The marginal
-covariances come from the elimination at the solution, and α's has the sources' disagreement with
-the solution added, as the EKF's has (:class:`~fusion.state_space.DisagreementFloor`, frame by frame along the trial).
+(:func:`_gauss_newton`). The clipped problem is not convex in which steps stick: from different starts
+the held choices can differ and so can the optimum (measured on 60 of the bundled model's unseen-object
+trials, started from the EKF's trajectory instead of the network's: α within 0.1° of each other on 22 %
+of them, median 0.35°, up to 21°, and the two optima's costs differ by up to 165 %). The marginal
+covariances come from the elimination at the solution, and α's has the sources' disagreement with the
+solution added, as the EKF's has (:class:`~fusion.state_space.DisagreementFloor`, frame by frame along
+the trial).
 
 The fixed-lag smoother keeps a window of the last ``lag_s`` of states: each new frame joins it,
 one Gauss-Newton iteration relinearises and solves the window, and the oldest state leaves with

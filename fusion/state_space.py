@@ -243,19 +243,18 @@ class StateSpace:
 
     def transition_each(self, x: np.ndarray, u: np.ndarray, stuck: np.ndarray | None = None,
                         held: np.ndarray | None = None, direction: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
-        """The prior's clipped step from each of T states (T, dim) with its input (T, 2), and its exact
-        Jacobian on a branch: friction against ``direction`` (T,: ±1; None: each state's own) and the
-        clip's ``stuck`` (T, 2), where it holds α (column 0: α_{k+1} = α_k) and ω (column 1:
-        ω_{k+1} = 0); None: where it does at x (the unclipped step turns α back against the
-        direction, or ω through zero), and on every step ``held`` (T,) marks (the grip holds the object:
-        friction's branch, whatever x says). Returns (x_{k+1}, F, stuck, direction), in one casadi call."""
+        """The prior's clipped step from each of T states (T, dim) with its input (T, 2), and its exact Jacobian
+        on a branch: friction against ``direction`` (T,: ±1; None: each state's own) and the clip's ``stuck`` (T,
+        2), where it holds α (column 0: α_{k+1} = α_k) and ω (column 1: ω_{k+1} = 0); None: where it does at x
+        (the unclipped step turns α back against the direction, or ω through zero), and on every step ``held``
+        (T,) marks (the grip holds the object: friction's branch). Returns (x_{k+1}, F, stuck, direction) (one
+        casadi call)."""
         n = self.model.n
         d = self.model.direction(x[:, :n], u) if direction is None else np.asarray(direction, dtype=float)
         free, f_free = self.unclipped.step_jacobian_each(x[:, :n], u, d)
         if stuck is None:
-            stuck = np.stack([d * (free[:, 0] - x[:, 0]) < 0.0, d * free[:, 1] < 0.0], axis=1) & self.model.params.friction_stops
-            if held is not None:
-                stuck |= np.asarray(held, bool)[:, None] & self.model.params.friction_stops
+            stuck = np.stack([d * (free[:, 0] - x[:, 0]) < 0.0, d * free[:, 1] < 0.0], axis=1)
+            stuck = (stuck | (held is not None and np.asarray(held, bool)[:, None])) & self.model.params.friction_stops
         x_next = np.concatenate([free, self.rho * x[:, n:]], axis=1)
         f = np.zeros((len(x), self.dim, self.dim))
         f[:, :n, :n] = f_free

@@ -118,7 +118,8 @@ class TrialProblem:
         return self.dim + self.measurement_rows(self.initial_guess()[:1], 0, gate=False).h.shape[1]
 
     def initial_guess(self) -> np.ndarray:
-        """(T, dim): the network's α̂ (in [0, π]) and ω̂ (≥ 0 where the prior only falls), carried over frames without one; the
+        """(T, dim): the network's α̂ (in [0, π]) and ω̂ (≥ 0 where the prior only falls), carried over
+        frames without one; the
         prior's gains; the error states and the offset zero."""
         x = np.tile(self.space.initial_mean(), (self.steps, 1))
         z = np.nan_to_num(_last_known(self.z), nan=0.0)

@@ -23,7 +23,8 @@ from fusion.cli._args import progress as bars
 from fusion.cli.rig import device_errors
 from fusion.studies.results import format_table, write_results
 
-# The pivot angle α lies in [0°, 180°] (DESIGN.md, Estimation: the simulator stops it at either end), so a goal must lie strictly inside: 0 is met before the loop starts, 180 never.
+# The pivot angle α lies in [0°, 180°] (DESIGN.md, Estimation: the simulator stops it at either end),
+# so a goal must lie strictly inside: 0 is met before the loop starts, 180 never.
 GOAL_RANGE_DEG = (0.0, 180.0)
 SUMMARY_COLUMNS = ["estimator", "policy", "object", "n_trials", "te_deg_mean", "te_deg_std", "fr", "overshoot",
                    "creeps_mean"]
