@@ -4,7 +4,7 @@ dynamics prior, in filterpy's ExtendedKalmanFilter, one step per 60 Hz frame.
 The model — state, transition, every measurement and its noise — is :mod:`fusion.state_space`'s,
 which the smoother solves too. Per step: predict with the prior, then update with the network,
 gated on the normalised innovation squared (NIS); while the grip holds the object still
-(:class:`GripMonitor`), a zero-velocity pseudo-measurement, α and ω without the prior's process
+(:class:`~fusion.grip_monitor.GripMonitor`), a zero-velocity pseudo-measurement, α and ω without the prior's process
 noise (only the zero-velocity update's), and no covariance matching by the prior-fit test (a
 disagreement then is the source's); the pads' torque ratio, gated on its own NIS and linearised
 on the ratio's branch (:meth:`~fusion.state_space.StateSpace.torque_linearisation_angle`: past a fold of
@@ -54,8 +54,9 @@ from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
 from fusion.data.timing import SAMPLE_RATE_HZ
-from fusion.dynamics import PivotModel, grip_force, pad_friction_estimate
+from fusion.dynamics import PivotModel
 from fusion.estimate import Estimate
+from fusion.grip_monitor import GripMonitor
 from fusion.state_space import (
     AGREEMENT_WINDOW_S,
     GATE_PROBABILITY,
@@ -71,7 +72,6 @@ CONSTRAINT_SLACK_SIGMAS = 3.0  # a bound broken by more than this many of its σ
 RELINEARISE_SIGMAS = 3.0  # a ratio update whose linear row misses by more at its result is iterated
 MAX_RELINEARISATIONS = 20
 ITERATE_TOLERANCE = 1e-9  # the state's change (rad, rad/s, ...) below which an iterate has converged
-GRIP_FORCE_TOLERANCE = 0.05  # of the starting grip force: below, a loosening; above, its noise (±0.1 N at 3–7 N)
 
 
 class _PriorEkf(ExtendedKalmanFilter):
@@ -82,7 +82,7 @@ class _PriorEkf(ExtendedKalmanFilter):
         super().__init__(dim_x=space.dim, dim_z=2)
         self.space = space
         self.u = np.zeros(2)
-        self.held = False  # the grip holds the object this step (:class:`GripMonitor`)
+        self.held = False  # the grip holds the object this step (:class:`~fusion.grip_monitor.GripMonitor`)
 
     def predict_x(self, u=0) -> None:
         x_next, self.F = self.space.transition(self.x.ravel(), self.u, self.held)
@@ -92,44 +92,6 @@ class _PriorEkf(ExtendedKalmanFilter):
 def _normalised(y: np.ndarray, s: np.ndarray) -> float:
     """yᵀ·S⁻¹·y; one row (most of the filter's) by a division, as LAPACK's solve would."""
     return float(y[0] * (y[0] / s[0, 0])) if len(y) == 1 else float(y @ np.linalg.solve(s, y))
-
-
-class GripMonitor:
-    """Does the grip hold the object still? While the command is at or above its starting position,
-    the measured grip force within ``GRIP_FORCE_TOLERANCE`` of the starting one (which held the
-    object) or above it, and the pads' friction estimates as they were a frame before: the sensor
-    updates them only while incipient slip shows (at rest, a grasp near its limit shows it too:
-    12 % of the unseen objects' starting holds, which are left unheld). A frame that says nothing
-    new — friction not known, or the driver's repeat of the last frame (the same force and
-    friction to the bit) — keeps the last frame's verdict on slip."""
-
-    def __init__(self) -> None:
-        self._start: tuple[float, float] | None = None
-        self._last: tuple[float, np.ndarray] | None = None  # the last frame's force and friction estimates
-        self._slipping = False
-
-    def update(self, *, gripper_cmd: float, normal_n: float, friction: np.ndarray | None = None) -> bool:
-        """One frame's verdict; ``friction``: the pads' friction estimates
-        (:func:`fusion.dynamics.pad_friction_estimate`; None or NaN: not known this frame). The first
-        frame sets the start and is not held: held means still since the frame before."""
-        if friction is not None and np.isfinite(friction).all():
-            friction = np.array(friction, dtype=float)
-            if self._last is not None and normal_n != self._last[0]:  # a new frame, not a repeat
-                self._slipping = bool(np.any(friction != self._last[1]))
-            self._last = (normal_n, friction)
-        if self._start is None:
-            self._start = (gripper_cmd, normal_n)
-            return False
-        cmd0, n0 = self._start
-        return gripper_cmd >= cmd0 and normal_n >= n0 * (1.0 - GRIP_FORCE_TOLERANCE) and not self._slipping
-
-
-def held_frames(gripper_cmd: np.ndarray, tactile: np.ndarray) -> np.ndarray:
-    """:class:`GripMonitor`'s verdict on each frame of a whole trial (T,; bool), from its gripper
-    commands (T,) and tactile frames (T, 142), as the filter reaches them one by one."""
-    monitor = GripMonitor()
-    return np.array([monitor.update(gripper_cmd=c, normal_n=n, friction=f)
-                     for c, n, f in zip(gripper_cmd, grip_force(tactile), pad_friction_estimate(tactile))], dtype=bool)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,7 +160,7 @@ class PivotEkf:
         self.kf.x = self.space.initial_mean().reshape(-1, 1)
         self.kf.P = self.space.initial_covariance()
         self._sigma = None  # the network's last finite σ̂ (rad, rad/s)
-        self._hold = GripMonitor()
+        self._hold = GripMonitor(config.still_torque_nmm)
         self._reference = TorqueReference(phi0_rad, config.hold_samples,
                                           math.inf if config.torque is None else config.torque.still_tolerance)
         self._first = True
@@ -214,8 +176,9 @@ class PivotEkf:
         constrain. The update uses the components the network measured (finite mean and variance:
         an α-only network updates α alone); none (``network`` None, a dropped frame) makes it a
         predict-only step. ``torque_nmm``: the pads' torque (:func:`fusion.torque.pad_torque`), for
-        the gravity-torque update when configured; ``friction``: the pads' friction estimates
-        (:class:`GripMonitor`: a frame where they change is not held; None: not known). Returns the
+        the gravity-torque update when configured and the grip monitor's starting hold; ``friction``:
+        the pads' friction estimates (:class:`GripMonitor`: a frame where they change is not held,
+        unless in a steady starting hold; None: not known). Returns the
         prior's whole state [α, ω(, κ, β)] and its covariance (α's with the disagreement floor),
         with the step's NIS (NaN if no update) and the network estimate."""
         self.kf.u = np.array([normal_n, self.phi0])
@@ -224,7 +187,7 @@ class PivotEkf:
         if measured.any():
             sigma = np.sqrt(var)
             self._sigma = np.where(measured, sigma, np.nan if self._sigma is None else self._sigma)
-        holding = self._hold.update(gripper_cmd=gripper_cmd, normal_n=normal_n, friction=friction)
+        holding = self._hold.update(gripper_cmd=gripper_cmd, normal_n=normal_n, friction=friction, torque_nmm=torque_nmm)
         if self._first:
             self.kf.P = self.space.initial_covariance(self._known_sigma())
         else:

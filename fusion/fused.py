@@ -23,6 +23,7 @@ from fusion.data.sequences import TrialSequence
 from fusion.dynamics import PivotModel, PivotRecord, PriorParams, grip_force, identify, pad_friction_estimate
 from fusion.ekf import PivotEkf, PriorFallback
 from fusion.estimate import Estimate
+from fusion.grip_monitor import still_hold_torque_spread
 from fusion.learned.checkpoint import CheckpointInfo
 from fusion.learned.envelope import InputEnvelope
 from fusion.learned.evaluate import score, section_errors
@@ -110,7 +111,8 @@ def fit(network: Estimator, seqs: Sequence[TrialSequence], *, correlation: Corre
         torque: bool = False, progress: Callable[[Sequence, str], Iterable] = lambda items, desc: items) -> FusionFit:
     """Identify the prior and measure the network's error correlation on (training) trials (the
     inflation over whole trials and over their fast runs, :func:`fusion.noise.measure_fast_inflation`);
-    both treatments' numbers are stored, ``correlation`` picks the EKF's. With ``torque``, the noise of
+    both treatments' numbers are stored, ``correlation`` picks the EKF's; and the band the pads'
+    torque keeps in a still starting hold (:func:`fusion.grip_monitor.still_hold_torque_spread`). With ``torque``, the noise of
     the gravity-torque measurement too (:func:`fit_torque_noise`), and the trials' frames as the
     network's input envelope (:class:`~fusion.learned.envelope.InputEnvelope`): beyond it the
     ratio is what places the object, and without the torque the prior alone would (out of range
@@ -139,8 +141,9 @@ def fit(network: Estimator, seqs: Sequence[TrialSequence], *, correlation: Corre
         rho.append(r)
         share.append(sh)
     fast_pair = None if None in fast else tuple(max(1.0, f) for f in fast)
+    still = still_hold_torque_spread((s.gripper_cmd, s.frames, s.alpha_deg) for s in seqs if s.gripper_cmd is not None)
     ekf = EkfConfig(correlation=correlation, r_inflation=tuple(inflation), r_inflation_fast=fast_pair,
-                    bias_rho=tuple(rho), bias_share=tuple(share))
+                    bias_rho=tuple(rho), bias_share=tuple(share), still_torque_nmm=still)
     if torque:
         ekf = dataclasses.replace(ekf, torque=fit_torque_noise(seqs, ekf.hold_samples))
     envelope = None

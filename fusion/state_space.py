@@ -99,6 +99,7 @@ class EkfConfig:
     gate_nis: float = gate_threshold(2)
     zero_velocity_sigma_deg_s: float = 0.5
     hold_samples: int = 15  # the starting hold's frames that set the torque's reference (fusion.torque)
+    still_torque_nmm: float | None = None  # a steady starting hold's torque band, N·mm (fusion.grip_monitor)
     torque: TorqueNoise | None = None  # the gravity-torque measurement's noise (None: not used)
 
 
@@ -202,7 +203,7 @@ class StateSpace:
     def process_variance(self, network_sigma: np.ndarray, still: np.ndarray | bool = False) -> np.ndarray:
         """The diagonal of Q per sample (..., dim) given the network's last σ̂ (..., 2): the prior's
         noise, the error states' (1 − ρ²)·share·σ̂², the torque offset's step. Where ``still``
-        (...,: the grip holds the object, :class:`fusion.ekf.GripMonitor`) α and ω move by no more
+        (...,: the grip holds the object, :class:`fusion.grip_monitor.GripMonitor`) α and ω move by no more
         than the zero-velocity update allows (its σ for ω, that over a sample for α), not by the
         prior's error: the object has not moved since the last sample."""
         sigma = np.asarray(network_sigma, dtype=float)

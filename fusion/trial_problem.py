@@ -24,9 +24,9 @@ import numpy as np
 
 from fusion.data.sequences import TrialSequence
 from fusion.dynamics import PivotModel, grip_force
-from fusion.ekf import held_frames
 from fusion.estimate import Estimate
 from fusion.fused import FusionParams
+from fusion.grip_monitor import held_frames
 from fusion.state_space import MIN_VARIANCE, DisagreementFloor, Rows, StateSpace
 from fusion.torque import measured_ratios
 
@@ -98,7 +98,7 @@ class TrialProblem:
         self.inputs = np.stack([force, np.full(self.steps, seq.phi0_rad)], axis=1)
         self.z = np.asarray(net.mean[:, :2], dtype=float)
         self.variance = np.asarray(net.cov.diagonal(axis1=1, axis2=2)[:, :2], dtype=float)
-        self.holding = held_frames(seq.gripper_cmd, frames)
+        self.holding = held_frames(seq.gripper_cmd, frames, params.ekf.still_torque_nmm)
         self.ratio = (measured_ratios(frames, seq.phi0_rad, params.ekf.hold_samples, params.ekf.torque.still_tolerance)
                       if params.ekf.torque is not None
                       else np.full(self.steps, np.nan))

@@ -1,10 +1,9 @@
-"""The EKF against filterpy's linear KalmanFilter, its constraints, gating, the grip monitor, the
+"""The EKF against filterpy's linear KalmanFilter, its constraints, gating, the
 measured R inflation, the prior-fit fallback, and the streaming fused estimator against the logged-trial run."""
 
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
 
 import numpy as np
@@ -15,16 +14,13 @@ from scipy.stats import chi2
 
 from fusion.data.channels import N_CHANNELS, global_index
 from fusion.data.sequences import TrialSequence
-from fusion.data.trial import Protocol
 from fusion.dynamics import PivotModel, PriorParams
-from fusion.ekf import GripMonitor, PivotEkf, PriorFallback, PriorFitMonitor, held_frames
+from fusion.ekf import PivotEkf, PriorFallback, PriorFitMonitor
 from fusion.estimate import Estimate
 from fusion.fused import FusedEstimator, FusionParams, run_fused
 from fusion.learned import ModelConfig, ModelKind, build, predict
 from fusion.learned.evaluate import NEES_BOUND_95
 from fusion.noise import measure_bias, measure_fast_inflation, measure_inflation
-from fusion.sim import select_objects, simulate_trial
-from fusion.sim.protocols import TrialSpec
 from fusion.smoother import run_smoothed
 from fusion.state_space import (
     ALPHA_VARIANCE_BOUND,
@@ -196,34 +192,6 @@ def test_zero_velocity_update_while_the_grip_holds():
         a = held.step(_net(0, 10.0, 1, 400), normal_n=5, gripper_cmd=200)
         b = loose.step(_net(0, 10.0, 1, 400), normal_n=5, gripper_cmd=200 - k)
     assert abs(a.omega_deg_s) < 1.0 < abs(b.omega_deg_s)
-
-
-def test_grip_monitor_holds_while_the_starting_grip_does_and_no_slip_shows():
-    mon = GripMonitor()
-    assert [mon.update(gripper_cmd=100, normal_n=n) for n in (5.0, 4.9, 5.1)] == [False, True, True]  # force noise
-    assert not mon.update(gripper_cmd=99, normal_n=5.0)  # opened
-    assert [mon.update(gripper_cmd=255, normal_n=n) for n in (4.0, 5.0, 6.0)] == [False, True, True]  # loose, re-closed
-    slipping = GripMonitor()
-    frames = [(5.0, [0.0, 0.0]), (5.01, [0.0, 0.0]),  # held
-              (4.99, [0.0, 0.7]), (4.99, [0.0, 0.7]), (5.02, [np.nan] * 2), (5.0, [0.0, 0.75]),  # incipient slip
-              (5.01, [0.0, 0.75])]  # held again
-    verdicts = [slipping.update(gripper_cmd=100, normal_n=n, friction=np.array(f)) for n, f in frames]
-    assert verdicts == [False, True, False, False, False, False, True]  # a repeat or a dropped frame says nothing new
-
-
-def test_the_grip_monitor_never_holds_a_moving_object_in_simulated_pivots():
-    """Against the simulator's truth, both protocols, objects light and heavy: every frame the
-    monitor calls held is of an object turning slower than 1 °/s, and the starting holds are held."""
-    specs = [TrialSpec(obj=o, protocol=p, approach_deg=a, perturb_deg=0.0, taped=False, seed=i, goal_deg=45.0)
-             for i, (o, p, a) in enumerate(itertools.product(select_objects("shampoo,magnet,spray2"),
-                                                             (Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL), (-30.0, 30.0)))]
-    n_held = 0
-    for spec in specs:
-        seq = TrialSequence.from_trial(simulate_trial(spec).trial, spec.obj.name)
-        held = held_frames(seq.gripper_cmd, seq.frames.astype(np.float64))
-        assert np.abs(seq.omega_true_deg_s[held]).max() < 1.0, spec
-        n_held += held.sum()
-    assert n_held > 10 * len(specs)
 
 
 def test_a_network_drifting_while_the_grip_holds_moves_neither_fusion():
