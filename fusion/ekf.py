@@ -187,7 +187,8 @@ class PivotEkf:
         if measured.any():
             sigma = np.sqrt(var)
             self._sigma = np.where(measured, sigma, np.nan if self._sigma is None else self._sigma)
-        holding = self._hold.update(gripper_cmd=gripper_cmd, normal_n=normal_n, friction=friction, torque_nmm=torque_nmm)
+        holding = self._hold.update(gripper_cmd=gripper_cmd, normal_n=normal_n, friction=friction,
+                                    torque_nmm=torque_nmm)
         if self._first:
             self.kf.P = self.space.initial_covariance(self._known_sigma())
         else:

@@ -112,10 +112,10 @@ def fit(network: Estimator, seqs: Sequence[TrialSequence], *, correlation: Corre
     """Identify the prior and measure the network's error correlation on (training) trials (the
     inflation over whole trials and over their fast runs, :func:`fusion.noise.measure_fast_inflation`);
     both treatments' numbers are stored, ``correlation`` picks the EKF's; and the band the pads'
-    torque keeps in a still starting hold (:func:`fusion.grip_monitor.still_hold_torque_spread`). With ``torque``, the noise of
-    the gravity-torque measurement too (:func:`fit_torque_noise`), and the trials' frames as the
-    network's input envelope (:class:`~fusion.learned.envelope.InputEnvelope`): beyond it the
-    ratio is what places the object, and without the torque the prior alone would (out of range
+    torque keeps in a still starting hold (:func:`fusion.grip_monitor.still_hold_torque_spread`).
+    With ``torque``, the noise of the gravity-torque measurement too (:func:`fit_torque_noise`), and
+    the trials' frames as the network's input envelope (:class:`~fusion.learned.envelope.InputEnvelope`):
+    beyond it the ratio is what places the object, and without the torque the prior alone would (out of range
     it is the more wrong: a torque-free fusion with an envelope did worse there than one without,
     when it was measured). Then the process-noise
     scale (and with ``torque`` the ratio's σ₁, the fitted one or one of ``TORQUE_SPEED_SIGMAS``):
