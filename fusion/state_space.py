@@ -41,10 +41,9 @@ GATE_PROBABILITY = 0.9999
 FAST_SPEED_DEG_S = 60.0  # above this |ω| the network's R takes its fast inflation (EkfConfig.r_inflation_fast)
 CONSTRAINT_SIGMA_RAD_S = math.radians(1.0)
 ALPHA_CONSTRAINT_SIGMA_RAD = 0.1 * CONSTRAINT_SIGMA_RAD_S
-# The torque offset b_τ (the sensors' tare and drift) stays within this many of its stationary σ.
-# Unbounded, a filter that the network pulls away from the ratio's angle puts the whole disagreement
-# in b_τ (0.5 in ratio units, 7σ, out of range), which makes a wrong state fit the ratio: the
-# disagreement is hidden from the gate, the fit tests and the linearisation's choice of branch.
+# The torque offset b_τ (the sensors' tare and drift) stays within this many of its stationary σ. Unbounded,
+# a filter the network pulls away from the ratio's angle puts the whole disagreement in b_τ (0.5, 7σ, out of
+# range): a wrong state fits the ratio, hidden from the gate, the fit tests and the choice of branch.
 OFFSET_BOUND_SIGMAS = 3.0
 OFFSET_CONSTRAINT_SIGMA = 1e-3  # the bound's pseudo-measurement σ (ratio units)
 # The window (s) over which both fusions judge how their sources agree with the state: the prior-fit
@@ -124,9 +123,8 @@ class DisagreementFloor:
     its innovations, so where the prior, the network and the torque ratio disagree (out of the
     training range: the prior's friction holding a heavy object that falls, the network barely
     moving, the ratio reading the fall) the filter's P says nothing of it. This is covariance
-    matching on the state's residuals to each source (Mehra), averaged before it is clipped and
-    only where the test says so: a source that agrees within the variances adds nothing (summed
-    over a window, its chance excess would)."""
+    matching on the state's residuals to each source (Mehra), averaged before it is clipped and only
+    where the test says so: a source that agrees within the variances adds nothing (summed, its chance excess would)."""
 
     def __init__(self, window_samples: int = round(AGREEMENT_WINDOW_S * SAMPLE_RATE_HZ)) -> None:
         self._window: collections.deque[np.ndarray] = collections.deque(maxlen=window_samples)
@@ -318,20 +316,22 @@ class StateSpace:
     def torque_linearisation_angle(self, alpha: float, ratio: float) -> float:
         """Where the filter linearises the measured ratio for a state at ``alpha`` (rad): at
         ``alpha``, unless every angle in [0, π] that explains the ratio (exactly, or an end of the
-        range to within 3σ of the ratio's error at rest) lies beyond a fold of the ratio from it —
-        then at the nearest such angle. The folds are the ratio's maximum 1/cos φ0 at α = −φ0 and
-        its minimum at α = π − φ0. Started below the horizontal (φ0 < 0) the ratio rises to the
-        first and falls after: a state left on the near side of that fold by a lagging network,
-        linearised where it is, reads a ratio below 1 (the object far past the fold) as α < 0 and is
-        pushed the wrong way. Started above it, the inertial torque of an object swinging back
-        after a fast fall can read near the minimum for a moment, and a state pushed past the
-        second fold reads the ratio's recovery as α rising towards π. Where angles on both sides
-        explain the ratio, it does not say which side the object is on, and the state's side is kept."""
+        range to within 3σ of its error at rest) lies beyond a fold of the ratio (its maximum at
+        α = −φ0, its minimum at π − φ0) from it, or to one side of a state on a fold — then at the
+        nearest such angle. From φ0 < 0 a state left short of the first fold by a lagging network
+        reads a ratio below 1 as α < 0; from φ0 > 0 the inertial torque of an object swinging back
+        can read near the minimum, and a state pushed past it reads the recovery as α rising to π.
+        On a fold (no angle in [0, π] would move the ratio by σ₀ to first order; φ0 = 0 starts on
+        one) the ratio has no gradient: a state no network moves (out of its input envelope) would
+        stay there whatever the ratio said. Angles on both sides: the state's side is kept."""
         phi0, cos_phi0 = self.phi0, math.cos(self.phi0)
-        explaining = [end for end in (0.0, math.pi)
-                      if abs(math.cos(phi0 + end) / cos_phi0 - ratio) <= 3.0 * self.config.torque.sigma_rest]
-        if abs(ratio * cos_phi0) <= 1.0:  # a ratio beyond the extremes has no angle
-            explaining += [float(a) for a in self.ratio_angles(np.asarray(ratio)) if 0.0 <= a <= math.pi]
+        exact = [] if abs(ratio * cos_phi0) > 1.0 else [  # a ratio beyond the extremes has no angle
+            float(a) for a in self.ratio_angles(np.asarray(ratio)) if 0.0 <= a <= math.pi]
+        explaining = exact + [end for end in (0.0, math.pi) if abs(math.cos(phi0 + end) / cos_phi0 - ratio)
+                              <= 3.0 * self.config.torque.sigma_rest]
+        on_fold = abs(math.sin(phi0 + alpha)) * math.pi < self.config.torque.sigma_rest * cos_phi0
+        if on_fold and exact and (min(explaining) > alpha or max(explaining) < alpha):
+            return min(explaining, key=lambda a: abs(a - alpha))
         branch = self._ratio_branch(alpha)
         beyond = [a for a in explaining if self._ratio_branch(a) != branch]
         if not beyond or len(beyond) < len(explaining):

@@ -352,6 +352,38 @@ def test_the_ratio_has_a_second_fold_at_its_minimum_when_started_above_the_horiz
     assert math.degrees(float(at)) == pytest.approx(expected_deg, abs=1e-9)
 
 
+@pytest.mark.parametrize(("phi0_deg", "state_deg", "ratio_at_deg", "expected_deg"), [
+    (0.0, 0.0, 40.0, 40.0),  # started level the state starts on the fold: only 40° explains the ratio
+    (0.0, 0.0, 8.0, 0.0),  # within 3σ of the ratio at rest: α = 0 explains it too, the state is kept
+    (-20.0, 20.0, 10.0, 20.0),  # on the first fold, 10° and 30° explain it: which side is not known
+])
+def test_a_state_on_a_fold_is_linearised_where_the_ratio_places_it_when_only_one_side_explains_it(
+        phi0_deg, state_deg, ratio_at_deg, expected_deg):
+    phi0 = math.radians(phi0_deg)
+    space = StateSpace(PivotModel(_bundled_params().prior, augmented=True), EkfConfig(torque=FOLD_NOISE),
+                       phi0_rad=phi0)
+    ratio = math.cos(phi0 + math.radians(ratio_at_deg)) / math.cos(phi0)
+    at = space.torque_linearisation_angle(np.array(math.radians(state_deg)), np.array(ratio))
+    assert math.degrees(float(at)) == pytest.approx(expected_deg, abs=1e-9)
+    assert space.torque(np.array([math.radians(state_deg), 0.0, 1.0, 1.0, 0.0]), np.array(ratio)).h[0, 0] == \
+        pytest.approx(0.0, abs=1e-12)  # where the state is, the ratio has no gradient
+
+
+def test_a_level_start_falls_with_the_ratio_without_a_network():
+    """Traced out of range (a heavy object gripped level, φ0 = 0, every frame beyond the network's
+    input envelope): the state starts at α = 0, the ratio's fold, where it has no gradient, and no
+    network moved it, so the filter stayed at 0° for the whole trial while the object fell to 106°.
+    Linearised where the ratio places it, the filter follows the ratio."""
+    params = _bundled_params()
+    params = dataclasses.replace(params, ekf=dataclasses.replace(params.ekf, torque=FOLD_NOISE))
+    ekf = PivotEkf(PivotModel(params.prior, augmented=True), params.ekf, phi0_rad=0.0, fallback=None)
+    _held_still(ekf, Estimate.from_degrees(alpha_deg=0.0, omega_deg_s=0.0, alpha_std_deg=1.0, omega_std_deg_s=1.0))
+    ekf.kf.P[0, 0] = math.radians(30.0) ** 2  # the state is unsure where the object went
+    for _ in range(30):  # no network, a grip the prior says holds, and the ratio of an object at rest at 60°
+        est = ekf.step(None, normal_n=50.0, gripper_cmd=0.0, torque_nmm=100.0 * math.cos(math.radians(60.0)))
+    assert est.alpha_deg == pytest.approx(60.0, abs=3.0)
+
+
 def test_the_torque_offset_is_bounded_at_three_sigma():
     space = _fold_space()
     bound = 3.0 * math.sqrt(FOLD_NOISE.offset_variance)
