@@ -39,7 +39,9 @@ from fusion.studies.control import ControlSetup, control_specs  # noqa: E402
 
 EXAMPLE = "examples/rig.toml"
 PATIENT = WatchdogConfig(stale_after_s=10.0, max_late_s=10.0)  # real-time tests: the machine's load is not their subject
-SHIFT_FRAMES = 3  # how far the rig loop's commands may drift from the simulated loop's (frames)
+# How far the rig loop's commands may drift from the simulated loop's (frames): on these trials its estimate
+# sees the slide begin 3 frames after the simulated loop's, and t_wait on the rig's clock can move one more.
+SHIFT_FRAMES = 4
 HOVER_DEG_S = 1.5  # … unless both estimates hover this close to the opening threshold ω_min meanwhile
 
 
