@@ -30,7 +30,7 @@ from fusion.hw.faults import Fault, FaultInjector, FaultPlan  # noqa: E402
 from fusion.hw.hil import HilConfig, run_hil_trial  # noqa: E402
 from fusion.hw.recorder import RecordKind, TrialRecorder, read_recording  # noqa: E402
 from fusion.hw.rig_loop import TrialInterrupted, Watchdog, WatchdogConfig  # noqa: E402
-from fusion.hw.robotiq import GripperStatus  # noqa: E402
+from fusion.hw.robotiq import GripperStatus, RobotiqConfig  # noqa: E402
 from fusion.learned import default_model_path, load  # noqa: E402
 from fusion.sim.objects import select_objects  # noqa: E402
 from fusion.studies.control import ControlSetup, control_specs  # noqa: E402
@@ -40,6 +40,11 @@ AT_S = 0.8  # after the loosening (0.5 s), well before the controller closes
 TICK_S = 1.0 / 60.0
 W = WatchdogConfig()
 STALL_S = 1.5
+# The driver's wait for one Modbus answer (s, wall time; the rig's is 0.1 s): on a manual clock a
+# loaded machine's slow answer must not read as the link fault under test. A late answer comes
+# later than every try of one transaction.
+LINK_TIMEOUT_S = 0.5
+LATE_S = LINK_TIMEOUT_S * (1 + RobotiqConfig.retries) + 0.3
 
 # fault → (the watchdog that ends the trial, how long it may take to notice, s of simulated time)
 CASES = {
@@ -86,8 +91,9 @@ def run_faulty(make_loop, spec, plan: FaultPlan, transport: str, path):
     interrupted = None
     with TrialRecorder(path, meta=meta, clock=clock) as recorder:
         try:
-            outcome = run_hil_trial(spec, make_loop, hil=HilConfig(transport=transport, realtime=False, settle_s=0.5),
-                                    clock=clock, sleep=clock.sleep, faults=injector, recorder=recorder)
+            hil = HilConfig(transport=transport, realtime=False, settle_s=0.5, request_timeout_s=LINK_TIMEOUT_S)
+            outcome = run_hil_trial(spec, make_loop, hil=hil, clock=clock, sleep=clock.sleep, faults=injector,
+                                    recorder=recorder)
         except TrialInterrupted as err:
             outcome, interrupted = err.outcome, err
     return outcome, injector, read_recording(path), interrupted
@@ -114,7 +120,7 @@ def watchdog_events(recording) -> list[str]:
 @pytest.mark.parametrize("fault", list(CASES), ids=lambda f: f.value)
 def test_every_fault_closes_the_gripper(make_loop, spec, tmp_path, fault, transport):
     expected, detect_s = CASES[fault]
-    plan = FaultPlan(fault, at_s=AT_S, stall_s=STALL_S)
+    plan = FaultPlan(fault, at_s=AT_S, stall_s=STALL_S, late_s=LATE_S)
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     outcome, injector, recording, interrupted = run_faulty(make_loop, spec, plan, transport, tmp_path / "t.arrows")
     assert {s: signal.getsignal(s) for s in handlers} == handlers  # the loop gave the previous handlers back

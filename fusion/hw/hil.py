@@ -55,12 +55,15 @@ class HilConfig:
     """``transport``: 'tcp' (RTU frames over loopback TCP) or 'serial' (a pty pair, as on a USB-RS485
     adapter); ``settle_s``: how long the loop keeps recording after the controller finished (s);
     ``realtime``: the world steps on its own thread (False: only when a device is touched, for a
-    manual clock)."""
+    manual clock); ``request_timeout_s``: how long the driver waits for one Modbus answer (wall s;
+    the rig's 0.1 s by default: on a manual clock a loaded machine's slow answer is not a link
+    fault, so a run there may allow more)."""
 
     transport: str = "tcp"
     settle_s: float = 2.0
     realtime: bool = True
     watchdogs: WatchdogConfig = WatchdogConfig()
+    request_timeout_s: float = RobotiqConfig.request_timeout_s
 
     def __post_init__(self) -> None:
         if self.transport not in TRANSPORTS:
@@ -121,7 +124,8 @@ def run_hil_trial(spec: TrialSpec, make_loop: LoopFactory, *, config: SimConfig 
                      loosen_counts=world.angle_goal_loosen_counts(), hold_s=p.hold_s,
                      control_timeout_s=p.control_timeout_s, settle_s=hil.settle_s)
     link = faults.link if faults is not None else None
-    with _gripper_link(device, hil.transport, RobotiqConfig(speed=speed, force=force), link) as gripper:
+    driver = RobotiqConfig(speed=speed, force=force, request_timeout_s=hil.request_timeout_s)
+    with _gripper_link(device, hil.transport, driver, link) as gripper:
         gripper.activate()
         sensor = SimulatedSensors(device, world, tamper=faults.tactile if faults is not None else None)
         ports = RigPorts(gripper=gripper, arm=arm_at(world.arm_phi0), sensor=sensor)
