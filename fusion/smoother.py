@@ -9,8 +9,10 @@ violated constraints, the prior's clip's branch) are made for a few Gauss-Newton
 the first ungated, then held while Gauss-Newton with a line search solves the smooth problem they define
 (:func:`_gauss_newton`). The clipped problem is not convex in which steps stick: from different starts
 the held choices can differ and so can the optimum (measured on 60 of the bundled model's unseen-object
-trials, started from the EKF's trajectory instead of the network's: α within 0.1° of each other on 22 %
-of them, median 0.35°, up to 21°, and the two optima's costs differ by up to 165 %). The marginal
+trials, started from the EKF's trajectory instead of the network's: α within 0.1° of each other on 30 %
+of them, median 0.38°, up to 21°, and the two optima's costs differ by up to 84 %); with the same
+choices held from the first iteration, every start reaches the same optimum (``solve_batch``'s
+``choices``): the smooth problem is well posed, its choices are not. The marginal
 covariances come from the elimination at the solution, and α's has the sources' disagreement with the
 solution added, as the EKF's has (:class:`~fusion.state_space.DisagreementFloor`, frame by frame along
 the trial).
@@ -93,10 +95,11 @@ def _small(delta: np.ndarray) -> bool:
 
 
 def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Callable[[np.ndarray], tuple],
-                  *, gate: bool, first_gated: bool) -> tuple[np.ndarray, Any, int, bool, Blocks]:
+                  *, gate: bool, first_gated: bool,
+                  held: ActiveSet | None = None) -> tuple[np.ndarray, Any, int, bool, Blocks]:
     """Iterate states x (L, dim) of steps ``start`` … to convergence: (x, the Bayes net of the
     problem at x, linearisations, converged, the blocks at x under the held choices).
-    ``first_gated``: gate from the first iteration on.
+    ``first_gated``: gate from the first iteration on; ``held``: choices to hold from the first.
 
     The linearisation's choices (:class:`~fusion.trial_problem.ActiveSet`: gates, violated
     constraints, the torque's R at the state's speed, the clip's branches) are re-made at every
@@ -106,8 +109,8 @@ def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Calla
     choice contains. The smooth least-squares problem the held choices define is then solved by
     Gauss-Newton with a line search (:func:`_line_search`) until a step is below ``STEP_TOLERANCE``
     or lowers the cost by less than ``COST_TOLERANCE`` of it."""
-    choices, frozen, iteration = None, False, 1
-    blocks = problem.linearise(x, start, gate=gate and first_gated, prior=prior(x[0]))
+    choices, frozen, iteration = held, held is not None, 1
+    blocks = problem.linearise(x, start, gate=gate and (first_gated or frozen), choices=held, prior=prior(x[0]))
 
     def ended(converged: bool, bayes_net: Any = None) -> tuple[np.ndarray, Any, int, bool, Blocks]:
         bayes_net = solve(blocks, prior(x[0]))[1] if bayes_net is None else bayes_net
@@ -171,11 +174,14 @@ def _line_search(x: np.ndarray, blocks: Blocks, delta: np.ndarray, prior_a: np.n
     return share * delta, best, len(tried)
 
 
-def solve_batch(problem: TrialProblem, start: np.ndarray | None = None, *, gate: bool = True) -> Solution:
-    """Every step at once, from ``start`` (T, dim; default :meth:`TrialProblem.initial_guess`)."""
+def solve_batch(problem: TrialProblem, start: np.ndarray | None = None, *, gate: bool = True,
+                choices: ActiveSet | None = None) -> Solution:
+    """Every step at once, from ``start`` (T, dim; default :meth:`TrialProblem.initial_guess`);
+    ``choices`` (another solve's :attr:`Solution.choices`) held from the first iteration instead of
+    made along the way."""
     x = problem.initial_guess() if start is None else np.array(start, dtype=float)
     x, bayes_net, iterations, converged, blocks = _gauss_newton(problem, x, 0, problem.prior_rows, gate=gate,
-                                                                first_gated=False)
+                                                                first_gated=False, held=choices)
     return Solution(mean=x, cov=marginal_covariances(bayes_net, problem.dim), iterations=iterations,
                     converged=converged, cost=blocks.cost, choices=blocks.choices)
 

@@ -196,6 +196,21 @@ def test_the_fast_path_is_the_custom_factor_graph(bundled):
     np.testing.assert_allclose(np.degrees(x[:, 1]), np.degrees(fast.mean[:, 1]), rtol=0, atol=0.5)
 
 
+def _starts(bundled, protocol: Protocol) -> tuple[TrialProblem, list[np.ndarray]]:
+    """A full-length simulated trial of an unseen object and four starts other than the network's
+    trajectory: the EKF's, the fixed-lag smoother's and two perturbed ones."""
+    network, params = bundled
+    seq = _simulated("toothpaste", protocol, seed=7)
+    problem = TrialProblem(params, predict(network, seq).mapped(params.network_map), seq)
+    guess = problem.initial_guess()
+    ekf = guess.copy()
+    ekf[:, :4] = run_fused(params, seq, predict(network, seq)).mean
+    rng = np.random.default_rng(0)
+    perturbed = [guess + rng.normal(0.0, 1.0, guess.shape) * [0.05, 0.2, 10.0, 1.0, 0.02][: problem.dim]
+                 for _ in range(2)]
+    return problem, [ekf, solve_fixed_lag(problem, lag_s=1.0).mean, *perturbed]
+
+
 @pytest.mark.xfail(strict=True, reason="issue 16 is open: the clipped problem is not convex in which steps stick "
                                        "and different starts find different local optima (measured here: the EKF's, "
                                        "the fixed-lag and two perturbed starts 0.5–5.1° from the network start's "
@@ -205,23 +220,37 @@ def test_the_fast_path_is_the_custom_factor_graph(bundled):
 def test_every_start_reaches_the_same_optimum(bundled, protocol):
     """The network's trajectory, the EKF's, the fixed-lag smoother's and two perturbed starts: the
     same smoothed α to 0.01° and ω to 0.1 °/s (a well-posed problem, not a solver's path)."""
-    network, params = bundled
-    seq = _simulated("toothpaste", protocol, seed=7)
-    net = predict(network, seq).mapped(params.network_map)
-    problem = TrialProblem(params, net, seq)
+    problem, starts = _starts(bundled, protocol)
     reference = solve_batch(problem)
-    guess = problem.initial_guess()
-    ekf = guess.copy()
-    ekf[:, :4] = run_fused(params, seq, predict(network, seq)).mean
-    rng = np.random.default_rng(0)
-    perturbed = [guess + rng.normal(0.0, 1.0, guess.shape) * [0.05, 0.2, 10.0, 1.0, 0.02][: problem.dim]
-                 for _ in range(2)]
-    starts = [ekf, solve_fixed_lag(problem, lag_s=1.0).mean, *perturbed]
     assert reference.converged
     for start in starts:
         other = solve_batch(problem, start)
         assert other.converged
         _assert_same_trajectory(other.mean, reference.mean)
+
+
+@pytest.mark.parametrize("protocol", [Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL])
+def test_with_the_same_choices_held_every_start_reaches_the_same_optimum(bundled, protocol):
+    """What the starts above disagree on is the discrete choices (which steps stick, the direction
+    friction acts against), not the smooth problem they define: with the network start's choices
+    held from the first iteration, the other four land on its trajectory at its cost, though its
+    whitened Jacobian's condition number is above 10⁶ (measured 3·10⁶ and 10⁷), along the gain κ."""
+    problem, starts = _starts(bundled, protocol)
+    reference = solve_batch(problem)
+    prior = problem.prior_rows(reference.mean[0])
+    blocks = problem.linearise(reference.mean, gate=True, choices=reference.choices, prior=prior)
+    jacobian, _ = linear_solve.graph(blocks, prior).jacobian()
+    _, singular, vt = np.linalg.svd(jacobian, full_matrices=False)
+    assert singular[0] / singular[-1] > 1e6
+    weakest = (vt[-1].reshape(problem.steps, problem.dim) ** 2).sum(axis=0)
+    assert weakest[2] > 0.9  # the state's κ (fusion.state_space's layout: α, ω, κ, β, b_τ)
+    for start in starts:
+        own = solve_batch(problem, start)
+        assert not own.choices.same_as(reference.choices)  # … else this would not test the holding
+        held = solve_batch(problem, start, choices=reference.choices)
+        assert held.converged and held.choices.same_as(reference.choices)
+        _assert_same_trajectory(held.mean, reference.mean)
+        assert held.cost == pytest.approx(reference.cost, rel=1e-6)
 
 
 def test_more_lag_means_less_uncertainty():
