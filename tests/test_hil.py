@@ -63,7 +63,8 @@ def specs():
 
 def _manual_hil(spec, make, **kw):
     clock = ManualClock()
-    return run_hil_trial(spec, make, hil=HilConfig(realtime=False, request_timeout_s=LINK_TIMEOUT_S, **kw), clock=clock, sleep=clock.sleep)
+    hil = HilConfig(realtime=False, request_timeout_s=LINK_TIMEOUT_S, **kw)
+    return run_hil_trial(spec, make, hil=hil, clock=clock, sleep=clock.sleep)
 
 
 def _commands(trial) -> tuple[np.ndarray, np.ndarray]:
