@@ -36,7 +36,7 @@ The network and the prior can also be wrong the same way (a heavy object falls f
 barely moves); then only the torque ratio disagrees, and the same test on its innovations raises
 P of α to that disagreement, so the ratio is let in instead of gated out. What the sources'
 disagreement with the updated state shows beyond their variances is added to the estimate's α
-variance (:class:`~fusion.state_space.DisagreementFloor`, as the smoother adds it): not to the
+variance (:class:`~fusion.disagreement.DisagreementFloor`, as the smoother adds it): not to the
 filter's own P, whose gains it would change (measured, added to P⁻: NEES in bound 0.931 instead
 of 0.948 on the unseen objects; out of range 42 % instead of 72 %, and 1.56× the network's error
 on the worst object instead of 1.07×).
@@ -54,13 +54,12 @@ from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
 from fusion.data.timing import SAMPLE_RATE_HZ
+from fusion.disagreement import AGREEMENT_WINDOW_S, DisagreementFloor
 from fusion.dynamics import PivotModel
 from fusion.estimate import Estimate
 from fusion.grip_monitor import GripMonitor
 from fusion.state_space import (
-    AGREEMENT_WINDOW_S,
     GATE_PROBABILITY,
-    DisagreementFloor,
     EkfConfig,
     Rows,
     StateSpace,

@@ -14,7 +14,7 @@ of them, median 0.38°, up to 21°, and the two optima's costs differ by up to 8
 choices held from the first iteration, every start reaches the same optimum (``solve_batch``'s
 ``choices``): the smooth problem is well posed, its choices are not. The marginal
 covariances come from the elimination at the solution, and α's has the sources' disagreement with the
-solution added, as the EKF's has (:class:`~fusion.state_space.DisagreementFloor`, frame by frame along
+solution added, as the EKF's has (:class:`~fusion.disagreement.DisagreementFloor`, frame by frame along
 the trial).
 
 The fixed-lag smoother keeps a window of the last ``lag_s`` of states: each new frame joins it,

@@ -16,7 +16,8 @@ All in SI (rad, rad/s, ratio units).
   ω ≥ 0 (a prior that only falls), α ∈ [0, π] and |b_τ| ≤ 3σ as pseudo-measurements where violated.
 * Disagreement: how far each source of α (the network, the torque ratio) is from a state against
   how far it should be (:meth:`StateSpace.disagreement`); both fusions add what a window of it
-  shows beyond the variances to their estimate's α variance (:class:`DisagreementFloor`).
+  shows beyond the variances to their estimate's α variance
+  (:class:`~fusion.disagreement.DisagreementFloor`).
 * Outliers: a measurement whose normalised squared residual exceeds the χ² quantile of
   ``GATE_PROBABILITY`` (:func:`gate_threshold`) is left out — the EKF's NIS gate, and in the
   smoother a truncated quadratic loss at the same threshold.
@@ -24,7 +25,6 @@ All in SI (rad, rad/s, ratio units).
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import enum
 import math
@@ -33,7 +33,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.stats import chi2
 
-from fusion.data.timing import DT_S, SAMPLE_RATE_HZ
+from fusion.data.timing import DT_S
 from fusion.dynamics import PivotModel
 from fusion.torque import TorqueNoise
 
@@ -41,15 +41,12 @@ GATE_PROBABILITY = 0.9999
 FAST_SPEED_DEG_S = 60.0  # above this |ω| the network's R takes its fast inflation (EkfConfig.r_inflation_fast)
 CONSTRAINT_SIGMA_RAD_S = math.radians(1.0)
 ALPHA_CONSTRAINT_SIGMA_RAD = 0.1 * CONSTRAINT_SIGMA_RAD_S
-# The torque offset b_τ (the sensors' tare and drift) stays within this many of its stationary σ. Unbounded,
-# a filter the network pulls away from the ratio's angle puts the whole disagreement in b_τ (0.5, 7σ, out of
-# range): a wrong state fits the ratio, hidden from the gate, the fit tests and the choice of branch.
+# The torque offset b_τ (the sensors' tare and drift) stays within this many of its stationary σ.
+# Unbounded, a filter that the network pulls away from the ratio's angle puts the whole disagreement
+# in b_τ (0.5 in ratio units, 7σ, out of range), which makes a wrong state fit the ratio: the
+# disagreement is hidden from the gate, the fit tests and the linearisation's choice of branch.
 OFFSET_BOUND_SIGMAS = 3.0
 OFFSET_CONSTRAINT_SIGMA = 1e-3  # the bound's pseudo-measurement σ (ratio units)
-# The window (s) over which both fusions judge how their sources agree with the state: the prior-fit
-# test (:class:`fusion.ekf.PriorFallback`) and the disagreement floor. The IS hold; a third of a typical slide.
-AGREEMENT_WINDOW_S = 0.5
-AGREEMENT_PROBABILITY = 0.95  # the disagreement floor's test level: the level the fusions' NEES is judged at
 MIN_VARIANCE = 1e-12  # a variance floor where the model says "exactly" (a zero share, a fixed gain)
 ALPHA_VARIANCE_BOUND = (0.5 * math.pi) ** 2  # rad²: the most an angle in [0, π] can have, half at each end
 
@@ -112,46 +109,6 @@ class Rows:
     residual: np.ndarray
     variance: np.ndarray
     active: np.ndarray
-
-
-class DisagreementFloor:
-    """The variance the sources' recent disagreement adds to α's (rad²). For each source, over the
-    frames of the last ``window_samples`` that it measured: where its squared gaps to the state,
-    each over its expected variance (:meth:`StateSpace.disagreement`), sum beyond the χ² quantile
-    of ``AGREEMENT_PROBABILITY`` (the gaps are larger than the variances explain), their mean excess
-    over those variances; the largest, or 0. A Gaussian posterior's covariance does not depend on
-    its innovations, so where the prior, the network and the torque ratio disagree (out of the
-    training range: the prior's friction holding a heavy object that falls, the network barely
-    moving, the ratio reading the fall) the filter's P says nothing of it. This is covariance
-    matching on the state's residuals to each source (Mehra), averaged before it is clipped and only
-    where the test says so: a source that agrees within the variances adds nothing (summed, its chance excess would)."""
-
-    def __init__(self, window_samples: int = round(AGREEMENT_WINDOW_S * SAMPLE_RATE_HZ)) -> None:
-        self._window: collections.deque[np.ndarray] = collections.deque(maxlen=window_samples)
-        self._sums = np.zeros((4, 2))  # over the window, per source: gap², variance, gap²/variance, frames
-
-    def add(self, gap2: np.ndarray, variance: np.ndarray) -> float:
-        """Add this frame's squared gap and its expected variance per source (NaN: not measured);
-        the variance to add to α's."""
-        measured = np.isfinite(gap2) & np.isfinite(variance)
-        g, v = np.where(measured, gap2, 0.0), np.where(measured, variance, 0.0)
-        frame = np.stack([g, v, np.divide(g, v, out=np.zeros_like(g), where=measured), measured.astype(float)])
-        if len(self._window) == self._window.maxlen:
-            self._sums -= self._window[0]
-        self._window.append(frame)
-        self._sums += frame
-        gaps, variances, normalised, counts = self._sums
-        floor = 0.0
-        for source in range(len(counts)):
-            frames = round(counts[source])
-            if frames and normalised[source] > _agreement_bound(frames):
-                floor = max(floor, (gaps[source] - variances[source]) / frames)
-        return float(floor)
-
-
-@lru_cache(maxsize=128)
-def _agreement_bound(frames: int) -> float:
-    return float(chi2.ppf(AGREEMENT_PROBABILITY, frames))
 
 
 class StateSpace:
@@ -358,7 +315,7 @@ class StateSpace:
         fold where none is), R_τ the ratio's whole variance at the state's speed (its offset's
         stationary share and the white part: the ratio as a source of its own, not through the
         filter's estimate of its offset) and s its slope there. Both fusions add what the recent
-        ones show beyond their variances to P_αα (:class:`DisagreementFloor`)."""
+        ones show beyond their variances to P_αα (:class:`~fusion.disagreement.DisagreementFloor`)."""
         alpha = x[..., 0]
         net = np.isfinite(z_alpha) & np.isfinite(var_alpha)
         gap2 = [np.where(net, (z_alpha - alpha) ** 2, np.nan)]

@@ -23,11 +23,12 @@ import math
 import numpy as np
 
 from fusion.data.sequences import TrialSequence
+from fusion.disagreement import DisagreementFloor
 from fusion.dynamics import PivotModel, grip_force
 from fusion.estimate import Estimate
 from fusion.fused import FusionParams
 from fusion.grip_monitor import held_frames
-from fusion.state_space import MIN_VARIANCE, DisagreementFloor, Rows, StateSpace
+from fusion.state_space import MIN_VARIANCE, Rows, StateSpace
 from fusion.torque import measured_ratios
 
 
@@ -133,7 +134,7 @@ class TrialProblem:
 
     def disagreement_floor(self, mean: np.ndarray, alpha_var: np.ndarray) -> np.ndarray:
         """(T,) rad²: what the sources' recent disagreement with a trajectory (T, dim) of α variances
-        (T,) adds to α's — the EKF's floor (:class:`~fusion.state_space.DisagreementFloor`), frame by frame."""
+        (T,) adds to α's — the EKF's floor (:class:`~fusion.disagreement.DisagreementFloor`), frame by frame."""
         floor = DisagreementFloor()
         gap2, variance = self.space.disagreement(mean, alpha_var, self.z[:, 0], self.variance[:, 0], self.ratio)
         return np.array([floor.add(g, v) for g, v in zip(gap2, variance)])

@@ -14,6 +14,7 @@ from scipy.stats import chi2
 
 from fusion.data.channels import N_CHANNELS, global_index
 from fusion.data.sequences import TrialSequence
+from fusion.disagreement import DisagreementFloor
 from fusion.dynamics import PivotModel, PriorParams
 from fusion.ekf import PivotEkf, PriorFallback, PriorFitMonitor
 from fusion.estimate import Estimate
@@ -26,7 +27,6 @@ from fusion.state_space import (
     ALPHA_VARIANCE_BOUND,
     FAST_SPEED_DEG_S,
     Correlation,
-    DisagreementFloor,
     EkfConfig,
     StateSpace,
     bounded_angle_covariance,

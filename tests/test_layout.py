@@ -15,7 +15,8 @@ LAYERS = (
     ("fusion.data",),  # the data model
     ("fusion.estimate", "calibration"),  # the one estimate type; calibration maths on any Gaussian estimate
     ("fusion.dynamics", "fusion.torque", "fusion.grip_monitor"),  # what the estimators assume of the object and grip
-    ("fusion.state_space",),  # the one state-space model both fusions solve
+    ("fusion.state_space", "fusion.disagreement"),  # the one state-space model both fusions solve, and what
+    # the sources' disagreement with its state adds to α's variance
     ("fusion.learned",),  # the network as a measurement
     ("fusion.noise", "fusion.ekf", "fusion.fused", "fusion.trial_problem", "fusion.linear_solve", "fusion.trial_factors",
      "fusion.smoother"),  # estimation
