@@ -93,6 +93,11 @@ def assert_trials_equal(a: Trial, b: Trial) -> None:
         np.testing.assert_array_equal(a.extra[name], b.extra[name], err_msg=f"extra {name}")
 
 
+# The driver's wait for one Modbus answer in the HIL tests (s, wall time; the rig's is 0.1 s): the
+# machine's load is not their subject, and on a loaded one a slow answer must not read as a link fault.
+HIL_LINK_TIMEOUT_S = 0.5
+
+
 class ManualClock:
     """A clock that moves only when slept on: real-time loops run at machine-independent speed."""
 

@@ -16,7 +16,7 @@ import signal
 
 import numpy as np
 import pytest
-from conftest import ManualClock
+from conftest import HIL_LINK_TIMEOUT_S, ManualClock
 
 pytest.importorskip("pymodbus", reason="the HIL path needs the rig extra (pymodbus)")
 
@@ -40,11 +40,7 @@ AT_S = 0.8  # after the loosening (0.5 s), well before the controller closes
 TICK_S = 1.0 / 60.0
 W = WatchdogConfig()
 STALL_S = 1.5
-# The driver's wait for one Modbus answer (s, wall time; the rig's is 0.1 s): on a manual clock a
-# loaded machine's slow answer must not read as the link fault under test. A late answer comes
-# later than every try of one transaction.
-LINK_TIMEOUT_S = 0.5
-LATE_S = LINK_TIMEOUT_S * (1 + RobotiqConfig.retries) + 0.3
+LATE_S = HIL_LINK_TIMEOUT_S * (1 + RobotiqConfig.retries) + 0.3  # later than every try of one transaction (wall s)
 
 # fault → (the watchdog that ends the trial, how long it may take to notice, s of simulated time)
 CASES = {
@@ -91,7 +87,7 @@ def run_faulty(make_loop, spec, plan: FaultPlan, transport: str, path):
     interrupted = None
     with TrialRecorder(path, meta=meta, clock=clock) as recorder:
         try:
-            hil = HilConfig(transport=transport, realtime=False, settle_s=0.5, request_timeout_s=LINK_TIMEOUT_S)
+            hil = HilConfig(transport=transport, realtime=False, settle_s=0.5, request_timeout_s=HIL_LINK_TIMEOUT_S)
             outcome = run_hil_trial(spec, make_loop, hil=hil, clock=clock, sleep=clock.sleep, faults=injector,
                                     recorder=recorder)
         except TrialInterrupted as err:

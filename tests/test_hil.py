@@ -14,7 +14,7 @@ import signal
 
 import numpy as np
 import pytest
-from conftest import ManualClock
+from conftest import HIL_LINK_TIMEOUT_S, ManualClock
 
 pytest.importorskip("pymodbus", reason="the HIL path needs the rig extra (pymodbus)")
 
@@ -39,7 +39,6 @@ from fusion.studies.control import ControlSetup, control_specs  # noqa: E402
 
 EXAMPLE = "examples/rig.toml"
 PATIENT = WatchdogConfig(stale_after_s=10.0, max_late_s=10.0)  # real-time tests: the machine's load is not their subject
-LINK_TIMEOUT_S = 0.5  # s wall for one Modbus answer (the rig's 0.1 s): nor is a loaded machine's slow answer
 # How far the rig loop's commands may drift from the simulated loop's (frames): on these trials its estimate
 # sees the slide begin 3 frames after the simulated loop's, and t_wait on the rig's clock can move one more.
 SHIFT_FRAMES = 4
@@ -63,7 +62,7 @@ def specs():
 
 def _manual_hil(spec, make, **kw):
     clock = ManualClock()
-    hil = HilConfig(realtime=False, request_timeout_s=LINK_TIMEOUT_S, **kw)
+    hil = HilConfig(realtime=False, request_timeout_s=HIL_LINK_TIMEOUT_S, **kw)
     return run_hil_trial(spec, make, hil=hil, clock=clock, sleep=clock.sleep)
 
 
@@ -147,7 +146,7 @@ def test_hil_in_real_time(setup, specs) -> None:
     The watchdogs' time bounds are widened: under the suite's load a tick once ended 222 ms late,
     and the machine's load is not this test's subject (the watchdogs have their own tests, on a
     manual clock and with injected stalls)."""
-    hil = HilConfig(watchdogs=PATIENT, request_timeout_s=LINK_TIMEOUT_S)
+    hil = HilConfig(watchdogs=PATIENT, request_timeout_s=HIL_LINK_TIMEOUT_S)
     out = run_hil_trial(specs[0], setup.factory(EstimatorKind.LSTM, PolicyKind.PAPER), hil=hil)
     assert not out.failed, out.reason
     assert len(out.tick_s) > 60 and all(t > 0 for t in out.tick_s)
