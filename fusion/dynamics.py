@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tempfile
 import threading
 from collections.abc import Callable, Sequence
 from functools import lru_cache
@@ -38,6 +37,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from fusion.casadi_calls import BufferedCall, compiled
 from fusion.data.channels import global_index
 from fusion.data.sequences import TrialSequence
 from fusion.data.timing import DT_S
@@ -145,67 +145,7 @@ def _functions(augmented: bool, kappa: float, beta: float, damping: float, gamma
     return step, jac, accel_jac, jac_along
 
 
-_COMPILED: dict[tuple, ca.Function] = {}  # this process's compiled functions, by what they were built from
-
-
-class _BufferedCall:
-    """``function`` evaluated in place through casadi's ``FunctionBuffer`` on preallocated numpy
-    arrays: about 5 µs a call from Python, against 40 µs for ``function(x, u)`` and as much again
-    for converting its DM results to numpy — most of a single 60 Hz step's cost in the EKF and the
-    controller. The function itself is evaluated (a wrapper around it, e.g. one densifying its
-    outputs, would run in casadi's virtual machine even where the function is compiled: 4× slower
-    for the controller's forecast), so the numbers are the same. Inputs are dense; each output comes
-    back as a fresh dense array of its casadi shape, its structural zeros 0. One set of buffers:
-    not for sharing between threads."""
-
-    def __init__(self, function: ca.Function) -> None:
-        if not all(function.sparsity_in(i).is_dense() for i in range(function.n_in())):
-            raise ValueError(f"{function.name()} has a sparse input; in-place evaluation here takes dense ones")
-        self._ins = [np.zeros(function.numel_in(i)) for i in range(function.n_in())]
-        sparsities = [function.sparsity_out(i) for i in range(function.n_out())]
-        self._outs = [np.zeros(sp.nnz()) for sp in sparsities]
-        self._shapes = [sp.size() for sp in sparsities]
-        # the (rows, columns) of each output's stored entries
-        self._where = [tuple(np.array(i, dtype=int) for i in sp.get_triplet()) for sp in sparsities]
-        self._buffer, self._evaluate = function.buffer()
-        for i, a in enumerate(self._ins):
-            self._buffer.set_arg(i, memoryview(a))
-        for i, a in enumerate(self._outs):
-            self._buffer.set_res(i, memoryview(a))
-
-    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
-        for buffer, arg in zip(self._ins, args):
-            buffer[:] = np.ravel(arg, order="F")  # casadi's matrices are column-major
-        self._evaluate()
-        results = []
-        for values, shape, where in zip(self._outs, self._shapes, self._where):
-            out = np.zeros(shape)
-            out[where] = values
-            results.append(out)
-        return results
-
-
-_BUFFERED: dict[tuple, _BufferedCall] = {}  # this process's in-place evaluations, per thread (PivotModel._call)
-
-
-def _compiled(key: tuple, build: Callable[[], ca.Function]) -> ca.Function:
-    """``build()`` compiled to machine code by the system's C compiler, once per process and ``key``
-    (about 0.2 s), for the hot paths whose casadi work outweighs the call's own overhead (about 40 µs
-    from Python): the controller's forecast (its fold over the horizon, mapped over the sigma
-    points, about a quarter of casadi's virtual machine's time) and the smoother's linearisation
-    (the step's Jacobian mapped over a window or a trial, a third); without a working compiler, as built."""
-    if key not in _COMPILED:
-        function = build()
-        try:
-            with tempfile.TemporaryDirectory(prefix="pivot-casadi-") as folder:  # loaded before it is removed
-                args = function.mx_in()
-                _COMPILED[key] = ca.Function(f"{function.name()}_jit", args, function.call(args),
-                                             {"jit": True, "compiler": "shell", "jit_temp_suffix": True,
-                                              "jit_cleanup": False,
-                                              "jit_options": {"flags": ["-O2"], "directory": folder, "cleanup": False}})
-        except RuntimeError:  # no C compiler (or it failed): casadi's virtual machine, the same numbers
-            _COMPILED[key] = function
-    return _COMPILED[key]
+_BUFFERED: dict[tuple, BufferedCall] = {}  # this process's in-place evaluations, per thread (PivotModel._call)
 
 
 class PivotModel:
@@ -220,12 +160,12 @@ class PivotModel:
         for key, function in (("step", self._step), ("step_jacobian", self._jac), ("acceleration_jacobian", self._accel)):
             self._call(key, lambda f=function: f)  # built now, not in the first frame that steps
 
-    def _call(self, key: Any, function: Callable[[], ca.Function]) -> _BufferedCall:
-        """``function()`` as a :class:`_BufferedCall`, built once per thread, constants and ``key``
+    def _call(self, key: Any, function: Callable[[], ca.Function]) -> BufferedCall:
+        """``function()`` as a :class:`BufferedCall`, built once per thread, constants and ``key``
         (about 0.4 ms: a fixed-lag window that grows by a step each frame would pay it every frame)."""
         full_key = (threading.get_ident(), self.params, self.augmented, key)
         if full_key not in _BUFFERED:
-            _BUFFERED[full_key] = _BufferedCall(function())
+            _BUFFERED[full_key] = BufferedCall(function())
         return _BUFFERED[full_key]
 
     def initial_state(self) -> np.ndarray:
@@ -282,7 +222,7 @@ class PivotModel:
         where given, else against each state's own (:meth:`direction`)."""
         t, along = len(states), directions is not None
         function = self._jac_along if along else self._jac
-        jac = _compiled((self.params, self.augmented, "step_jacobian", along), lambda: function)  # smoother's hot path
+        jac = compiled((self.params, self.augmented, "step_jacobian", along), lambda: function)  # smoother's hot path
         args = [np.asarray(states, float).T, np.asarray(inputs, float).T]
         if along:
             args.append(np.asarray(directions, float)[None, :])
@@ -296,7 +236,7 @@ class PivotModel:
         x0s, inputs = np.asarray(x0s, dtype=float), np.asarray(inputs, dtype=float)
         key = (inputs.shape[-2], len(x0s))
         # fold: only the last state; map: every start with its own inputs
-        final = self._call(("final", *key), lambda: _compiled((self.params, self.augmented, *key),
+        final = self._call(("final", *key), lambda: compiled((self.params, self.augmented, *key),
                                                               lambda: self._step.fold(key[0]).map(key[1])))
         per_start = np.broadcast_to(inputs, (len(x0s), *inputs.shape[-2:]))
         return final(x0s.T, per_start.transpose(2, 0, 1).reshape(2, -1))[0].T

@@ -504,9 +504,10 @@ def test_the_loop_is_built_before_its_first_tick(setup, monkeypatch):
     """Every casadi Function the fused / risk-aware loop uses is built in the loop's setup, none in
     its ticks (a fold or map built on a first call would land in the frame that first predicts), and
     so are the buffers they are evaluated through."""
+    import fusion.casadi_calls
     import fusion.dynamics
 
-    monkeypatch.setattr(fusion.dynamics, "_COMPILED", {})  # as in a fresh process: nothing compiled yet
+    monkeypatch.setattr(fusion.casadi_calls, "COMPILED", {})  # as in a fresh process: nothing compiled yet
     monkeypatch.setattr(fusion.dynamics, "_BUFFERED", {})
     builds = [0]
     for name in ("fold", "map"):
@@ -517,7 +518,7 @@ def test_the_loop_is_built_before_its_first_tick(setup, monkeypatch):
 
     def make(*args):
         loop = factory(*args)
-        at_setup.append((builds[0], len(fusion.dynamics._COMPILED), len(fusion.dynamics._BUFFERED)))
+        at_setup.append((builds[0], len(fusion.casadi_calls.COMPILED), len(fusion.dynamics._BUFFERED)))
         return loop
 
     (spec,) = control_specs(select_objects("toothpaste"), goals=[45.0], approaches=[0.0], seed=0)
@@ -525,7 +526,7 @@ def test_the_loop_is_built_before_its_first_tick(setup, monkeypatch):
     extra = out.outcome.trial.extra
     assert (extra["predicted_rest_deg"] != extra["est_alpha_deg"]).any()  # the ticks did predict through casadi
     assert at_setup[0][0] > 0 and builds[0] == at_setup[0][0]
-    assert at_setup[0][1] > 0 and len(fusion.dynamics._COMPILED) == at_setup[0][1]  # nor compiled in a tick
+    assert at_setup[0][1] > 0 and len(fusion.casadi_calls.COMPILED) == at_setup[0][1]  # nor compiled in a tick
     assert at_setup[0][2] > 0 and len(fusion.dynamics._BUFFERED) == at_setup[0][2]  # nor buffered
 
 

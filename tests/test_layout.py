@@ -14,7 +14,8 @@ ROOT = Path(__file__).resolve().parents[1]
 LAYERS = (
     ("fusion.data",),  # the data model
     ("fusion.estimate", "calibration"),  # the one estimate type; calibration maths on any Gaussian estimate
-    ("fusion.dynamics", "fusion.torque", "fusion.grip_monitor"),  # what the estimators assume of the object and grip
+    ("fusion.casadi_calls", "fusion.dynamics", "fusion.torque", "fusion.grip_monitor"),  # what the estimators assume of
+    # the object and grip, and the fast casadi evaluation the prior runs on
     ("fusion.state_space", "fusion.disagreement"),  # the one state-space model both fusions solve, and what
     # the sources' disagreement with its state adds to α's variance
     ("fusion.learned",),  # the network as a measurement
