@@ -44,6 +44,7 @@ from fusion.data.timing import DT_S
 from fusion.data.trial import Trial
 
 RK_STEPS = 2  # RK4 sub-steps per 60 Hz sample
+REGULARISED_RK_STEPS = 4  # … of the regularised step (:func:`_regularised`)
 MOVING_RAD_S = math.radians(5.0)  # identification fits samples faster than this
 _GFZ = [global_index(0, "gfZ"), global_index(1, "gfZ")]
 _FRICTION = [global_index(0, "friction_est"), global_index(1, "friction_est")]
@@ -125,8 +126,8 @@ def _functions(augmented: bool, kappa: float, beta: float, damping: float, gamma
     k, b = (x[2], x[3]) if augmented else (kappa, beta)
     accel_along = (k * ca.cos(u[1] + x[0]) - d * u[0] * (b + gamma * _strengthening(d * x[1], omega_c))
                    - damping * x[1])
-    ode = ca.Function("pivot_ode", [x, ca.vertcat(u, d)],
-                      [ca.vertcat(x[1], accel_along, *([0, 0] if augmented else []))])
+    rhs = ca.vertcat(x[1], accel_along, *([0, 0] if augmented else []))
+    ode = ca.Function("pivot_ode", [x, ca.vertcat(u, d)], [rhs])
     accel = ca.substitute(accel_along, d, _direction(x, u, k, swings))
     # casadi's fixed-step RK4 as one SX expression: mapped over a trial it is a few µs a step
     xs, us, ds = ca.SX.sym("x", n), ca.SX.sym("u", 2), ca.SX.sym("d")
@@ -142,7 +143,21 @@ def _functions(augmented: bool, kappa: float, beta: float, damping: float, gamma
     step = ca.Function("pivot_step", [xs, us], [x_next], ["x", "u"], ["x_next"])
     jac = ca.Function("pivot_step_jac", [xs, us], [x_next, f], ["x", "u"], ["x_next", "F"])
     accel_jac = ca.Function("pivot_accel_jac", [x, u], [accel, ca.jacobian(accel, x)], ["x", "u"], ["accel", "H"])
-    return step, jac, accel_jac, jac_along
+    return step, jac, accel_jac, jac_along, _regularised(x, u, d, rhs)
+
+
+def _regularised(x: ca.SX, u: ca.SX, d: ca.SX, rhs: ca.SX) -> ca.Function:
+    """The step (and its Jacobian) of the ODE ``rhs`` in x, u with friction regularised, a smooth
+    stand-in for the prior: the direction d friction acts against is tanh(ω/v) throughout the sample
+    instead of the sign at its start, and nothing is clipped, so the object creeps at a speed of order
+    v where friction would hold it. RK4 on ``REGULARISED_RK_STEPS`` sub-steps, stable while friction's
+    slope at rest N·β/v stays below about 2.8 a sub-step: N·β up to 670 rad/s² at v = 1 rad/s."""
+    v = ca.SX.sym("v")  # the regularisation's speed scale, rad/s
+    ode = ca.Function("pivot_ode_regularised", [x, ca.vertcat(u, v)], [ca.substitute(rhs, d, ca.tanh(x[1] / v))])
+    xs, us, vs = ca.SX.sym("x", x.numel()), ca.SX.sym("u", 2), ca.SX.sym("v")
+    x_next = ca.simpleRK(ode, REGULARISED_RK_STEPS, 4)(xs, ca.vertcat(us, vs), DT_S)
+    return ca.Function("pivot_step_regularised", [xs, us, vs], [x_next, ca.jacobian(x_next, xs)], ["x", "u", "v"],
+                       ["x_next", "F"])
 
 
 _BUFFERED: dict[tuple, BufferedCall] = {}  # this process's in-place evaluations, per thread (PivotModel._call)
@@ -155,7 +170,7 @@ class PivotModel:
         self.params = params
         self.augmented = augmented
         self.n = 4 if augmented else 2
-        self._step, self._jac, self._accel, self._jac_along = _functions(augmented, *(getattr(params, f) for f in (
+        self._step, self._jac, self._accel, self._jac_along, self._regularised = _functions(augmented, *(getattr(params, f) for f in (
             "kappa", "beta", "damping", "gamma", "omega_c", "friction_stops", "swings")))
         for key, function in (("step", self._step), ("step_jacobian", self._jac), ("acceleration_jacobian", self._accel)):
             self._call(key, lambda f=function: f)  # built now, not in the first frame that steps
@@ -227,6 +242,17 @@ class PivotModel:
         if along:
             args.append(np.asarray(directions, float)[None, :])
         x_next, f = self._call(("step_jacobian_each", t, along), lambda: jac.map(t))(*args)
+        return x_next.T, f.reshape(self.n, t, self.n).transpose(1, 0, 2)
+
+    def regularised_step_jacobian_each(self, states: np.ndarray, inputs: np.ndarray,
+                                       speed_scale_rad_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """As :meth:`step_jacobian_each`, on the step with friction regularised at the speed scale v
+        (:func:`_regularised`): smooth in the state, the smoother's way to a start that does not
+        depend on its own."""
+        t = len(states)
+        jac = compiled((self.params, self.augmented, "regularised"), lambda: self._regularised)
+        x_next, f = self._call(("regularised_each", t), lambda: jac.map(t))(
+            np.asarray(states, float).T, np.asarray(inputs, float).T, np.array([speed_scale_rad_s]))
         return x_next.T, f.reshape(self.n, t, self.n).transpose(1, 0, 2)
 
     def simulate_final(self, x0s: np.ndarray, inputs: np.ndarray) -> np.ndarray:

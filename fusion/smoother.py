@@ -4,24 +4,30 @@ allows online), on gtsam's linear elimination.
 
 Each iteration: the trial's residuals and Jacobians in one vectorised pass
 (:class:`fusion.trial_problem.TrialProblem`), one ``JacobianFactor`` per step, gtsam's sequential
-QR for the step (:mod:`fusion.linear_solve`). The linearisation's discrete choices (gates,
-violated constraints, the prior's clip's branch) are made for a few Gauss-Newton iterations,
-the first ungated, then held while Gauss-Newton with a line search solves the smooth problem they define
-(:func:`_gauss_newton`). The clipped problem is not convex in which steps stick: from different starts
-the held choices can differ and so can the optimum (measured on 60 of the bundled model's unseen-object
-trials, started from the EKF's trajectory instead of the network's: α within 0.1° of each other on 30 %
-of them, median 0.38°, up to 21°, and the two optima's costs differ by up to 84 %); with the same
-choices held from the first iteration, every start reaches the same optimum (``solve_batch``'s
-``choices``): the smooth problem is well posed, its choices are not. The marginal
-covariances come from the elimination at the solution, and α's has the sources' disagreement with the
-solution added, as the EKF's has (:class:`~fusion.disagreement.DisagreementFloor`, frame by frame along
-the trial).
+QR for the step (:mod:`fusion.linear_solve`), Gauss-Newton with a line search (:func:`_gauss_newton`).
+
+The prior's clip (friction stops the object but never pushes it back) and its switch of friction's
+direction make the problem piecewise smooth, and searched from different starts it ended on different
+branches (which steps stick) and so on different optima: on 60 of the bundled model's unseen-object
+trials, α within 0.1° between two starts on 30 % of them, up to 21° apart. So the search for it starts
+from a smooth problem with one optimum (:func:`_regularised_optimum`): the same prior with friction
+regularised (its direction tanh(ω/v), no clip) and the measurement rows and R that the network's own
+trajectory makes, held, which every start reaches. The clipped problem's choices (gates, the clip's
+branches, R) are made once there and held while Gauss-Newton solves the problem they define; where a
+step is within ``CLIP_BLEND_RAD_S`` of the clip's boundary its two branches are blended (a state that
+nearly stops counts as both), so the choices, and the optimum, move continuously with the point they
+are made at rather than jumping between branches (:func:`_from_regularised`). From the network's,
+the EKF's (with and without an RTS pass), iSAM2's, the fixed-lag smoother's and perturbed starts, the
+batch solve lands on the same trajectory; the whitened Jacobian is badly conditioned all the same
+(above 10⁶, along the gain κ). The marginal covariances come from the elimination at the solution,
+and α's has the sources' disagreement with the solution added, as the EKF's has
+(:class:`~fusion.disagreement.DisagreementFloor`, frame by frame along the trial).
 
 The fixed-lag smoother keeps a window of the last ``lag_s`` of states: each new frame joins it,
 one Gauss-Newton iteration relinearises and solves the window, and the oldest state leaves with
 its estimate and marginal covariance, marginalised into a linear prior on the next (gtsam's
-partial elimination). At the trial's end the last window is iterated to convergence, so with a
-lag longer than the trial it is the batch solve. We solve the window ourselves rather than
+partial elimination). At the trial's end the last window is solved as the batch is, from its
+smooth start, so with a lag longer than the trial it is the batch solve. We solve the window ourselves rather than
 through gtsam's ``BatchFixedLagSmoother`` (which re-solves it with Python factor callbacks,
 seconds a trial); its ``IncrementalFixedLagSmoother`` (iSAM2), on the same rows as Python factors
 (:mod:`fusion.trial_factors`), is timed beside this one by ``pivot bench fuse``.
@@ -33,6 +39,7 @@ A model recalibrated by ``pivot calibrate`` also carries a map of the smoother's
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import warnings
@@ -64,6 +71,9 @@ STEP_TOLERANCE = (5e-5, 5e-4)  # converged when no α (rad) and no ω (rad/s) mo
 COST_TOLERANCE = 1e-6  # … or the step lowered the cost by less than this share of it
 MODEL_AGREEMENT = 0.25  # a step is taken whole when the cost along it bends within this share of its linear model's
 STEP_RANGE = (0.1, 2.0)  # the shares of a Gauss-Newton step a line search may take
+REGULARISED_RAD_S = 1.0  # friction's speed scale in the smooth problem the search starts from (57 °/s)
+REGULARISED_TOLERANCE = 0.1  # that problem is solved to this share of the tolerances above
+CLIP_BLEND_RAD_S = 0.2  # the clip's branches blended within this speed of its boundary where they are chosen (11 °/s)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,19 +100,22 @@ class Solution:
     choices: ActiveSet | None = None  # the batch solve's held choices
 
 
-def _small(delta: np.ndarray) -> bool:
-    return bool(np.all(np.abs(delta[:, :2]) <= STEP_TOLERANCE))
+def _small(delta: np.ndarray, share: float) -> bool:
+    return bool(np.all(np.abs(delta[:, :2]) <= share * np.asarray(STEP_TOLERANCE)))
 
 
 def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Callable[[np.ndarray], tuple],
-                  *, gate: bool, first_gated: bool,
-                  held: ActiveSet | None = None) -> tuple[np.ndarray, Any, int, bool, Blocks]:
+                  *, gate: bool, first_gated: bool, held: ActiveSet | None = None,
+                  regularised_rad_s: float | None = None, tolerance_share: float = 1.0,
+                  marginals: bool = True) -> tuple[np.ndarray, Any, int, bool, Blocks]:
     """Iterate states x (L, dim) of steps ``start`` … to convergence: (x, the Bayes net of the
-    problem at x, linearisations, converged, the blocks at x under the held choices).
-    ``first_gated``: gate from the first iteration on; ``held``: choices to hold from the first.
+    problem at x — None without ``marginals`` —, linearisations, converged, the blocks at x under
+    the held choices). ``first_gated``: gate from the first iteration on; ``held``: choices to hold
+    from the first; ``regularised_rad_s``: on the prior with friction regularised
+    (:meth:`TrialProblem.linearise`); ``tolerance_share``: the share of the tolerances below to converge to.
 
-    The linearisation's choices (:class:`~fusion.trial_problem.ActiveSet`: gates, violated
-    constraints, the torque's R at the state's speed, the clip's branches) are re-made at every
+    Unless ``held``, the linearisation's choices (:class:`~fusion.trial_problem.ActiveSet`: gates,
+    violated constraints, the torque's R at the state's speed, the clip's branches) are re-made at every
     Gauss-Newton iterate until they repeat or for ``FREEZE_AFTER`` iterations, then held: re-made
     at every iterate they cycle (the object stopping within one step or the next, a constraint on
     and off), since the optimum of the clipped problem often sits on such a boundary, which neither
@@ -110,10 +123,12 @@ def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Calla
     Gauss-Newton with a line search (:func:`_line_search`) until a step is below ``STEP_TOLERANCE``
     or lowers the cost by less than ``COST_TOLERANCE`` of it."""
     choices, frozen, iteration = held, held is not None, 1
-    blocks = problem.linearise(x, start, gate=gate and (first_gated or frozen), choices=held, prior=prior(x[0]))
+    linearise = functools.partial(problem.linearise, regularised_rad_s=regularised_rad_s)
+    blocks = linearise(x, start, gate=gate and (first_gated or frozen), choices=held, prior=prior(x[0]))
 
     def ended(converged: bool, bayes_net: Any = None) -> tuple[np.ndarray, Any, int, bool, Blocks]:
-        bayes_net = solve(blocks, prior(x[0]))[1] if bayes_net is None else bayes_net
+        if bayes_net is None and marginals:
+            bayes_net = solve(blocks, prior(x[0]))[1]
         return x, bayes_net, min(iteration, MAX_ITERATIONS), converged, blocks
 
     while iteration < MAX_ITERATIONS:
@@ -123,19 +138,18 @@ def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Calla
         if not frozen:
             x = x + delta
             iteration += 1
-            blocks = problem.linearise(x, start, gate=gate, prior=prior(x[0]))
+            blocks = linearise(x, start, gate=gate, prior=prior(x[0]))
             continue
-        if _small(delta):  # x is where the held problem's step would take it
+        if _small(delta, tolerance_share):  # x is where the held problem's step would take it
             return ended(True, bayes_net)
         before = blocks.cost
         step, blocks, used = _line_search(x, blocks, delta, prior(x[0])[0], MAX_ITERATIONS - iteration,
-                                          lambda y: problem.linearise(y, start, gate=gate, choices=choices,
-                                                                      prior=prior(y[0])))
+                                          lambda y: linearise(y, start, gate=gate, choices=choices, prior=prior(y[0])))
         iteration += used
         if step is None:  # no share of the step lowers the cost: x is as low as the held problem goes
             return ended(iteration < MAX_ITERATIONS)
         x = x + step
-        if _small(step) or before - blocks.cost <= COST_TOLERANCE * blocks.cost:
+        if _small(step, tolerance_share) or before - blocks.cost <= tolerance_share * COST_TOLERANCE * blocks.cost:
             return ended(True)
     return ended(False)
 
@@ -174,14 +188,42 @@ def _line_search(x: np.ndarray, blocks: Blocks, delta: np.ndarray, prior_a: np.n
     return share * delta, best, len(tried)
 
 
-def solve_batch(problem: TrialProblem, start: np.ndarray | None = None, *, gate: bool = True,
-                choices: ActiveSet | None = None) -> Solution:
-    """Every step at once, from ``start`` (T, dim; default :meth:`TrialProblem.initial_guess`);
-    ``choices`` (another solve's :attr:`Solution.choices`) held from the first iteration instead of
-    made along the way."""
+def _regularised_optimum(problem: TrialProblem, x: np.ndarray, start: int,
+                         prior: Callable[[np.ndarray], tuple]) -> tuple[np.ndarray, int]:
+    """States x (L, dim) of steps ``start`` … moved to the optimum of the smooth problem the search
+    for the clipped one starts from, and the linearisations it took: the prior with friction
+    regularised (:data:`REGULARISED_RAD_S`), ungated, with the rows and R the network's own
+    trajectory makes, held. It has one optimum, solved to a tight tolerance, so what follows from
+    it does not depend on x."""
+    network = problem.initial_guess()[start:start + len(x)]
+    held = problem.linearise(network, start, gate=False, regularised_rad_s=REGULARISED_RAD_S).choices
+    x, _, iterations, _, _ = _gauss_newton(problem, x, start, prior, gate=False, first_gated=False, held=held,
+                                           regularised_rad_s=REGULARISED_RAD_S, tolerance_share=REGULARISED_TOLERANCE,
+                                           marginals=False)
+    return x, iterations
+
+
+def _from_regularised(problem: TrialProblem, x: np.ndarray, start: int, prior: Callable[[np.ndarray], tuple],
+                      *, gate: bool, first_gated: bool) -> tuple[np.ndarray, Any, int, bool, Blocks]:
+    """:func:`_gauss_newton` on the clipped problem, from x through the regularised one's optimum
+    (:func:`_regularised_optimum`), with the choices (gates, the clip's branches, R) made there, held;
+    the linearisations count both. A prior with neither a clip nor friction's direction to regularise
+    is smooth already: then from x, as :func:`_gauss_newton` makes its choices."""
+    params = problem.space.model.params
+    if not (params.friction_stops or params.swings):
+        return _gauss_newton(problem, x, start, prior, gate=gate, first_gated=first_gated)
+    x, regularised = _regularised_optimum(problem, x, start, prior)
+    held = problem.linearise(x, start, gate=gate, prior=prior(x[0]), blend_rad_s=CLIP_BLEND_RAD_S).choices
+    x, bayes_net, iterations, converged, blocks = _gauss_newton(problem, x, start, prior, gate=gate,
+                                                                first_gated=first_gated, held=held)
+    return x, bayes_net, regularised + iterations, converged, blocks
+
+
+def solve_batch(problem: TrialProblem, start: np.ndarray | None = None, *, gate: bool = True) -> Solution:
+    """Every step at once, from ``start`` (T, dim; default :meth:`TrialProblem.initial_guess`)."""
     x = problem.initial_guess() if start is None else np.array(start, dtype=float)
-    x, bayes_net, iterations, converged, blocks = _gauss_newton(problem, x, 0, problem.prior_rows, gate=gate,
-                                                                first_gated=False, held=choices)
+    x, bayes_net, iterations, converged, blocks = _from_regularised(problem, x, 0, problem.prior_rows, gate=gate,
+                                                                    first_gated=False)
     return Solution(mean=x, cov=marginal_covariances(bayes_net, problem.dim), iterations=iterations,
                     converged=converged, cost=blocks.cost, choices=blocks.choices)
 
@@ -223,8 +265,9 @@ class FixedLagSmoother:
     def finish(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
         """The states still in the window at the trial's end, iterated to convergence; that last
         solve's (iterations, converged, cost) are left in ``final``."""
-        x, bayes_net, iterations, converged, blocks = _gauss_newton(self.problem, self.x, self.start, self._prior_rows,
-                                                                    gate=self.gate, first_gated=True)
+        x, bayes_net, iterations, converged, blocks = _from_regularised(self.problem, self.x, self.start,
+                                                                        self._prior_rows, gate=self.gate,
+                                                                        first_gated=True)
         self.final = (iterations, converged, blocks.cost)
         cov = marginal_covariances(bayes_net, self.problem.dim)
         return [(self.start + j, x[j], cov[j]) for j in range(len(x))]

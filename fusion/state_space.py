@@ -198,27 +198,41 @@ class StateSpace:
         return np.r_[self.model.step(x[:n], u), self.rho * x[n:]]
 
     def transition_each(self, x: np.ndarray, u: np.ndarray, stuck: np.ndarray | None = None,
-                        held: np.ndarray | None = None, direction: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+                        held: np.ndarray | None = None, direction: np.ndarray | None = None, *,
+                        regularised_rad_s: float | None = None, blend_rad_s: float | None = None) -> tuple[np.ndarray, ...]:
         """The prior's clipped step from each of T states (T, dim) with its input (T, 2), and its exact Jacobian
         on a branch: friction against ``direction`` (T,: ±1; None: each state's own) and the clip's ``stuck`` (T,
-        2), where it holds α (column 0: α_{k+1} = α_k) and ω (column 1: ω_{k+1} = 0); None: where it does at x
-        (the unclipped step turns α back against the direction, or ω through zero), and on every step ``held``
-        (T,) marks (the grip holds the object: friction's branch). Returns (x_{k+1}, F, stuck, direction) (one
-        casadi call)."""
-        n = self.model.n
-        d = self.model.direction(x[:, :n], u) if direction is None else np.asarray(direction, dtype=float)
-        free, f_free = self.unclipped.step_jacobian_each(x[:, :n], u, d)
+        2), the weight of its branch that holds α (column 0: α_{k+1} = α_k) and ω (column 1: ω_{k+1} = 0)
+        against the free step (1 or True: held; 0 or False: free); None: held where it is at x (the unclipped
+        step turns α back against the direction, or ω through zero), and on every step ``held`` (T,) marks
+        (the grip holds the object: friction's branch). ``blend_rad_s`` (b): where the choice is made, the
+        weight ramps from 0 to 1 across the clip's boundary instead of jumping, over ω_{k+1} ∈ [b, −b]
+        (α_{k+1} − α_k over b·dt), so that a state within b of stopping gets a weight that moves with it.
+        With ``regularised_rad_s`` (v), the step with friction regularised at that speed scale instead
+        (:meth:`PivotModel.regularised_step_jacobian_each`: no direction, no clip), held only where ``held``.
+        Returns (x_{k+1}, F, stuck, direction) (one casadi call)."""
+        n, held = self.model.n, np.zeros(len(x), bool) if held is None else np.asarray(held, bool)
+        if regularised_rad_s is not None:
+            free, f_free = self.model.regularised_step_jacobian_each(x[:, :n], u, regularised_rad_s)
+            d, stuck = np.ones(len(x)), np.repeat(held[:, None], 2, axis=1)
+        else:
+            d = self.model.direction(x[:, :n], u) if direction is None else np.asarray(direction, dtype=float)
+            free, f_free = self.unclipped.step_jacobian_each(x[:, :n], u, d)
         if stuck is None:
-            stuck = np.stack([d * (free[:, 0] - x[:, 0]) < 0.0, d * free[:, 1] < 0.0], axis=1)
-            stuck = (stuck | (held is not None and np.asarray(held, bool)[:, None])) & self.model.params.friction_stops
+            margin = np.stack([d * (free[:, 0] - x[:, 0]), d * free[:, 1]], axis=1)  # < 0: the clip holds
+            stuck = (margin < 0.0 if blend_rad_s is None
+                     else np.clip(0.5 - margin / (2.0 * blend_rad_s * np.array([DT_S, 1.0])), 0.0, 1.0))
+            stuck = np.where(held[:, None], True, stuck)
+        stuck = stuck * self.model.params.friction_stops
         x_next = np.concatenate([free, self.rho * x[:, n:]], axis=1)
         f = np.zeros((len(x), self.dim, self.dim))
         f[:, :n, :n] = f_free
         f[:, np.arange(n, self.dim), np.arange(n, self.dim)] = self.rho
-        x_next[stuck[:, 0], 0] = x[stuck[:, 0], 0]
-        f[stuck[:, 0], 0, :] = np.eye(1, self.dim)
-        x_next[stuck[:, 1], 1] = 0.0
-        f[stuck[:, 1], 1, :] = 0.0
+        w = np.asarray(stuck, dtype=float)  # exact on either branch: w·held + (1 − w)·free
+        x_next[:, 0] = w[:, 0] * x[:, 0] + (1.0 - w[:, 0]) * x_next[:, 0]
+        f[:, 0] = w[:, :1] * np.eye(1, self.dim) + (1.0 - w[:, :1]) * f[:, 0]
+        x_next[:, 1] *= 1.0 - w[:, 1]
+        f[:, 1] *= 1.0 - w[:, 1:]
         return x_next, f, stuck, d
 
     # --- the measurements -------------------------------------------------------------------

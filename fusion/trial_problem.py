@@ -37,8 +37,8 @@ class ActiveSet:
     """The choices a linearisation makes at a trajectory, which the smoother holds fixed while it
     iterates: which measurement rows apply (L, 7: the gates, the violated constraints), their
     variances (L, 7: the torque's R at the state's speed), and the prior's branch per step: the
-    clip's (L, 2: holding α, ω) and the direction friction acts against (L,: ±1) (see
-    :meth:`fusion.state_space.StateSpace.transition_each`)."""
+    clip's (L, 2: the weight of its branch holding α, ω; between 0 and 1 where blended) and the
+    direction friction acts against (L,: ±1) (see :meth:`fusion.state_space.StateSpace.transition_each`)."""
 
     active: np.ndarray
     variance: np.ndarray
@@ -149,19 +149,24 @@ class TrialProblem:
         return Rows(*(np.concatenate([getattr(p, f.name) for p in parts], axis=1) for f in dataclasses.fields(Rows)))
 
     def linearise(self, x: np.ndarray, start: int = 0, *, gate: bool, choices: ActiveSet | None = None,
-                  prior: tuple[np.ndarray, np.ndarray] | None = None) -> Blocks:
+                  prior: tuple[np.ndarray, np.ndarray] | None = None, regularised_rad_s: float | None = None,
+                  blend_rad_s: float | None = None) -> Blocks:
         """The whitened rows of steps ``start`` … ``start + len(x) − 1`` at states x (L, dim);
         ``choices`` fixes the rows, their variances and the prior's branches (else chosen at x);
-        ``prior`` (A, b) on the first state counts in the cost."""
+        ``prior`` (A, b) on the first state counts in the cost; ``regularised_rad_s``: the prior's step
+        with friction regularised at that speed scale (smooth: no branches to choose); ``blend_rad_s``:
+        the clip's branches chosen at x blended within that speed of its boundary
+        (:meth:`~fusion.state_space.StateSpace.transition_each`)."""
         length, dim = x.shape
         a_prev, a_cur, b = (np.zeros((length, dim, dim)), np.zeros((length, dim, dim)), np.zeros((length, dim)))
-        stuck = np.zeros((length, 2), bool)  # of the step into each state (none into the first)
+        stuck = np.zeros((length, 2))  # the clip's weight on the step into each state (none into the first)
         direction = np.ones(length)
         if length > 1:
             q = self.process_sigma[start + 1:start + length]
             predicted, f, stuck[1:], direction[1:] = self.space.transition_each(
                 x[:-1], self.inputs[start:start + length - 1], None if choices is None else choices.stuck[1:],
-                self.holding[start + 1:start + length], None if choices is None else choices.direction[1:])
+                self.holding[start + 1:start + length], None if choices is None else choices.direction[1:],
+                regularised_rad_s=regularised_rad_s, blend_rad_s=blend_rad_s)
             a_prev[1:] = -f / q[:, :, None]
             a_cur[1:] = np.eye(dim) / q[:, :, None]
             b[1:] = -(x[1:] - predicted) / q

@@ -68,6 +68,31 @@ def test_the_step_along_a_held_direction_is_the_step_where_it_is_the_states_own(
     assert other[1] - one[1] == pytest.approx(2 * DT_S * PARAMS.beta * us[0, 0], rel=0.05)  # friction pushing it on
 
 
+@pytest.mark.parametrize("augmented", [False, True])
+def test_the_regularised_step_is_the_sliding_step_away_from_rest_and_creeps_where_friction_holds(augmented):
+    """The smoother's smooth stand-in: sliding well above the speed scale v, tanh(ω/v) is the sign
+    and the step (RK4 on finer sub-steps) is the clipped prior's, either way; where static friction
+    beats gravity the object, started at rest, creeps at a speed of order v instead of staying; and
+    its Jacobian is the derivative of its step (central differences)."""
+    model = PivotModel(dataclasses.replace(PARAMS, swings=True), augmented=augmented)
+    gains = [PARAMS.kappa, PARAMS.beta] if augmented else []
+    xs = np.array([[0.4, 3.0, *gains], [2.6, -2.5, *gains]])
+    us = np.array([[2.0, 0.0], [2.0, 0.0]])
+    sliding, _ = model.regularised_step_jacobian_each(xs, us, 1e-3)
+    np.testing.assert_allclose(sliding, model.simulate_each(xs, us), rtol=0, atol=1e-6)  # RK4 on 2 or 4 sub-steps
+    v, held = 0.5, np.array([[0.0, 0.0, *gains]])
+    u = np.array([[PARAMS.kappa / PARAMS.beta * 1.5, 0.0]])  # friction 1.5× gravity at α = 0
+    x = held
+    for _ in range(60):
+        x, _ = model.regularised_step_jacobian_each(x, u, v)
+    assert 0.3 * v < x[0, 1] < v  # creeping at ≈ v·atanh(2/3), where gravity alone would have reached 60 rad/s
+    eps, (_, f) = 1e-6, model.regularised_step_jacobian_each(xs, us, 0.5)
+    for e in np.eye(model.n):
+        numeric = (model.regularised_step_jacobian_each(xs + eps * e, us, 0.5)[0]
+                   - model.regularised_step_jacobian_each(xs - eps * e, us, 0.5)[0]) / (2 * eps)
+        np.testing.assert_allclose(f @ e, numeric, rtol=1e-6, atol=1e-7)
+
+
 def test_one_step_matches_an_accurate_ode_solution():
     model = PivotModel(PARAMS)
     x0, u = np.array([0.2, 3.0]), np.array([2.5, 0.3])

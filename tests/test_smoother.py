@@ -24,7 +24,7 @@ from fusion.learned.sensor import predict
 from fusion.sim import select_objects, simulate_trial
 from fusion.sim.protocols import TrialSpec
 from fusion.smoother import STEP_RANGE, Solution, _line_search, solve_batch, solve_fixed_lag
-from fusion.state_space import EkfConfig
+from fusion.state_space import EkfConfig, StateSpace
 from fusion.torque import TorqueNoise
 from fusion.trial_problem import Blocks, TrialProblem
 
@@ -150,16 +150,7 @@ def bundled():
     return network, FusionParams.from_checkpoint(info)
 
 
-@pytest.mark.parametrize("protocol", [
-    pytest.param(Protocol.ROTATE_TO_STOP, marks=pytest.mark.xfail(
-        strict=True, reason="issue 16 is open: the clipped problem has local optima; on this trial, whose fall passes "
-                            "the vertical, the fixed-lag smoother holds choices that land 2.5 % above the batch's "
-                            "cost (16.79 against 16.37; α up to 0.68° apart, ω 12.6 °/s)")),
-    pytest.param(Protocol.ANGLE_GOAL, marks=pytest.mark.xfail(
-        strict=True, reason="issue 16 is open: the clipped problem has local optima; on this trial the fixed-lag "
-                            "smoother holds choices that land 1.5 % below the batch's cost (53.00 against 53.80; α up "
-                            "to 0.59° apart, ω 6.4 °/s), and the batch solve started there finds 52.25")),
-])
+@pytest.mark.parametrize("protocol", [Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL])
 def test_fixed_lag_with_a_long_lag_is_the_batch_solve_on_a_full_trial(bundled, protocol):
     """The bundled model (torque and all) on a whole simulated trial of an unseen object."""
     network, params = bundled
@@ -167,11 +158,9 @@ def test_fixed_lag_with_a_long_lag_is_the_batch_solve_on_a_full_trial(bundled, p
     problem = TrialProblem(params, predict(network, seq).mapped(params.network_map), seq)
     batch, lagged = solve_batch(problem), solve_fixed_lag(problem, lag_s=100.0)
     assert batch.converged and lagged.converged and problem.steps > 100
-    # both hold the choices (gates, constraints, the clip's branches) they made on their own way
-    # there, so a few steps may differ: α within 0.1° (errors here are degrees), ω within 2 °/s
-    np.testing.assert_allclose(np.degrees(lagged.mean[:, 0]), np.degrees(batch.mean[:, 0]), rtol=0, atol=0.1)
-    np.testing.assert_allclose(np.degrees(lagged.mean[:, 1]), np.degrees(batch.mean[:, 1]), rtol=0, atol=2.0)
-    assert lagged.cost == pytest.approx(batch.cost, rel=1e-3)
+    # the last window, the whole trial here, is solved as the batch is, from where the lag left it
+    _assert_same_trajectory(lagged.mean, batch.mean)
+    assert lagged.cost == pytest.approx(batch.cost, rel=1e-4)
     std = np.sqrt(np.diagonal(batch.cov, axis1=1, axis2=2))
     np.testing.assert_allclose(np.sqrt(np.diagonal(lagged.cov, axis1=1, axis2=2)) / std, 1.0, atol=1e-2)
 
@@ -196,61 +185,80 @@ def test_the_fast_path_is_the_custom_factor_graph(bundled):
     np.testing.assert_allclose(np.degrees(x[:, 1]), np.degrees(fast.mean[:, 1]), rtol=0, atol=0.5)
 
 
+def _rts(problem: TrialProblem, ekf: Estimate) -> np.ndarray:
+    """The EKF's trajectory (T, dim) with a Rauch–Tung–Striebel pass back over it: its covariances,
+    the prior's Jacobians and process noise at its states."""
+    n = ekf.cov.shape[1]
+    x = problem.initial_guess()
+    x[:, :n] = ekf.mean
+    predicted, f, _, _ = problem.space.transition_each(x[:-1], problem.inputs[:-1], held=problem.holding[1:])
+    q = problem.process_sigma[1:, :n] ** 2
+    for k in range(problem.steps - 2, -1, -1):
+        p_pred = f[k, :n, :n] @ ekf.cov[k] @ f[k, :n, :n].T + np.diag(q[k])
+        gain = ekf.cov[k] @ f[k, :n, :n].T @ np.linalg.inv(p_pred)
+        x[k, :n] += gain @ (x[k + 1, :n] - predicted[k, :n])
+    return x
+
+
 def _starts(bundled, protocol: Protocol) -> tuple[TrialProblem, list[np.ndarray]]:
-    """A full-length simulated trial of an unseen object and four starts other than the network's
-    trajectory: the EKF's, the fixed-lag smoother's and two perturbed ones."""
+    """A full-length simulated trial of an unseen object and five starts other than the network's
+    trajectory: the EKF's, the EKF's with an RTS pass, iSAM2's and our fixed-lag smoother's (1 s
+    lag), and two perturbed ones."""
     network, params = bundled
     seq = _simulated("toothpaste", protocol, seed=7)
     problem = TrialProblem(params, predict(network, seq).mapped(params.network_map), seq)
-    guess = problem.initial_guess()
+    guess, fused = problem.initial_guess(), run_fused(params, seq, predict(network, seq))
     ekf = guess.copy()
-    ekf[:, :4] = run_fused(params, seq, predict(network, seq)).mean
+    ekf[:, :fused.mean.shape[1]] = fused.mean
+    isam2 = trial_factors.Isam2FixedLag(problem, lag_s=1.0)
+    isam2_states = sorted(s for _ in range(problem.steps) for s in isam2.step()) + isam2.finish()
     rng = np.random.default_rng(0)
     perturbed = [guess + rng.normal(0.0, 1.0, guess.shape) * [0.05, 0.2, 10.0, 1.0, 0.02][: problem.dim]
                  for _ in range(2)]
-    return problem, [ekf, solve_fixed_lag(problem, lag_s=1.0).mean, *perturbed]
+    return problem, [ekf, _rts(problem, fused), np.array([s[1] for s in isam2_states]),
+                     solve_fixed_lag(problem, lag_s=1.0).mean, *perturbed]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 16 is open: the clipped problem is not convex in which steps stick "
-                                       "and different starts find different local optima (measured here: the EKF's, "
-                                       "the fixed-lag and two perturbed starts 0.5–5.1° from the network start's "
-                                       "optimum on Rotate-To-Stop, at costs −5 to +8 %; on Angle-Goal 0.4–1.2°, at "
-                                       "costs 2–18 % lower)")
 @pytest.mark.parametrize("protocol", [Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL])
 def test_every_start_reaches_the_same_optimum(bundled, protocol):
-    """The network's trajectory, the EKF's, the fixed-lag smoother's and two perturbed starts: the
-    same smoothed α to 0.01° and ω to 0.1 °/s (a well-posed problem, not a solver's path)."""
+    """The network's trajectory and the six other starts: the same smoothed α to 0.01° and ω to
+    0.1 °/s (a well-posed problem, not a solver's path), though the whitened Jacobian at the optimum
+    is badly conditioned (above 10⁶, measured 3·10⁶ and 10⁷), along the gain κ."""
     problem, starts = _starts(bundled, protocol)
     reference = solve_batch(problem)
     assert reference.converged
+    prior = problem.prior_rows(reference.mean[0])
+    blocks = problem.linearise(reference.mean, gate=True, choices=reference.choices, prior=prior)
+    _, singular, vt = np.linalg.svd(linear_solve.graph(blocks, prior).jacobian()[0], full_matrices=False)
+    assert singular[0] / singular[-1] > 1e6
+    assert (vt[-1].reshape(problem.steps, problem.dim) ** 2).sum(axis=0)[2] > 0.9  # κ (α, ω, κ, β, b_τ)
     for start in starts:
         other = solve_batch(problem, start)
         assert other.converged
         _assert_same_trajectory(other.mean, reference.mean)
+        assert other.cost == pytest.approx(reference.cost, rel=1e-3)  # a gate or an R at its threshold may differ
 
 
-@pytest.mark.parametrize("protocol", [Protocol.ROTATE_TO_STOP, Protocol.ANGLE_GOAL])
-def test_with_the_same_choices_held_every_start_reaches_the_same_optimum(bundled, protocol):
-    """What the starts above disagree on is the discrete choices (which steps stick, the direction
-    friction acts against), not the smooth problem they define: with the network start's choices
-    held from the first iteration, the other four land on its trajectory at its cost, though its
-    whitened Jacobian's condition number is above 10⁶ (measured 3·10⁶ and 10⁷), along the gain κ."""
-    problem, starts = _starts(bundled, protocol)
-    reference = solve_batch(problem)
-    prior = problem.prior_rows(reference.mean[0])
-    blocks = problem.linearise(reference.mean, gate=True, choices=reference.choices, prior=prior)
-    jacobian, _ = linear_solve.graph(blocks, prior).jacobian()
-    _, singular, vt = np.linalg.svd(jacobian, full_matrices=False)
-    assert singular[0] / singular[-1] > 1e6
-    weakest = (vt[-1].reshape(problem.steps, problem.dim) ** 2).sum(axis=0)
-    assert weakest[2] > 0.9  # the state's κ (fusion.state_space's layout: α, ω, κ, β, b_τ)
-    for start in starts:
-        own = solve_batch(problem, start)
-        assert not own.choices.same_as(reference.choices)  # … else this would not test the holding
-        held = solve_batch(problem, start, choices=reference.choices)
-        assert held.converged and held.choices.same_as(reference.choices)
-        _assert_same_trajectory(held.mean, reference.mean)
-        assert held.cost == pytest.approx(reference.cost, rel=1e-6)
+def test_the_clips_branch_chosen_with_a_blend_moves_with_the_state_across_its_boundary():
+    """The held choice the batch solve makes after its smooth start: on either side of the clip's
+    boundary, beyond the blend's width, it is the clip's own branch; within it, the weight of the
+    branch that stops the object ramps with the speed, so the step and its Jacobian move by a
+    bounded amount as the state crosses, where the unblended branch jumps (the clip's kink)."""
+    space, blend = StateSpace(PivotModel(CURVED), EkfConfig(), phi0_rad=1.2), 0.1
+    u = np.tile([25.0, 1.2], (401, 1))  # friction 50 rad/s² against gravity's 14: the object stops
+    xs = np.column_stack([np.full(401, 0.3), np.linspace(0.0, 1.5, 401)])  # the boundary lies at ω ≈ 0.6 rad/s
+    clipped, f_clipped, stuck, _ = space.transition_each(xs, u)
+    blended, f_blended, weight, _ = space.transition_each(xs, u, blend_rad_s=blend)
+    free = space.unclipped.step_jacobian_each(xs, u, np.ones(len(xs)))[0]
+    margin = np.column_stack([(free[:, 0] - xs[:, 0]) / DT_S, free[:, 1]])  # (α, ω) in rad/s: < 0, the clip holds
+    for k in range(2):
+        outside = np.abs(margin[:, k]) > blend
+        np.testing.assert_array_equal(weight[outside, k], stuck[outside, k])
+        np.testing.assert_array_equal(blended[outside, k], clipped[outside, k])
+        inside = np.abs(margin[:, k]) < blend / 2
+        assert inside.sum() > 10 and np.all((weight[inside, k] > 0.0) & (weight[inside, k] < 1.0))
+        jump = np.abs(np.diff(f_clipped[:, k, k])).max()
+        assert np.abs(np.diff(f_blended[:, k, k])).max() < 0.2 * jump  # ramped, where the branch jumps by ``jump``
 
 
 def test_more_lag_means_less_uncertainty():

@@ -1,8 +1,8 @@
 """``pivot calibrate``: fit the recalibration maps of a model's network σ̂ and of its fusions'
 outputs (the EKF's and the batch smoother's) on a calibration split, print the calibration before
 and after, and write the recalibrated model. A thin shell over :mod:`fusion.studies.calibration`;
-registered by :mod:`fusion.cli.main`. The smoother dominates its time (about a second a trial, twice per
-trial with ``--test``); ``--workers``/``--ray`` spread the fusions' trials.
+registered by :mod:`fusion.cli.main`. The EKF's passes are most of its time (the smoother about 40 ms
+a trial, twice per trial with ``--test``); ``--workers``/``--ray`` spread the fusions' trials.
 
 The calibration data must not be the model's training data: its training part would understate the
 network's errors, and its held-out part is the model's test split (refused, with the reason). The

@@ -89,7 +89,7 @@ EKF = Fusion(EstimateSource.EKF, run_fused)
 
 def smoother_fusion(config: Any = None, *, raw: bool = False) -> Fusion:
     """The smoother (``fusion.smoother``, gtsam) with ``config`` (default: the whole trial, robust:
-    what ``pivot evaluate --fuse smoother`` runs). ``raw`` off by default: a second pass (25 ms a
+    what ``pivot evaluate --fuse smoother`` runs). ``raw`` off by default: a second pass (40 ms a
     trial) buys only the before-everything row of a report."""
     from fusion.smoother import SmootherConfig, run_smoothed
 
