@@ -20,7 +20,7 @@ LAYERS = (
     # the sources' disagreement with its state adds to α's variance
     ("fusion.learned",),  # the network as a measurement
     ("fusion.noise", "fusion.ekf", "fusion.fused", "fusion.trial_problem", "fusion.linear_solve", "fusion.trial_factors",
-     "fusion.smoother"),  # estimation
+     "fusion.smoother", "fusion.smoothed_output"),  # estimation
     ("fusion.control",),
     ("fusion.sim",),  # runs the controller (the closed loop, the Angle-Goal protocol)
     ("fusion.hw",),  # the rig, and hardware-in-the-loop over the simulator

@@ -16,7 +16,8 @@ def cmd_smooth(args: argparse.Namespace) -> int:
     from fusion.data.trialfile import read_trial
     from fusion.learned import default_model_path, load
     from fusion.learned.evaluate import SECTION_COLUMNS, score
-    from fusion.smoother import SmootherConfig, output_map_for, smooth_network, write_smoothed
+    from fusion.smoothed_output import output_map_for, write_smoothed
+    from fusion.smoother import SmootherConfig, smooth_network
     from fusion.studies.parallel import JobsFailed
 
     one_thread()
