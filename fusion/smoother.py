@@ -63,6 +63,7 @@ STEP_TOLERANCE = (5e-5, 5e-4)  # converged when no α (rad) and no ω (rad/s) mo
 COST_TOLERANCE = 1e-6  # … or the step lowered the cost by less than this share of it
 MODEL_AGREEMENT = 0.25  # a step is taken whole when the cost along it bends within this share of its linear model's
 STEP_RANGE = (0.1, 2.0)  # the shares of a Gauss-Newton step a line search may take
+ANDERSON_DEPTH = 2  # earlier Gauss-Newton steps a mixed step draws on (:func:`_anderson`)
 REGULARISED_RAD_S = 1.0  # friction's speed scale in the smooth problem the search starts from (57 °/s)
 REGULARISED_TOLERANCE = 0.1  # that problem is solved to this share of the tolerances above
 CLIP_BLEND_RAD_S = 0.2  # the clip's branches blended within this speed of its boundary where they are chosen (11 °/s)
@@ -99,12 +100,13 @@ def _small(delta: np.ndarray, share: float) -> bool:
 def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Callable[[np.ndarray], tuple],
                   *, gate: bool, first_gated: bool, held: ActiveSet | None = None,
                   regularised_rad_s: float | None = None, tolerance_share: float = 1.0,
-                  marginals: bool = True) -> tuple[np.ndarray, Any, int, bool, Blocks]:
+                  marginals: bool = True, accelerate: bool = False) -> tuple[np.ndarray, Any, int, bool, Blocks]:
     """Iterate states x (L, dim) of steps ``start`` … to convergence: (x, the Bayes net of the
     problem at x — None without ``marginals`` —, linearisations, converged, the blocks at x under
     the held choices). ``first_gated``: gate from the first iteration on; ``held``: choices to hold
     from the first; ``regularised_rad_s``: on the prior with friction regularised
-    (:meth:`TrialProblem.linearise`); ``tolerance_share``: the share of the tolerances below to converge to.
+    (:meth:`TrialProblem.linearise`); ``tolerance_share``: the share of the tolerances below to converge
+    to; ``accelerate``: each held step first tried Anderson-mixed with the last ones (:func:`_anderson`).
 
     Unless ``held``, the linearisation's choices (:class:`~fusion.trial_problem.ActiveSet`: gates,
     violated constraints, the torque's R at the state's speed, the clip's branches) are re-made at every
@@ -114,7 +116,7 @@ def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Calla
     choice contains. The smooth least-squares problem the held choices define is then solved by
     Gauss-Newton with a line search (:func:`_line_search`) until a step is below ``STEP_TOLERANCE``
     or lowers the cost by less than ``COST_TOLERANCE`` of it."""
-    choices, frozen, iteration = held, held is not None, 1
+    choices, frozen, iteration, history = held, held is not None, 1, []
     linearise = functools.partial(problem.linearise, regularised_rad_s=regularised_rad_s)
     blocks = linearise(x, start, gate=gate and (first_gated or frozen), choices=held, prior=prior(x[0]))
 
@@ -134,9 +136,17 @@ def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Calla
             continue
         if _small(delta, tolerance_share):  # x is where the held problem's step would take it
             return ended(True, bayes_net)
-        before = blocks.cost
+        before, history = blocks.cost, [*history, (x, delta)][-(ANDERSON_DEPTH + 1):]
+        mixed = _anderson(history) if accelerate else None
+        held_at = functools.partial(linearise, start=start, gate=gate, choices=choices)
+        tried = None if mixed is None else held_at(mixed, prior=prior(mixed[0]))
+        iteration += tried is not None
+        if tried is not None and tried.cost < before:  # converged only once Gauss-Newton's own step is small
+            x, blocks = mixed, tried
+            continue
+        history = history[-1:]  # the mixed step does not lower the cost: Gauss-Newton's own, mixing anew
         step, blocks, used = _line_search(x, blocks, delta, prior(x[0])[0], MAX_ITERATIONS - iteration,
-                                          lambda y: linearise(y, start, gate=gate, choices=choices, prior=prior(y[0])))
+                                          lambda y: held_at(y, prior=prior(y[0])))
         iteration += used
         if step is None:  # no share of the step lowers the cost: x is as low as the held problem goes
             return ended(iteration < MAX_ITERATIONS)
@@ -144,6 +154,20 @@ def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Calla
         if _small(step, tolerance_share) or before - blocks.cost <= tolerance_share * COST_TOLERANCE * blocks.cost:
             return ended(True)
     return ended(False)
+
+
+def _anderson(history: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray | None:
+    """The next iterate Anderson-mixed (type II) from the last iterates and their Gauss-Newton steps
+    [(x, δ), …], oldest first; None with fewer than two. It is where the map x ↦ x + δ(x) would land
+    were the steps' changes linear in x: along a weakly observed valley (the gains with the angle)
+    Gauss-Newton converges linearly, each step about half the last, and the mixed step takes more of
+    the way at once."""
+    if len(history) < 2:
+        return None
+    xs, steps = (np.array([h[i].ravel() for h in history]) for i in (0, 1))
+    d_x, d_step = np.diff(xs, axis=0).T, np.diff(steps, axis=0).T
+    gamma = np.linalg.lstsq(d_step, steps[-1], rcond=None)[0]
+    return (xs[-1] + steps[-1] - (d_x + d_step) @ gamma).reshape(history[-1][0].shape)
 
 
 def _line_search(x: np.ndarray, blocks: Blocks, delta: np.ndarray, prior_a: np.ndarray, budget: int,
@@ -191,7 +215,7 @@ def _regularised_optimum(problem: TrialProblem, x: np.ndarray, start: int,
     held = problem.linearise(network, start, gate=False, regularised_rad_s=REGULARISED_RAD_S).choices
     x, _, iterations, _, _ = _gauss_newton(problem, x, start, prior, gate=False, first_gated=False, held=held,
                                            regularised_rad_s=REGULARISED_RAD_S, tolerance_share=REGULARISED_TOLERANCE,
-                                           marginals=False)
+                                           marginals=False, accelerate=True)
     return x, iterations
 
 

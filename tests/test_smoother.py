@@ -23,7 +23,7 @@ from fusion.fused import FusionParams, run_fused
 from fusion.learned.sensor import predict
 from fusion.sim import select_objects, simulate_trial
 from fusion.sim.protocols import TrialSpec
-from fusion.smoother import STEP_RANGE, Solution, _line_search, solve_batch, solve_fixed_lag
+from fusion.smoother import STEP_RANGE, Solution, _anderson, _line_search, solve_batch, solve_fixed_lag
 from fusion.state_space import EkfConfig, StateSpace
 from fusion.torque import TorqueNoise
 from fusion.trial_problem import Blocks, TrialProblem
@@ -100,6 +100,22 @@ def test_the_line_search_lands_on_the_floor_along_the_step(curvature, share, lin
     step, blocks, used = _line_search(np.zeros((1, 1)), start, np.ones((1, 1)), np.zeros((0, 1)), 30, linearise)
     assert step[0, 0] == pytest.approx(share) and used == linearisations
     assert blocks.cost == pytest.approx(10.0 - 2.0 * share + curvature * share**2)
+
+
+def test_the_mixed_step_lands_on_the_fixed_point_of_an_affine_map():
+    """Where Gauss-Newton's steps are an affine map's, x ↦ M·x + c (a linearly converging
+    iteration, each step 0.6–0.9 of the last), two earlier steps span its two dimensions and the
+    Anderson-mixed step lands on its fixed point, (I − M)⁻¹·c, where the plain steps are still far."""
+    m, c = np.array([[0.9, 0.05], [0.0, 0.6]]), np.array([0.3, -0.2])
+    x, history = np.zeros((1, 2)), []
+    for _ in range(3):
+        step = x @ m.T + c - x
+        history.append((x, step))
+        x = x + step
+    fixed = np.linalg.solve(np.eye(2) - m, c)
+    assert np.abs(x[0] - fixed).max() > 0.5
+    np.testing.assert_allclose(_anderson(history)[0], fixed, rtol=1e-9)
+    assert _anderson(history[:1]) is None
 
 
 def test_the_line_search_gives_up_where_nothing_along_the_step_is_lower():
