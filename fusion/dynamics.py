@@ -235,24 +235,27 @@ class PivotModel:
         """(x_{k+1} (T, n), ∂x_{k+1}/∂x_k (T, n, n)) from each of many states (T, n) with its input
         (T, 2), in one casadi call; friction against ``directions`` (T,: ±1, what the smoother holds)
         where given, else against each state's own (:meth:`direction`)."""
-        t, along = len(states), directions is not None
-        function = self._jac_along if along else self._jac
-        jac = compiled((self.params, self.augmented, "step_jacobian", along), lambda: function)  # smoother's hot path
-        args = [np.asarray(states, float).T, np.asarray(inputs, float).T]
-        if along:
-            args.append(np.asarray(directions, float)[None, :])
-        x_next, f = self._call(("step_jacobian_each", t, along), lambda: jac.map(t))(*args)
-        return x_next.T, f.reshape(self.n, t, self.n).transpose(1, 0, 2)
+        if directions is None:
+            return self._jacobian_each(("step_jacobian", False), self._jac, states, inputs)
+        return self._jacobian_each(("step_jacobian", True), self._jac_along, states, inputs,
+                                   np.asarray(directions, float)[None, :])
 
     def regularised_step_jacobian_each(self, states: np.ndarray, inputs: np.ndarray,
                                        speed_scale_rad_s: float) -> tuple[np.ndarray, np.ndarray]:
         """As :meth:`step_jacobian_each`, on the step with friction regularised at the speed scale v
         (:func:`_regularised`): smooth in the state, the smoother's way to a start that does not
         depend on its own."""
+        return self._jacobian_each(("regularised",), self._regularised, states, inputs,
+                                   np.array([speed_scale_rad_s]))
+
+    def _jacobian_each(self, key: tuple, function: ca.Function, states: np.ndarray, inputs: np.ndarray,
+                       *extra: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A step ``function`` (x, u, *extra) → (x_{k+1}, F) mapped over T states (T, n) and inputs
+        (T, 2), ``extra`` one column per state or one for all; compiled, as the smoother's hot path."""
         t = len(states)
-        jac = compiled((self.params, self.augmented, "regularised"), lambda: self._regularised)
-        x_next, f = self._call(("regularised_each", t), lambda: jac.map(t))(
-            np.asarray(states, float).T, np.asarray(inputs, float).T, np.array([speed_scale_rad_s]))
+        jac = compiled((self.params, self.augmented, *key), lambda: function)
+        x_next, f = self._call((*key, "each", t), lambda: jac.map(t))(np.asarray(states, float).T,
+                                                                     np.asarray(inputs, float).T, *extra)
         return x_next.T, f.reshape(self.n, t, self.n).transpose(1, 0, 2)
 
     def simulate_final(self, x0s: np.ndarray, inputs: np.ndarray) -> np.ndarray:
