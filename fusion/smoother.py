@@ -98,13 +98,14 @@ def _small(delta: np.ndarray, share: float) -> bool:
 
 
 def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Callable[[np.ndarray], tuple],
-                  *, gate: bool, first_gated: bool, held: ActiveSet | None = None,
+                  *, gate: bool, first_gated: bool, held: ActiveSet | None = None, held_blocks: Blocks | None = None,
                   regularised_rad_s: float | None = None, tolerance_share: float = 1.0,
                   marginals: bool = True, accelerate: bool = False) -> tuple[np.ndarray, Any, int, bool, Blocks]:
     """Iterate states x (L, dim) of steps ``start`` … to convergence: (x, the Bayes net of the
     problem at x — None without ``marginals`` —, linearisations, converged, the blocks at x under
     the held choices). ``first_gated``: gate from the first iteration on; ``held``: choices to hold
-    from the first; ``regularised_rad_s``: on the prior with friction regularised
+    from the first, and ``held_blocks`` the linearisation at x under them where the caller has it;
+    ``regularised_rad_s``: on the prior with friction regularised
     (:meth:`TrialProblem.linearise`); ``tolerance_share``: the share of the tolerances below to converge
     to; ``accelerate``: each held step first tried Anderson-mixed with the last ones (:func:`_anderson`).
 
@@ -118,7 +119,8 @@ def _gauss_newton(problem: TrialProblem, x: np.ndarray, start: int, prior: Calla
     or lowers the cost by less than ``COST_TOLERANCE`` of it."""
     choices, frozen, iteration, history = held, held is not None, 1, []
     linearise = functools.partial(problem.linearise, regularised_rad_s=regularised_rad_s)
-    blocks = linearise(x, start, gate=gate and (first_gated or frozen), choices=held, prior=prior(x[0]))
+    blocks = (linearise(x, start, gate=gate and (first_gated or frozen), choices=held, prior=prior(x[0]))
+              if held_blocks is None else held_blocks)
 
     def ended(converged: bool, bayes_net: Any = None) -> tuple[np.ndarray, Any, int, bool, Blocks]:
         if bayes_net is None and marginals:
@@ -229,9 +231,10 @@ def _from_regularised(problem: TrialProblem, x: np.ndarray, start: int, prior: C
     if not (params.friction_stops or params.swings):
         return _gauss_newton(problem, x, start, prior, gate=gate, first_gated=first_gated)
     x, regularised = _regularised_optimum(problem, x, start, prior)
-    held = problem.linearise(x, start, gate=gate, prior=prior(x[0]), blend_rad_s=CLIP_BLEND_RAD_S).choices
+    made = problem.linearise(x, start, gate=gate, prior=prior(x[0]), blend_rad_s=CLIP_BLEND_RAD_S)
     x, bayes_net, iterations, converged, blocks = _gauss_newton(problem, x, start, prior, gate=gate,
-                                                                first_gated=first_gated, held=held)
+                                                                first_gated=first_gated, held=made.choices,
+                                                                held_blocks=made)
     return x, bayes_net, regularised + iterations, converged, blocks
 
 
